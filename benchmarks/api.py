@@ -1,11 +1,19 @@
 """Benchmark of the API server: labelling throughput and latency, frames, and the bare-GET ceiling.
 
 One uvicorn process (`ladder serve`) per backend (SQLite, PostgreSQL). 32 concurrent clients,
-spread over several client processes (one Python process tops out near 600 requests/s), each
-loop: take an assignment (POST /assignments), submit its 100 labels, until the queue is empty.
+spread over several client processes (aiohttp; each process reports its CPU time), each with
+its own account and connection, loop: take an assignment (POST /assignments), submit its 100
+labels. Two labelling phases on the same server:
+
+- paced: together the clients start --rate take + submit cycles per second, evenly staggered,
+  whatever the server's answers took (an open loop: latency at that offered load, not hidden by
+  clients slowing down; a cycle that starts late shows in "start behind schedule");
+- flat out: back to back until the queue is empty (a closed loop: the most it sustains; each
+  client's latency is then mostly its wait behind the other 31).
+
 In the same run, on the same server: a bare GET (/api/v1/health, no database, no auth) as the
-ceiling, and frames (GET /frames/{id}.png with a bearer token) — both with the same Python load
-generator and with wrk (C, not the bottleneck) when it is installed (`apt-get install -y wrk`).
+ceiling, and frames (GET /frames/{id}.png with a bearer token) -- with the Python generator and
+with wrk (C) when it is installed (`apt-get install -y wrk`).
 
     .venv/bin/python benchmarks/api.py                      # both backends
     .venv/bin/python benchmarks/api.py --backends sqlite --rollouts-per-client 10
@@ -18,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import multiprocessing as mp
 import os
 import re
@@ -30,6 +39,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import aiohttp
 import httpx
 import psycopg
 
@@ -165,46 +175,85 @@ def login(url: str, username: str) -> str:
 
 
 # ---- the Python load generator: several processes, asyncio clients in each --------------------
+# aiohttp (C HTTP parser) rather than httpx: httpx cost ~9 ms of client CPU per take + submit,
+# more than the server, on the same 2 cores. Each process reports its own CPU time, so the
+# table shows what the generator took from the machine.
+
+ZERO_CONTROL = "[0.05, 0.005, 0.0, 0.0]"
 
 
-async def _labeller(client: httpx.AsyncClient, token: str, out: dict) -> None:
+async def _cycle(session: aiohttp.ClientSession, headers: dict, out: dict) -> bool:
+    """One take + submit of all its labels; False when there is no work left."""
+    t0 = time.perf_counter()
+    async with session.post("/api/v1/assignments", headers=headers) as r:
+        status = r.status
+        a = await r.json() if status == 201 else None
+    t1 = time.perf_counter()
+    if status == 204:
+        return False
+    if a is None:
+        out["errors"].append(status)
+        return True
+    out["claim"].append(t1 - t0)
+    labels = ", ".join(
+        f'{{"frame_id": {f["frame_id"]}, "control": {ZERO_CONTROL}}}' for f in a["frames"]
+    )
+    body = f'{{"labels": [{labels}]}}'.encode()
+    t2 = time.perf_counter()
+    async with session.post(
+        f"/api/v1/assignments/{a['assignment_id']}/labels",
+        data=body,
+        headers={**headers, "Content-Type": "application/json"},
+    ) as s:
+        status = s.status
+        answer = await s.json() if status == 201 else None
+    t3 = time.perf_counter()
+    if answer is None:
+        out["errors"].append(status)
+        return True
+    out["submit"].append(t3 - t2)
+    out["labels"] += answer["labels"]
+    return True
+
+
+async def _labeller(
+    session: aiohttp.ClientSession,
+    token: str,
+    out: dict,
+    interval: float | None,
+    offset: float,
+    cycles: int | None,
+) -> None:
+    """Closed loop (interval None): cycles back to back. Paced: a cycle every `interval` s from
+    `offset` on, whatever the last one took (open loop: a slow server does not slow the
+    offered load); how late each cycle starts is kept, so waiting hidden in the schedule shows."""
     headers = {"Authorization": f"Bearer {token}"}
-    while True:
-        t0 = time.perf_counter()
-        r = await client.post("/api/v1/assignments", headers=headers)
-        t1 = time.perf_counter()
-        if r.status_code == 204:
+    start = time.perf_counter() + offset
+    k = 0
+    while cycles is None or k < cycles:
+        if interval is not None:
+            due = start + k * interval
+            delay = due - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            out["late"].append(max(0.0, -delay))
+        k += 1
+        if not await _cycle(session, headers, out):
             return
-        r.raise_for_status()
-        out["claim"].append(t1 - t0)
-        a = r.json()
-        body = {
-            "labels": [
-                {"frame_id": f["frame_id"], "control": [0.05, 0.005, 0.0, 0.0]} for f in a["frames"]
-            ]
-        }
-        t2 = time.perf_counter()
-        s = await client.post(
-            f"/api/v1/assignments/{a['assignment_id']}/labels", json=body, headers=headers
-        )
-        t3 = time.perf_counter()
-        if s.status_code != 201:
-            out["errors"].append(s.status_code)
-            continue
-        out["submit"].append(t3 - t2)
-        out["labels"] += s.json()["labels"]
 
 
 async def _getter(
-    client: httpx.AsyncClient, paths: list[str], headers: dict, deadline: float, out: dict
+    session: aiohttp.ClientSession, paths: list[str], headers: dict, deadline: float, out: dict
 ) -> None:
     i = 0
     while time.perf_counter() < deadline:
         t0 = time.perf_counter()
-        r = await client.get(paths[i % len(paths)], headers=headers)
+        async with session.get(paths[i % len(paths)], headers=headers) as r:
+            await r.read()
+            status = r.status
         out["get"].append(time.perf_counter() - t0)
-        if r.status_code != 200:
-            out["errors"].append(r.status_code)
+        if status != 200:
+            out["errors"].append(status)
         i += 1
 
 
@@ -212,38 +261,78 @@ def _client_process(
     kind: str, url: str, tokens: list[str], arg, queue: mp.Queue, start: mp.Queue
 ) -> None:
     async def main() -> dict:
-        out = {"claim": [], "submit": [], "get": [], "errors": [], "labels": 0}
-        limits = httpx.Limits(max_connections=len(tokens), max_keepalive_connections=len(tokens))
-        async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as client:
-            await client.get("/api/v1/health")
+        out = {"claim": [], "submit": [], "get": [], "late": [], "errors": [], "labels": 0}
+        connector = aiohttp.TCPConnector(limit=len(tokens))
+        timeout = aiohttp.ClientTimeout(total=60)
+        async with aiohttp.ClientSession(url, connector=connector, timeout=timeout) as session:
+
+            async def connect() -> None:
+                async with session.get("/api/v1/health") as r:
+                    await r.read()
+
+            # One connection per client, opened before the clock starts.
+            await asyncio.gather(*(connect() for _ in tokens))
             queue.put("ready")
             start_at = start.get()
             while time.time() < start_at:
                 await asyncio.sleep(0.001)
+            cpu0 = time.process_time()
             t0 = time.perf_counter()
             if kind == "label":
-                await asyncio.gather(*(_labeller(client, t, out) for t in tokens))
+                interval, offsets, cycles = arg
+                await asyncio.gather(
+                    *(
+                        _labeller(session, t, out, interval, o, cycles)
+                        for t, o in zip(tokens, offsets, strict=True)
+                    )
+                )
             else:
                 paths, duration = arg
                 deadline = time.perf_counter() + duration
                 headers = {"Authorization": f"Bearer {tokens[0]}"} if tokens[0] else {}
                 await asyncio.gather(
-                    *(_getter(client, paths, headers, deadline, out) for _ in tokens)
+                    *(_getter(session, paths, headers, deadline, out) for _ in tokens)
                 )
             out["wall"] = time.perf_counter() - t0
+            out["cpu"] = time.process_time() - cpu0
         return out
 
     queue.put(asyncio.run(main()))
 
 
-def run_python_load(kind: str, url: str, tokens: list[str], processes: int, arg=None) -> dict:
-    """Split `tokens` (one per concurrent client) over `processes`; start them together."""
+def run_python_load(
+    kind: str,
+    url: str,
+    tokens: list[str],
+    processes: int,
+    arg=None,
+    rate: float | None = None,
+    cycles: int | None = None,
+) -> dict:
+    """Split `tokens` (one per concurrent client) over `processes`; start them together.
+
+    kind "label": each client takes and submits until there is no work (or `cycles` times);
+    with `rate` (cycles per second, all clients together) each client starts a cycle every
+    len(tokens) / rate seconds, the clients evenly staggered.
+    """
     ctx = mp.get_context("fork")
     results: mp.Queue = ctx.Queue()
     start: mp.Queue = ctx.Queue()
-    chunks = [tokens[i::processes] for i in range(processes)]
+    n = len(tokens)
+    chunks = [list(range(i, n, processes)) for i in range(processes)]
+
+    def arg_for(chunk: list[int]):
+        if kind != "label":
+            return arg
+        if rate is None:
+            return None, [0.0] * len(chunk), cycles
+        return n / rate, [i / rate for i in chunk], cycles
+
     procs = [
-        ctx.Process(target=_client_process, args=(kind, url, c, arg, results, start))
+        ctx.Process(
+            target=_client_process,
+            args=(kind, url, [tokens[i] for i in c], arg_for(c), results, start),
+        )
         for c in chunks
         if c
     ]
@@ -257,9 +346,12 @@ def run_python_load(kind: str, url: str, tokens: list[str], processes: int, arg=
     outs = [results.get(timeout=600) for _ in procs]
     for p in procs:
         p.join()
-    merged = {k: [x for o in outs for x in o[k]] for k in ("claim", "submit", "get", "errors")}
+    merged = {
+        k: [x for o in outs for x in o[k]] for k in ("claim", "submit", "get", "late", "errors")
+    }
     merged["labels"] = sum(o["labels"] for o in outs)
     merged["wall"] = max(o["wall"] for o in outs)
+    merged["cpu"] = sum(o["cpu"] for o in outs)
     return merged
 
 
@@ -304,6 +396,45 @@ def run_wrk(
     return rate, pct("50"), pct("99")
 
 
+# ---- the labelling workload -------------------------------------------------------------------
+
+
+def _label_phase(
+    backend: str, pid: int, base: str, tokens: list[str], args, paced_cycles: int | None
+) -> tuple[Result, dict]:
+    """Labelling: paced at args.rate for paced_cycles cycles per client, or flat out (None)."""
+    rate = args.rate if paced_cycles is not None else None
+    cpu0 = cpu_seconds(pid)
+    out = run_python_load("label", base, tokens, args.processes, rate=rate, cycles=paced_cycles)
+    server_cpu = cpu_seconds(pid) - cpu0
+    submissions = len(out["submit"])
+    if out["errors"]:
+        raise RuntimeError(f"failed requests: statuses {out['errors'][:10]}")
+    extra = {
+        "claim_p50": _ms(out["claim"], 50),
+        "claim_p99": _ms(out["claim"], 99),
+        "submissions": submissions,
+        "server_cpu_ms": 1000 * server_cpu / max(submissions, 1),
+        "client_cpu_ms": 1000 * out["cpu"] / max(submissions, 1),
+        "wall": out["wall"],
+    }
+    if rate is not None:
+        extra["late_p99"] = _ms(out["late"], 99)
+    workload = f"paced {rate:g}/s" if rate is not None else "flat out"
+    result = Result(
+        backend,
+        f"take + submit, {workload}",
+        f"python x{args.processes}",
+        (submissions + len(out["claim"])) / out["wall"],
+        _ms(out["submit"], 50),
+        _ms(out["submit"], 99),
+        submissions_per_s=submissions / out["wall"],
+        labels_per_s=out["labels"] / out["wall"],
+        extra=extra,
+    )
+    return result, out
+
+
 # ---- one backend ------------------------------------------------------------------------------
 
 
@@ -323,7 +454,8 @@ def bench_backend(backend: str, args: argparse.Namespace, port: int) -> list[Res
     try:
         upgrade(url)
         db = Database(url)
-        n_rollouts = args.clients * args.rollouts_per_client
+        paced_cycles = math.ceil(args.rate * args.paced_duration / args.clients)
+        n_rollouts = args.clients * (args.rollouts_per_client + (paced_cycles if args.rate else 0))
         print(f"[{backend}] preparing {n_rollouts} roll-outs of {T} frames ...", file=sys.stderr)
         frame_ids = prepare(db, settings, n_rollouts, args.clients)
         db.dispose()
@@ -351,7 +483,11 @@ def bench_backend(backend: str, args: argparse.Namespace, port: int) -> list[Res
                     len(out["get"]) / out["wall"],
                     _ms(out["get"], 50),
                     _ms(out["get"], 99),
-                    extra={"errors": len(out["errors"]), "server_cpu_ms": cpu},
+                    extra={
+                        "errors": len(out["errors"]),
+                        "server_cpu_ms": cpu,
+                        "client_cpu_ms": 1000 * out["cpu"] / max(len(out["get"]), 1),
+                    },
                 )
             )
             cpu0 = cpu_seconds(server.pid)
@@ -360,36 +496,19 @@ def bench_backend(backend: str, args: argparse.Namespace, port: int) -> list[Res
                 cpu = 1000 * (cpu_seconds(server.pid) - cpu0) / (wrk[0] * args.duration)
                 results.append(Result(backend, workload, "wrk", *wrk, extra={"server_cpu_ms": cpu}))
 
-        print(f"[{backend}] {args.clients} clients labelling ...", file=sys.stderr)
-        cpu0 = cpu_seconds(server.pid)
-        out = run_python_load("label", base, tokens, args.processes)
-        server_cpu = cpu_seconds(server.pid) - cpu0
-        submissions = len(out["submit"])
-        both = out["claim"] + out["submit"]
-        results.append(
-            Result(
-                backend,
-                "take + submit 100 labels",
-                f"python x{args.processes}",
-                len(both) / out["wall"],
-                _ms(out["submit"], 50),
-                _ms(out["submit"], 99),
-                submissions_per_s=submissions / out["wall"],
-                labels_per_s=out["labels"] / out["wall"],
-                extra={
-                    "claim_p50": _ms(out["claim"], 50),
-                    "claim_p99": _ms(out["claim"], 99),
-                    "submissions": submissions,
-                    "server_cpu_ms": 1000 * server_cpu / max(submissions, 1),
-                    "errors": len(out["errors"]),
-                    "wall": out["wall"],
-                },
-            )
-        )
-        if submissions != n_rollouts or out["errors"]:
-            raise RuntimeError(
-                f"{submissions} of {n_rollouts} submissions succeeded; errors {out['errors'][:10]}"
-            )
+        # Paced first (it leaves the rest of the queue), then closed loop until the queue is empty.
+        submitted = 0
+        if args.rate:
+            print(f"[{backend}] {args.clients} clients paced at {args.rate}/s ...", file=sys.stderr)
+            result, out = _label_phase(backend, server.pid, base, tokens, args, paced_cycles)
+            results.append(result)
+            submitted += len(out["submit"])
+        print(f"[{backend}] {args.clients} clients labelling flat out ...", file=sys.stderr)
+        result, out = _label_phase(backend, server.pid, base, tokens, args, None)
+        results.append(result)
+        submitted += len(out["submit"])
+        if submitted != n_rollouts:
+            raise RuntimeError(f"{submitted} of {n_rollouts} submissions succeeded")
         check = Database(url)
         with check.engine.connect() as conn:
             labels = conn.exec_driver_sql("SELECT count(*) FROM labels").scalar()
@@ -420,6 +539,7 @@ COLUMNS = (
     ("p50 ms", 7),
     ("p99 ms", 7),
     ("srv CPU ms", 10),
+    ("gen CPU ms", 10),
 )
 
 
@@ -448,15 +568,23 @@ def print_table(results: list[Result]) -> None:
                 lab,
                 f"{r.p50_ms:.1f}",
                 f"{r.p99_ms:.1f}",
-                f"{r.extra['server_cpu_ms']:.2f}" if "server_cpu_ms" in r.extra else "",
+                *(
+                    f"{r.extra[k]:.2f}" if k in r.extra else ""
+                    for k in ("server_cpu_ms", "client_cpu_ms")
+                ),
             )
         )
         if "claim_p50" in r.extra:
             p50, p99 = r.extra["claim_p50"], r.extra["claim_p99"]
-            print(_row("", "  (take: p50/p99 ms)", "", "", "", "", f"{p50:.1f}", f"{p99:.1f}", ""))
+            print(_row("", "  take", "", "", "", "", f"{p50:.1f}", f"{p99:.1f}", "", ""))
+        if "late_p99" in r.extra:
+            late = f"{r.extra['late_p99']:.1f}"
+            print(_row("", "  start behind schedule", "", "", "", "", "", late, "", ""))
     print(
-        "srv CPU ms: the server process's CPU time per request (per take + submit for the "
-        "labelling row); 1000 / it is the rate one dedicated core would sustain."
+        "p50/p99: the submit's latency (labelling rows; `take` the assignment's). srv / gen CPU "
+        "ms: CPU time of the server process / of all load-generator processes per request (per "
+        "take + submit on labelling rows); 1000 / srv CPU ms is the rate one dedicated core "
+        "would sustain."
     )
 
 
@@ -467,6 +595,10 @@ def main() -> int:
     parser.add_argument("--rollouts-per-client", type=int, default=15)
     parser.add_argument("--processes", type=int, default=4, help="client processes")
     parser.add_argument("--duration", type=int, default=6, help="seconds per GET measurement")
+    parser.add_argument(
+        "--rate", type=float, default=150, help="paced take + submit cycles/s (0: skip)"
+    )
+    parser.add_argument("--paced-duration", type=float, default=5, help="seconds paced")
     parser.add_argument("--port", type=int, default=8765)
     args = parser.parse_args()
     results: list[Result] = []

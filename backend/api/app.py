@@ -9,6 +9,7 @@ module exists, adds the browser pages. So other parts add routes without editing
 
 from __future__ import annotations
 
+import gc
 import importlib
 import importlib.util
 import pkgutil
@@ -36,7 +37,11 @@ BUILT_IN = (auth, runs, labelling, exports)
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_data_dir()
-    db = Database(settings.sqlalchemy_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    db = Database(
+        settings.sqlalchemy_url,
+        sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+        background_checkpoints=True,  # no request pays for a WAL checkpoint
+    )
     try:
         check_schema_current(db.engine)
     except Exception:
@@ -48,6 +53,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # Sync routes and database work run in anyio's thread pool. With one process and the
         # GIL, more threads than this only add contention (measured: benchmarks/api.py).
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.server_threads
+        # Everything loaded so far lives as long as the process; out of the collector's sight,
+        # a full collection scans only what requests left behind (it scanned ~130,000 objects
+        # for 60-150 ms, every second or so under load, blocking the event loop).
+        gc.freeze()
         yield
         db.dispose()
 
@@ -60,6 +69,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         docs_url=None,  # served from local files by routers/docs.py
         redoc_url=None,
+        # Ladder exports no OpenTelemetry data; FastAPI's own instrumentation cost ~8% of the
+        # labelling routes' CPU even with nothing listening.
+        telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     app.state.settings = settings
     app.state.db = db
@@ -73,7 +85,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
 
     @app.get(f"{API_PREFIX}/health", tags=["meta"], summary="Liveness: no database, no auth")
-    def health() -> dict[str, str]:
+    async def health() -> dict[str, str]:
         return {"status": "ok"}
 
     for module in BUILT_IN:

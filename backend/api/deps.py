@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections.abc import Callable
@@ -15,8 +16,8 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import OAuth2PasswordBearer
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
-from starlette.concurrency import run_in_threadpool
 
 from backend.api.security import (
     CSRF_HEADER,
@@ -27,10 +28,11 @@ from backend.api.security import (
     decode_access_token,
     unauthorized,
 )
+from backend.api.transactions import read_transaction
 from backend.db.frames import FrameStore
 from backend.db.labelling import get_assignment
-from backend.db.models import Assignment, Person
-from backend.db.session import Database
+from backend.db.models import Assignment
+from backend.db.session import Database, run_sql
 from backend.settings import Settings
 
 TOKEN_URL = "/api/v1/auth/token"
@@ -77,20 +79,26 @@ class PeopleCache:
         return hit[1] if hit is not None and hit[0] > time.monotonic() else None
 
     def get(self, db: Database, person_id: int) -> Principal | None:
+        """The principal (None: no such account), from the cache or the database."""
         hit = self.peek(person_id)
         if hit is not None:
             return hit
+        with db.connection(write=False) as connection:
+            return self.load(connection, person_id)
+
+    def load(self, connection: Connection, person_id: int) -> Principal | None:
+        """Read the account and cache it."""
         now = time.monotonic()
-        with db.session(write=False) as session:
-            person = session.get(Person, person_id)
-            principal = (
-                None if person is None else Principal(person.id, person.username, person.role)
-            )
-        if principal is not None:
-            with self._lock:
-                if len(self._entries) >= self.max_size:
-                    self._entries.clear()
-                self._entries[person_id] = (now + self.ttl_s, principal)
+        row = run_sql(
+            connection, "SELECT id, username, role FROM people WHERE id = ?", (person_id,)
+        ).first()
+        if row is None:
+            return None
+        principal = Principal(*row)
+        with self._lock:
+            if len(self._entries) >= self.max_size:
+                self._entries.clear()
+            self._entries[person_id] = (now + self.ttl_s, principal)
         return principal
 
 
@@ -113,7 +121,7 @@ async def get_current_user(
     cache: PeopleCache = request.app.state.people_cache
     principal = cache.peek(person_id)
     if principal is None:
-        principal = await run_in_threadpool(cache.get, db, person_id)
+        principal = await read_transaction(db, functools.partial(cache.load, person_id=person_id))
     if principal is None:
         raise unauthorized("this account no longer exists")
     if via_cookie:

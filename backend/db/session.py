@@ -4,26 +4,47 @@ SQLite: every connection gets WAL, synchronous=NORMAL, a busy timeout and foreig
 sessions start with `BEGIN IMMEDIATE` (the write lock is taken up front, so a transaction never
 fails half-way on a lock upgrade) and are serialised in-process by a lock, so threads queue in
 Python instead of spinning in SQLite's busy handler. Read sessions use a plain deferred BEGIN.
+`try_write_now()` runs a write transaction only if both locks are free at once (no waiting at
+all), for callers that must not block: the server's event loop. The server also moves WAL
+checkpoints off the committing request (`background_checkpoints=True`): SQLite's automatic
+checkpoint runs inside whichever commit crosses 1000 WAL pages and took 20-120 ms there.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import logging
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Connection, CursorResult, Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+log = logging.getLogger("ladder.db")
+
 _BEGIN_OPTION = "ladder_sqlite_begin"
+_NOWAIT_OPTION = "ladder_sqlite_nowait"
+
+T = TypeVar("T")
 
 
-def make_engine(url: str, *, sqlite_busy_timeout_ms: int = 5000, **kwargs: Any) -> Engine:
+class WriteLockBusy(Exception):
+    """The write lock was taken (try_write_now): nothing was run."""
+
+
+def make_engine(
+    url: str,
+    *,
+    sqlite_busy_timeout_ms: int = 5000,
+    sqlite_autocheckpoint: bool = True,
+    **kwargs: Any,
+) -> Engine:
     """An engine for `url` with Ladder's per-connection settings."""
     parsed = make_url(url)
     if "poolclass" not in kwargs:
@@ -32,13 +53,13 @@ def make_engine(url: str, *, sqlite_busy_timeout_ms: int = 5000, **kwargs: Any) 
         kwargs.setdefault("max_overflow", 32)
     if parsed.get_backend_name() == "sqlite":
         engine = create_engine(url, **kwargs)
-        _configure_sqlite(engine, sqlite_busy_timeout_ms)
+        _configure_sqlite(engine, sqlite_busy_timeout_ms, sqlite_autocheckpoint)
         return engine
     kwargs.setdefault("pool_pre_ping", True)
     return create_engine(url, **kwargs)
 
 
-def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
+def _configure_sqlite(engine: Engine, busy_timeout_ms: int, autocheckpoint: bool) -> None:
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_connection: Any, _record: Any) -> None:
         # Hand transaction control to SQLAlchemy's "begin" event below.
@@ -48,21 +69,45 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int) -> None:
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
         cursor.execute("PRAGMA foreign_keys=ON")
+        if not autocheckpoint:
+            cursor.execute("PRAGMA wal_autocheckpoint=0")
         cursor.close()
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        mode = connection.get_execution_options().get(_BEGIN_OPTION, "DEFERRED")
-        connection.exec_driver_sql(f"BEGIN {mode}")
+        options = connection.get_execution_options()
+        mode = options.get(_BEGIN_OPTION, "DEFERRED")
+        if not options.get(_NOWAIT_OPTION):
+            connection.exec_driver_sql(f"BEGIN {mode}")
+            return
+        # Fail at once if another process holds the write lock, rather than sleep in SQLite's
+        # busy handler; once BEGIN IMMEDIATE succeeds no later statement of it waits.
+        connection.exec_driver_sql("PRAGMA busy_timeout=0")
+        try:
+            connection.exec_driver_sql(f"BEGIN {mode}")
+        finally:
+            connection.exec_driver_sql(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
 
 
 class Database:
     """The engine plus session factories. `session()` is a unit of work: commit or roll back."""
 
-    def __init__(self, url: str, *, sqlite_busy_timeout_ms: int = 5000, **engine_kwargs: Any):
+    def __init__(
+        self,
+        url: str,
+        *,
+        sqlite_busy_timeout_ms: int = 5000,
+        background_checkpoints: bool = False,
+        **engine_kwargs: Any,
+    ):
+        """background_checkpoints (SQLite): this process's commits never checkpoint the WAL;
+        a daemon thread does, every CHECKPOINT_INTERVAL_S, until dispose()."""
         self.url = url
         self.engine = make_engine(
-            url, sqlite_busy_timeout_ms=sqlite_busy_timeout_ms, **engine_kwargs
+            url,
+            sqlite_busy_timeout_ms=sqlite_busy_timeout_ms,
+            sqlite_autocheckpoint=not background_checkpoints,
+            **engine_kwargs,
         )
         self.is_sqlite = self.engine.dialect.name == "sqlite"
         self.is_postgres = self.engine.dialect.name == "postgresql"
@@ -72,9 +117,37 @@ class Database:
             else self.engine
         )
         self._write_bind = write_bind
+        self._nowait_bind = (
+            write_bind.execution_options(**{_NOWAIT_OPTION: True}) if self.is_sqlite else None
+        )
         self._write = sessionmaker(bind=write_bind, expire_on_commit=False)
         self._read = sessionmaker(bind=self.engine, expire_on_commit=False)
         self._write_lock = threading.Lock() if self.is_sqlite else None
+        self._stop_checkpoints = threading.Event()
+        self._checkpointer = None
+        if background_checkpoints and self.is_sqlite:
+            self._checkpointer = threading.Thread(
+                target=self._checkpoint_loop, name="ladder-wal-checkpoint", daemon=True
+            )
+            self._checkpointer.start()
+
+    CHECKPOINT_INTERVAL_S = 0.5
+
+    def checkpoint(self) -> None:
+        """Copy committed WAL pages into the database file (SQLite), without blocking writers
+        or readers: a PASSIVE checkpoint does what it can now and the rest next time."""
+        connection = self.engine.raw_connection()  # autocommit: no BEGIN around the pragma
+        try:
+            connection.cursor().execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        finally:
+            connection.close()
+
+    def _checkpoint_loop(self) -> None:
+        while not self._stop_checkpoints.wait(self.CHECKPOINT_INTERVAL_S):
+            try:
+                self.checkpoint()
+            except Exception:  # a locked or vanished file: the next round tries again
+                log.warning("WAL checkpoint failed", exc_info=True)
 
     @contextmanager
     def session(self, *, write: bool = True) -> Iterator[Session]:
@@ -103,7 +176,33 @@ class Database:
         with lock, bind.connect() as connection, connection.begin():
             yield connection
 
+    def try_write_now(self, work: Callable[[Connection], T]) -> T:
+        """SQLite: `work(connection)` in a write transaction (as connection() gives) if the
+        write lock is free this instant, in this process and in the database file; otherwise
+        WriteLockBusy, having run nothing. Never waits, so it may run on an event loop."""
+        if self._nowait_bind is None:
+            raise WriteLockBusy("only SQLite connections can be tried without waiting")
+        if not self._write_lock.acquire(blocking=False):
+            raise WriteLockBusy("another thread of this process is writing")
+        try:
+            with self._nowait_bind.connect() as connection:
+                try:
+                    transaction = connection.begin()
+                except OperationalError as exc:
+                    if "locked" in str(exc.orig) or "busy" in str(exc.orig):
+                        raise WriteLockBusy("another process is writing") from exc
+                    raise
+                with transaction:
+                    return work(connection)
+        finally:
+            self._write_lock.release()
+
     def dispose(self) -> None:
+        if self._checkpointer is not None:
+            self._stop_checkpoints.set()
+            self._checkpointer.join()
+            self._checkpointer = None
+            self.checkpoint()
         self.engine.dispose()
 
 

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import threading
 from collections.abc import Sequence
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
-from starlette.concurrency import run_in_threadpool
+from sqlalchemy import Connection
 
 from backend.api.deps import (
     CurrentUser,
@@ -26,12 +27,13 @@ from backend.api.schemas import (
     SubmissionOut,
 )
 from backend.api.security import Principal
+from backend.api.transactions import read_transaction, write_transaction
 from backend.db import known_answers
 from backend.db.errors import NotFound
-from backend.db.labelling import claim_assignment, submit_labels
+from backend.db.labelling import Submission, claim_assignment, submit_labels
 from backend.db.models import Assignment, Frame
-from backend.db.rollouts import frame_rows, frame_text_rows, frame_text_rows_by_id, get_frame
-from backend.db.session import Database
+from backend.db.rollouts import frame_rows, frame_text_rows, frame_text_rows_by_id
+from backend.db.session import run_sql
 from backend.sim.limits import CONTROL_NAMES
 
 router = APIRouter(tags=["labelling"])
@@ -160,7 +162,7 @@ def _labelling_tier(user: Principal, tier: str | None) -> str:
         **responses(401, 403, 422, 503),
     },
 )
-def post_assignment(
+async def post_assignment(
     user: LabellerUser,
     db: DatabaseDep,
     settings: SettingsDep,
@@ -175,25 +177,27 @@ def post_assignment(
     ] = None,
 ) -> AssignmentOut | Response:
     tier = _labelling_tier(user, tier)
-    # One short write transaction (a bare connection: all of it is driver-level SQL): the lease,
-    # the known-answer frames mixed in, and the frames read back (a second, read transaction
-    # would cost more than the read itself).
-    with db.connection() as connection:
+
+    # One short write transaction of driver-level SQL: the lease, the known-answer frames mixed
+    # in, and the frames read back (a second, read transaction would cost more than the read).
+    def lease(connection: Connection) -> tuple | None:
         assignment = claim_assignment(
             connection, user.id, tier, settings.assignment_lease_seconds, run_id=run_id
         )
         if assignment is None:
-            return Response(status_code=status.HTTP_204_NO_CONTENT)
+            return None
         frames = frame_text_rows(connection, assignment.rollout_id)
         planned = known_answers.mix_into_new_assignment(connection, assignment, len(frames))
+        mixed = []
         if planned:
             by_id = frame_text_rows_by_id(connection, [frame_id for _, frame_id in planned])
             mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
-        else:
-            mixed = []
-    return Response(
-        assignment_json(assignment, frames, mixed), status_code=201, media_type="application/json"
-    )
+        return assignment, frames, mixed
+
+    leased = await write_transaction(db, lease)
+    if leased is None:
+        return Response(status_code=status.HTTP_204_NO_CONTENT)
+    return Response(assignment_json(*leased), status_code=201, media_type="application/json")
 
 
 @router.get(
@@ -227,20 +231,23 @@ def get_one_assignment(
         **responses(401, 403, 404, 409, 413, 422, 503),
     },
 )
-def post_labels(
+async def post_labels(
     assignment_id: AssignmentId,
     body: LabelsIn,
     user: LabellerUser,
     db: DatabaseDep,
 ) -> Response:
     labels = [(label.frame_id, label.control) for label in body.labels]
-    with db.connection() as connection:
+
+    def submit(connection: Connection) -> Submission:
         # Answers to the known-answer frames mixed into this assignment are recorded (quality
         # scores), not stored as labels; the rest is the charged submission.
-        labels = known_answers.take_known_answer_labels(connection, assignment_id, user.id, labels)
-        submission = submit_labels(connection, assignment_id, user.id, labels)
-    # A Response, not the model: FastAPI would validate a sync route's return value in a second
-    # thread-pool hop, which costs more than this whole body (SubmissionOut documents it).
+        real = known_answers.take_known_answer_labels(connection, assignment_id, user.id, labels)
+        return submit_labels(connection, assignment_id, user.id, real)
+
+    submission = await write_transaction(db, submit)
+    # A Response, not the model: validating the return value costs more than building it
+    # (SubmissionOut documents it).
     out = {
         "assignment_id": submission.assignment_id,
         "labels": submission.labels,
@@ -264,15 +271,15 @@ class FrameKeyCache:
     def peek(self, frame_id: int) -> str | None:
         return self._keys.get(frame_id)
 
-    def get(self, db: Database, frame_id: int) -> str:
-        key = self._keys.get(frame_id)
+    def load(self, connection: Connection, frame_id: int) -> str:
+        """Read the frame's key (NotFound if there is no such frame) and cache it."""
+        key = run_sql(connection, "SELECT image_key FROM frames WHERE id = ?", (frame_id,)).scalar()
         if key is None:
-            with db.session(write=False) as session:
-                key = get_frame(session, frame_id).image_key
-            with self._lock:
-                if len(self._keys) >= self.max_size:
-                    self._keys.clear()
-                self._keys[frame_id] = key
+            raise NotFound(f"no frame {frame_id}")
+        with self._lock:
+            if len(self._keys) >= self.max_size:
+                self._keys.clear()
+            self._keys[frame_id] = key
         return key
 
 
@@ -290,9 +297,11 @@ async def get_frame_png(
     frame_id: FrameId, request: Request, user: CurrentUser, db: DatabaseDep, store: FrameStoreDep
 ) -> Response:
     # async: the hot path is two dict lookups and reading a small, page-cached file; only a
-    # frame id not seen before costs a database query, which goes to the thread pool.
+    # frame id not seen before costs a database query.
     keys: FrameKeyCache = request.app.state.frame_keys
-    key = keys.peek(frame_id) or await run_in_threadpool(keys.get, db, frame_id)
+    key = keys.peek(frame_id) or await read_transaction(
+        db, functools.partial(keys.load, frame_id=frame_id)
+    )
     etag = f'"{key}"'
     headers = {"Cache-Control": IMMUTABLE, "ETag": etag}
     if etag in request.headers.get("if-none-match", ""):
