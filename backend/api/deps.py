@@ -91,7 +91,7 @@ class PeopleCache:
         now = time.monotonic()
         row = run_sql(
             connection, "SELECT id, username, role FROM people WHERE id = ?", (person_id,)
-        ).first()
+        ).fetchone()
         if row is None:
             return None
         principal = Principal(*row)
@@ -103,12 +103,12 @@ class PeopleCache:
 
 
 async def get_current_user(
-    request: Request,
-    token: Annotated[str | None, Depends(oauth2_scheme)],
-    db: DatabaseDep,
-    settings: SettingsDep,
+    request: Request, token: Annotated[str | None, Depends(oauth2_scheme)]
 ) -> Principal:
     """The signed-in person: by bearer token, else by session cookie (+ CSRF check). 401 if none."""
+    # The app's state read directly rather than as dependencies: every request solves this one.
+    db: Database = request.app.state.db
+    settings: Settings = request.app.state.settings
     via_cookie = False
     if token is None:
         token = request.cookies.get(SESSION_COOKIE)

@@ -333,13 +333,13 @@ def mix_into_new_assignment(
     mixed in, in position order. `n_frames`: the roll-out's frame count, when already read.
     """
     connection = connection_of(session)
-    answers = run_sql(connection, "SELECT id, frame_id FROM known_answers ORDER BY id").all()
+    answers = run_sql(connection, "SELECT id, frame_id FROM known_answers ORDER BY id").fetchall()
     if not answers:
         return []
     if n_frames is None:
         n_frames = run_sql(
             connection, "SELECT count(*) FROM frames WHERE rollout_id = ?", (assignment.rollout_id,)
-        ).scalar_one()
+        ).fetchone()[0]
     if n_frames < 2:
         return []
     met = dict(
@@ -348,7 +348,7 @@ def mix_into_new_assignment(
             "SELECT known_answer_id, count(*) FROM known_answer_responses"
             " WHERE person_id = ? AND context = 'assignment' GROUP BY known_answer_id",
             (assignment.person_id,),
-        ).all()
+        ).fetchall()
     )
     rng = random.Random(int(hashlib.sha256(assignment.id.encode()).hexdigest()[:16], 16))
     order = sorted(answers, key=lambda ka: (met.get(ka[0], 0), rng.random()))

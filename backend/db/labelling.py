@@ -22,7 +22,7 @@ import re
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 
 import numpy as np
 from sqlalchemy import Connection, func, select, update
@@ -92,7 +92,7 @@ def claim_assignment(
         params += (run_id,)
     row = run_sql(
         connection, _claim_sql(connection.dialect.name == "postgresql", run_id is not None), params
-    ).first()
+    ).fetchone()
     if row is None:
         return None
     task_id, task_run_id, rollout_id, leased_before = row
@@ -202,6 +202,12 @@ _LABEL_COLUMNS = (
 )  # fmt: skip
 
 
+_INSERT_LABELS = (
+    f"INSERT INTO labels ({', '.join(_LABEL_COLUMNS)}) VALUES"
+    f" ({', '.join('?json' if c == 'control' else '?' for c in _LABEL_COLUMNS)})"
+)
+
+
 def insert_labels(session: Session | Connection, rows: Sequence[tuple]) -> None:
     """Bulk-insert label rows (values in _LABEL_COLUMNS order) with one driver executemany.
 
@@ -212,18 +218,11 @@ def insert_labels(session: Session | Connection, rows: Sequence[tuple]) -> None:
     if not rows:
         return
     connection = connection_of(session)
-    columns = ", ".join(_LABEL_COLUMNS)
-    stamps = {row[9] for row in rows}
-    if connection.dialect.name == "sqlite":
-        placeholders = ", ".join("?" for _ in _LABEL_COLUMNS)
-        stored = {t: t.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S.%f") for t in stamps}
-    else:
-        placeholders = ", ".join("%s::json" if c == "control" else "%s" for c in _LABEL_COLUMNS)
-        stored = {t: t for t in stamps}
-    sql = f"INSERT INTO labels ({columns}) VALUES ({placeholders})"
+    stored = {t: db_time(connection, t) for t in {row[9] for row in rows}}
     # repr() of a finite float is valid JSON, and controls are checked finite before this.
-    connection.exec_driver_sql(
-        sql,
+    run_sql(
+        connection,
+        _INSERT_LABELS,
         [
             (
                 *row[:7],
@@ -272,7 +271,7 @@ def submit_labels(
         " a.expires_at <= ?, a.task_id, a.run_id, a.rollout_id, a.tier, r.tiers"
         " FROM assignments a JOIN runs r ON r.id = a.run_id WHERE a.id = ?" + lock,
         (db_time(connection, now), assignment_id),
-    ).first()
+    ).fetchone()
     if row is None:
         raise NotFound(f"no assignment {assignment_id}")
     owner, status, digest_before, count_before, cost_before, lapsed = row[:6]

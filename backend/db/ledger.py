@@ -94,7 +94,7 @@ def append_charge(
         " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
         (run_id, tier, person_id, rollout_id, assignment_id, labels, demos, amount,
          reason[:200], idempotency_key, db_time(connection, now or utcnow())),
-    ).scalar_one()  # fmt: skip
+    ).fetchone()[0]  # fmt: skip
 
 
 @dataclass

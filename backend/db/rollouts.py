@@ -99,7 +99,7 @@ def frame_text_rows(
         connection_of(session),
         f"SELECT {_FRAME_COLUMNS} FROM frames WHERE rollout_id = ? ORDER BY t",
         (rollout_id,),
-    ).all()
+    ).fetchall()
 
 
 def frame_text_rows_by_id(
@@ -114,7 +114,7 @@ def frame_text_rows_by_id(
         connection_of(session),
         f"SELECT {_FRAME_COLUMNS} FROM frames WHERE id IN ({', '.join('?' for _ in ids)})",
         ids,
-    ).all()
+    ).fetchall()
     return {row[0]: row for row in rows}
 
 

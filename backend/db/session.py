@@ -21,15 +21,14 @@ from contextlib import contextmanager, nullcontext
 from datetime import UTC, datetime
 from typing import Any, TypeVar
 
-from sqlalchemy import Connection, CursorResult, Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 log = logging.getLogger("ladder.db")
 
 _BEGIN_OPTION = "ladder_sqlite_begin"
-_NOWAIT_OPTION = "ladder_sqlite_nowait"
 
 T = TypeVar("T")
 
@@ -75,18 +74,8 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int, autocheckpoint: bool
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        options = connection.get_execution_options()
-        mode = options.get(_BEGIN_OPTION, "DEFERRED")
-        if not options.get(_NOWAIT_OPTION):
-            connection.exec_driver_sql(f"BEGIN {mode}")
-            return
-        # Fail at once if another process holds the write lock, rather than sleep in SQLite's
-        # busy handler; once BEGIN IMMEDIATE succeeds no later statement of it waits.
-        connection.exec_driver_sql("PRAGMA busy_timeout=0")
-        try:
-            connection.exec_driver_sql(f"BEGIN {mode}")
-        finally:
-            connection.exec_driver_sql(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
+        mode = connection.get_execution_options().get(_BEGIN_OPTION, "DEFERRED")
+        connection.exec_driver_sql(f"BEGIN {mode}")
 
 
 class Database:
@@ -117,8 +106,24 @@ class Database:
             else self.engine
         )
         self._write_bind = write_bind
+        # try_write_now's own connection, which never waits in SQLite's busy handler (once its
+        # BEGIN IMMEDIATE succeeds, no later statement of the transaction waits either). Only
+        # the holder of _write_lock uses it, so one connection is all it needs.
+        self._nowait_engine = (
+            make_engine(
+                url,
+                sqlite_busy_timeout_ms=0,
+                sqlite_autocheckpoint=not background_checkpoints,
+                pool_size=1,
+                max_overflow=0,
+            )
+            if self.is_sqlite
+            else None
+        )
         self._nowait_bind = (
-            write_bind.execution_options(**{_NOWAIT_OPTION: True}) if self.is_sqlite else None
+            self._nowait_engine.execution_options(**{_BEGIN_OPTION: "IMMEDIATE"})
+            if self._nowait_engine is not None
+            else None
         )
         self._write = sessionmaker(bind=write_bind, expire_on_commit=False)
         self._read = sessionmaker(bind=self.engine, expire_on_commit=False)
@@ -203,16 +208,19 @@ class Database:
             self._checkpointer.join()
             self._checkpointer = None
             self.checkpoint()
+        if self._nowait_engine is not None:
+            self._nowait_engine.dispose()
         self.engine.dispose()
 
 
 # ---- driver-level SQL for the hot paths ------------------------------------------------------
 # The labelling endpoints run about ten statements per request; through the ORM or even Core
 # each costs 100-300 us of Python (compilation cache keys, parameter processing, result
-# objects), through the driver 20-30 us. These helpers keep such SQL portable: write it with
-# `?` placeholders (`?json` for a JSON value), bind times with db_time and read JSON with
-# json_value. Statements still go through SQLAlchemy's Connection, so its error wrapping
-# (OperationalError -> 503) and transaction handling apply.
+# objects), through SQLAlchemy's exec_driver_sql 8-18 us, on the DBAPI cursor 1-2 us. These
+# helpers keep such SQL portable: write it with `?` placeholders (`?json` for a JSON value),
+# bind times with db_time and read JSON with json_value. Statements run inside the
+# Connection's transaction, and errors are raised as SQLAlchemy's (OperationalError -> 503,
+# IntegrityError), as from any other statement.
 
 
 @functools.cache
@@ -229,10 +237,24 @@ def connection_of(unit: Session | Connection) -> Connection:
 
 def run_sql(
     connection: Connection, sql: str, params: Sequence[Any] | list[Sequence[Any]] = ()
-) -> CursorResult[Any]:
-    """Execute `sql` (`?` placeholders) on the connection's driver; a list of tuples is an
-    executemany."""
-    return connection.exec_driver_sql(_driver_sql(sql, connection.dialect.name), params)
+) -> Any:
+    """Execute `sql` (`?` placeholders) on the connection's DBAPI cursor, which it returns
+    (fetchone(), fetchall(), iteration; rows are tuples). A list of tuples is an executemany."""
+    if not connection.in_transaction():
+        connection.begin()  # as SQLAlchemy's own execute would (autobegin)
+    dialect = connection.dialect
+    statement = _driver_sql(sql, dialect.name)
+    cursor = connection.connection.cursor()
+    try:
+        if isinstance(params, list):
+            cursor.executemany(statement, params)
+        else:
+            cursor.execute(statement, params)
+    except dialect.loaded_dbapi.Error as exc:
+        raise DBAPIError.instance(
+            statement, params, exc, dialect.loaded_dbapi.Error, dialect=dialect
+        ) from exc
+    return cursor
 
 
 def db_time(connection: Connection, value: datetime | None) -> Any:

@@ -273,9 +273,12 @@ class FrameKeyCache:
 
     def load(self, connection: Connection, frame_id: int) -> str:
         """Read the frame's key (NotFound if there is no such frame) and cache it."""
-        key = run_sql(connection, "SELECT image_key FROM frames WHERE id = ?", (frame_id,)).scalar()
-        if key is None:
+        row = run_sql(
+            connection, "SELECT image_key FROM frames WHERE id = ?", (frame_id,)
+        ).fetchone()
+        if row is None:
             raise NotFound(f"no frame {frame_id}")
+        key = row[0]
         with self._lock:
             if len(self._keys) >= self.max_size:
                 self._keys.clear()
