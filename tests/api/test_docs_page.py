@@ -12,3 +12,21 @@ def test_docs_page_loads_swagger_ui_from_the_app_itself(client):
         assert client.get(asset).status_code == 200, asset
     assert "SwaggerUIBundle" in page.text
     assert client.get("/openapi.json").status_code == 200
+
+
+def test_every_route_is_registered_once(app):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # FastAPI warns of an operation id seen twice
+        app.openapi()
+
+
+def test_the_labels_body_is_documented_inline(app):
+    body = app.openapi()["paths"]["/api/v1/assignments/{assignment_id}/labels"]["post"][
+        "requestBody"
+    ]
+    schema = body["content"]["application/json"]["schema"]
+    assert body["required"] and "$ref" not in str(schema)
+    label = schema["properties"]["labels"]["items"]
+    assert set(label["properties"]) == {"frame_id", "control"}

@@ -20,6 +20,7 @@ from backend.api.deps import (
     readable_assignment,
 )
 from backend.api.errors import responses
+from backend.api.json_body import json_body, request_body
 from backend.api.schemas import (
     MAX_ID,
     AssignmentOut,
@@ -94,23 +95,30 @@ def assignment_out(
     return AssignmentOut.model_validate(_assignment_payload(assignment, frames, rows))
 
 
-_STATE_TEMPLATE = "{{" + ", ".join(f'"{name}": {{}}' for name in CONTROL_NAMES) + "}}"
+_FRAME_TEMPLATE = (
+    '{"frame_id": %d, "t": %d, "image_url": "'
+    + API_PREFIX
+    + '/frames/%d.png", "state": {'
+    + ", ".join(f'"{name}": %s' for name in CONTROL_NAMES)
+    + '}, "policy_control": %s}'
+)
+
+
+def _state_parts(frame_id: int, state: str) -> list[str]:
+    """The 4 numbers of a stored state as JSON text, however the list was spaced."""
+    decoded = json.loads(state)
+    if not isinstance(decoded, list) or len(decoded) != len(CONTROL_NAMES):
+        raise ValueError(f"frame {frame_id}'s state is not 4 numbers: {state[:80]!r}")
+    return [json.dumps(float(v)) for v in decoded]
 
 
 def _frame_json(frame_id: int, t: int, state: str, control: str) -> str:
     """One frame of an assignment as JSON, made from the stored JSON text of its vectors (a
     flat list of 4 numbers: the state becomes an object by splitting it, nothing is decoded)."""
-    parts = state.strip()[1:-1].split(",")
-    if len(parts) != len(CONTROL_NAMES):  # not the flat list written by rollouts: decode it
-        decoded = json.loads(state)
-        parts = [json.dumps(float(v)) for v in decoded] if len(decoded) == 4 else []
-    if len(parts) != len(CONTROL_NAMES):
-        raise ValueError(f"frame {frame_id}'s state is not 4 numbers: {state[:80]!r}")
-    return (
-        f'{{"frame_id": {frame_id}, "t": {t}, "image_url": "{frame_url(frame_id)}", '
-        f'"state": {_STATE_TEMPLATE.format(*(p.strip() for p in parts))}, '
-        f'"policy_control": {control}}}'
-    )
+    parts = state[1:-1].split(", ")  # as json.dumps wrote it
+    if len(parts) != len(CONTROL_NAMES) or state[0] != "[":
+        parts = _state_parts(frame_id, state)
+    return _FRAME_TEMPLATE % (frame_id, t, frame_id, *parts, control)
 
 
 def assignment_json(
@@ -230,13 +238,15 @@ def get_one_assignment(
         },
         **responses(401, 403, 404, 409, 413, 422, 503),
     },
+    openapi_extra=request_body(LabelsIn),
 )
 async def post_labels(
     assignment_id: AssignmentId,
-    body: LabelsIn,
+    request: Request,
     user: LabellerUser,
     db: DatabaseDep,
 ) -> Response:
+    body = await json_body(request, LabelsIn)
     labels = [(label.frame_id, label.control) for label in body.labels]
 
     def submit(connection: Connection) -> Submission:
