@@ -355,6 +355,41 @@ def run_python_load(
     return merged
 
 
+def _stall_probe(stop, queue: mp.Queue) -> None:
+    """Sleep 5 ms at a time and keep how late each wake-up is: what the machine (a shared VM)
+    does to any process, the server's included, apart from this benchmark's own load."""
+    late = []
+    while not stop.is_set():
+        t0 = time.perf_counter()
+        time.sleep(0.005)
+        late.append(time.perf_counter() - t0 - 0.005)
+    queue.put(late)
+
+
+class StallProbe:
+    def __enter__(self) -> StallProbe:
+        ctx = mp.get_context("fork")
+        self._stop, self._queue = ctx.Event(), ctx.Queue()
+        self._process = ctx.Process(target=_stall_probe, args=(self._stop, self._queue))
+        self._process.start()
+        self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self.late = self._queue.get(timeout=60)
+        self.seconds = time.perf_counter() - self._t0
+        self._process.join()
+
+    def summary(self) -> dict:
+        stalls = [x for x in self.late if x > 0.02]
+        return {
+            "stalls_per_s": len(stalls) / self.seconds,
+            "stall_max_ms": 1000 * max(self.late, default=0.0),
+            "stall_p99_ms": _ms(self.late, 99),
+        }
+
+
 def _ms(values: list[float], q: float) -> float:
     if not values:
         return float("nan")
@@ -405,7 +440,8 @@ def _label_phase(
     """Labelling: paced at args.rate for paced_cycles cycles per client, or flat out (None)."""
     rate = args.rate if paced_cycles is not None else None
     cpu0 = cpu_seconds(pid)
-    out = run_python_load("label", base, tokens, args.processes, rate=rate, cycles=paced_cycles)
+    with StallProbe() as probe:
+        out = run_python_load("label", base, tokens, args.processes, rate=rate, cycles=paced_cycles)
     server_cpu = cpu_seconds(pid) - cpu0
     submissions = len(out["submit"])
     if out["errors"]:
@@ -417,6 +453,7 @@ def _label_phase(
         "server_cpu_ms": 1000 * server_cpu / max(submissions, 1),
         "client_cpu_ms": 1000 * out["cpu"] / max(submissions, 1),
         "wall": out["wall"],
+        **probe.summary(),
     }
     if rate is not None:
         extra["late_p99"] = _ms(out["late"], 99)
@@ -531,7 +568,7 @@ def bench_backend(backend: str, args: argparse.Namespace, port: int) -> list[Res
 
 COLUMNS = (
     ("backend", 9),
-    ("workload", 26),
+    ("workload", 30),
     ("generator", 10),
     ("req/s", 8),
     ("subm/s", 7),
@@ -580,11 +617,19 @@ def print_table(results: list[Result]) -> None:
         if "late_p99" in r.extra:
             late = f"{r.extra['late_p99']:.1f}"
             print(_row("", "  start behind schedule", "", "", "", "", "", late, "", ""))
+        if "stalls_per_s" in r.extra:
+            x = r.extra
+            print(
+                _row("", f"  probe: {x['stalls_per_s']:.1f} stalls/s > 20 ms", "", "", "", "",
+                     "", f"{x['stall_p99_ms']:.1f}", "", "")
+            )  # fmt: skip
     print(
         "p50/p99: the submit's latency (labelling rows; `take` the assignment's). srv / gen CPU "
         "ms: CPU time of the server process / of all load-generator processes per request (per "
         "take + submit on labelling rows); 1000 / srv CPU ms is the rate one dedicated core "
-        "would sustain."
+        "would sustain. probe: a process that sleeps 5 ms at a time, how late it wakes (p99, ms)"
+        " and how often by more than 20 ms: stalls of the machine itself, which any p99 here "
+        "includes."
     )
 
 
