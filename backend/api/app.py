@@ -9,7 +9,6 @@ module exists, adds the browser pages. So other parts add routes without editing
 
 from __future__ import annotations
 
-import gc
 import importlib
 import importlib.util
 import pkgutil
@@ -53,10 +52,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # Sync routes and database work run in anyio's thread pool. With one process and the
         # GIL, more threads than this only add contention (measured: benchmarks/api.py).
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.server_threads
-        # Everything loaded so far lives as long as the process; out of the collector's sight,
-        # a full collection scans only what requests left behind (it scanned ~130,000 objects
-        # for 60-150 ms, every second or so under load, blocking the event loop).
-        gc.freeze()
         yield
         db.dispose()
 

@@ -6,6 +6,7 @@ All read the settings from the environment (LADDER_DATA_DIR, DATABASE_URL, ...).
 from __future__ import annotations
 
 import argparse
+import gc
 
 from backend.cli._database import open_database
 from backend.settings import get_settings
@@ -94,5 +95,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except SchemaOutOfDate as exc:
         raise ValueError(str(exc)) from None
     print(f"Ladder at http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
+    # Everything loaded so far lives as long as the process; out of the collector's sight, a
+    # full collection scans only what requests leave behind (it scanned ~130,000 objects for
+    # 60-150 ms, every second or so under load, with the event loop stopped).
+    gc.freeze()
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
     return 0
