@@ -231,3 +231,12 @@ def test_renewals_stop_after_the_longest_hold(app_client):
         s.get(Assignment, a["assignment_id"]).created_at -= timedelta(seconds=60)
         with pytest.raises(Conflict, match="longest a lease is renewed"):
             renew_assignment(s, a["assignment_id"], worker, lease)
+
+
+def test_the_known_answer_frames_run_is_not_listed_among_the_runs(app_client):
+    state = app_client.app_state
+    build_known_answers(state.db, state.frame_store, n=2)
+    run_id = queued_rollout(state.db, state.frame_store)
+    person(state.db, "gil", "admin")
+    runs = app_client.get("/api/v1/runs", headers=token(app_client, "gil")).json()
+    assert [r["id"] for r in runs] == [run_id]
