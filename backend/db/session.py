@@ -207,7 +207,10 @@ class Database:
             self._stop_checkpoints.set()
             self._checkpointer.join()
             self._checkpointer = None
-            self.checkpoint()
+            try:
+                self.checkpoint()
+            except Exception:  # whatever is left is checkpointed when the file is next opened
+                log.warning("WAL checkpoint at shutdown failed", exc_info=True)
         if self._nowait_engine is not None:
             self._nowait_engine.dispose()
         self.engine.dispose()
