@@ -40,6 +40,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.sqlalchemy_url,
         sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms,
         background_checkpoints=True,  # no request pays for a WAL checkpoint
+        # A connection kept for every request thread: connections opened beyond pool_size are
+        # closed again on return, and PostgreSQL then starts a new backend process for the
+        # next one (11% of the server's CPU under labelling load).
+        pool_size=settings.server_threads,
+        max_overflow=8,
     )
     try:
         check_schema_current(db.engine)

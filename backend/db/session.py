@@ -47,7 +47,7 @@ def make_engine(
     """An engine for `url` with Ladder's per-connection settings."""
     parsed = make_url(url)
     if "poolclass" not in kwargs:
-        # One connection per request thread (uvicorn's thread pool is 40).
+        # Enough for a few threads at once; the server asks for one per request thread.
         kwargs.setdefault("pool_size", 16)
         kwargs.setdefault("max_overflow", 32)
     if parsed.get_backend_name() == "sqlite":
