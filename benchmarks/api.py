@@ -179,7 +179,7 @@ def login(url: str, username: str) -> str:
 # more than the server, on the same 2 cores. Each process reports its own CPU time, so the
 # table shows what the generator took from the machine.
 
-ZERO_CONTROL = "[0.05, 0.005, 0.0, 0.0]"
+LABEL_CONTROL = "[0.05, 0.005, 0.0, 0.0]"  # every label the same, within the bounds
 
 
 async def _cycle(session: aiohttp.ClientSession, headers: dict, out: dict) -> bool:
@@ -196,7 +196,7 @@ async def _cycle(session: aiohttp.ClientSession, headers: dict, out: dict) -> bo
         return True
     out["claim"].append(t1 - t0)
     labels = ", ".join(
-        f'{{"frame_id": {f["frame_id"]}, "control": {ZERO_CONTROL}}}' for f in a["frames"]
+        f'{{"frame_id": {f["frame_id"]}, "control": {LABEL_CONTROL}}}' for f in a["frames"]
     )
     body = f'{{"labels": [{labels}]}}'.encode()
     t2 = time.perf_counter()
