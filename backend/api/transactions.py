@@ -15,6 +15,7 @@ every statement step releases the GIL, and winning it back from a busy thread ta
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -35,10 +36,8 @@ async def write_transaction(db: Database, work: Callable[[Connection], T]) -> T:
     """`work(connection)` in one write transaction (Database.connection()): committed when it
     returns, rolled back if it raises."""
     if db.is_sqlite:
-        try:
+        with contextlib.suppress(WriteLockBusy):  # taken: wait for it in the pool below
             return db.try_write_now(work)
-        except WriteLockBusy:
-            pass
     return await run_in_threadpool(_in_transaction, db, work, True)
 
 
