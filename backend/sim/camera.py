@@ -38,6 +38,14 @@ PALM_WIDTH: float = float(limits.JOINT_LIMITS[2, 1]) + 2.0 * FINGER_WIDTH
 SHAFT_WIDTH: float = 0.016
 BASE_RADIUS: float = 0.025  # drawn only
 
+# The turntable's mark: a radial bar painted on the table that turns with it, so its angle is
+# visible in the frame (the simulated tiers' table labels depend on it). At turntable angle φ it
+# points from the centre at world angle φ (CCW from +x). It lies in the outer part of the table,
+# clear of the centre where the goal usually stands, and short of the wall.
+TABLE_MARK_INNER: float = 0.16
+TABLE_MARK_OUTER: float = WALL_INNER_RADIUS - 0.012
+TABLE_MARK_WIDTH: float = 0.012
+
 
 def world_to_pixel(xy: np.ndarray) -> np.ndarray:
     """World points (..., 2) in metres -> float pixel coordinates (..., 2), (u right, v down)."""
@@ -129,6 +137,15 @@ def arm_geometry(state: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+def table_mark_polygon(turntable: float) -> np.ndarray:
+    """The turntable mark's rectangle (4, 2) in world coordinates, CCW corners, at angle φ."""
+    d = np.array([math.cos(turntable), math.sin(turntable)])
+    n = np.array([-d[1], d[0]])
+    h = TABLE_MARK_WIDTH / 2.0
+    a, b = TABLE_MARK_INNER, TABLE_MARK_OUTER
+    return np.array([a * d - h * n, b * d - h * n, b * d + h * n, a * d + h * n])
+
+
 def geometry_description() -> dict:
     """Every constant needed to draw the scene and the arm elsewhere (JSON-serialisable).
 
@@ -144,6 +161,12 @@ def geometry_description() -> dict:
         },
         "table_radius": limits.TABLE_RADIUS,
         "wall_inner_radius": WALL_INNER_RADIUS,
+        "table_mark": {
+            "inner": TABLE_MARK_INNER,
+            "outer": TABLE_MARK_OUTER,
+            "width": TABLE_MARK_WIDTH,
+            "direction": "at turntable angle phi the bar points along (cos(phi), sin(phi))",
+        },
         "arm_base": list(limits.ARM_BASE),
         "base_radius": BASE_RADIUS,
         "arm_direction": "rotation 0 points along +y; direction = (-sin(rotation), cos(rotation))",

@@ -4,7 +4,12 @@ Colours are chosen so that, after binarising each channel at limits.BINARY_THRES
 policy and the analytical supervisor see), every kind of thing keeps its own binary code:
 
     background 000, table 001, wall 111, clutter 100 (red), goal 110 (yellow),
-    arm shaft and base 010 (green), gripper (palm and fingers) 011 (cyan)
+    arm shaft and base 010 (green), gripper (palm and fingers) 011 (cyan),
+    turntable mark 101 (magenta)
+
+The turntable mark (camera.table_mark_polygon) is the only drawing that shows the table's angle;
+it is drawn under the objects, which the table carries along with it. Its code is the one left
+free, and its green channel is off, so the analytical tier's "is it yellow" mask never sees it.
 
 Every colour component is at least 45 levels away from the threshold, so mild camera noise and
 lighting jitter do not flip the codes of most pixels.
@@ -31,6 +36,7 @@ CLUTTER: Colour = (210, 45, 45)
 GOAL: Colour = (240, 210, 40)
 SHAFT: Colour = (70, 190, 80)
 GRIPPER: Colour = (50, 200, 230)
+TABLE_MARK: Colour = (200, 60, 200)
 
 COLOURS: dict[str, Colour] = {
     "background": BACKGROUND,
@@ -40,6 +46,7 @@ COLOURS: dict[str, Colour] = {
     "goal": GOAL,
     "shaft": SHAFT,
     "gripper": GRIPPER,
+    "table_mark": TABLE_MARK,
 }
 
 _SHIFT = 4  # OpenCV fixed-point bits: sub-pixel vertex positions
@@ -58,7 +65,8 @@ def _fixed(px: np.ndarray) -> np.ndarray:
 
 def _make_background() -> np.ndarray:
     """Everything that never moves: the table, its wall and the arm's base, which sits off the
-    table where no object can be drawn over it (the shaft is drawn over it every frame)."""
+    table where no object can be drawn over it (the shaft is drawn over it every frame). The
+    turntable's mark turns with the table, so it is drawn per frame, not here."""
     img = np.empty((_SIZE, _SIZE, 3), dtype=np.uint8)
     img[:] = BACKGROUND
     c = tuple(_fixed(camera.world_to_pixel(np.zeros(2))).tolist())
@@ -81,7 +89,8 @@ _BACKGROUND_IMAGE = _make_background()
 
 
 def background() -> np.ndarray:
-    """A fresh copy of the static scene every frame is drawn over: floor, table, wall, arm base."""
+    """A fresh copy of the static scene every frame is drawn over: floor, table, wall, arm base
+    (without the turntable's mark, which each frame draws at the table's angle)."""
     return _BACKGROUND_IMAGE.copy()
 
 
@@ -96,7 +105,8 @@ def render_state(
     lighting_jitter: float = 0.0,
     rng: np.random.Generator | None = None,
 ) -> np.ndarray:
-    """Draw a scene from plain data: the arm's state, the goal disc and the clutter's polygons.
+    """Draw a scene from plain data: the arm's state (its turntable angle places the table's
+    mark), the goal disc and the clutter's polygons.
 
     clutter_vertices: (V, 2) world points of simple polygons (whole outlines or convex parts),
     one after another; part_sizes: how many vertices each has (see World.clutter_world_outlines
@@ -108,16 +118,22 @@ def render_state(
             f"noise and lighting_jitter must be >= 0, got {noise} and {lighting_jitter}"
         )
     img = _BACKGROUND_IMAGE.copy()
-    # One transform to fixed-point pixels for everything: 16 arm corners, the goal, the clutter.
-    pts = [camera.arm_polygons(state).reshape(16, 2), np.asarray(goal_xy, dtype=np.float64)]
+    # One transform to fixed-point pixels for everything: 16 arm corners, the goal, the table
+    # mark's 4 corners, the clutter.
+    pts = [
+        camera.arm_polygons(state).reshape(16, 2),
+        np.asarray(goal_xy, dtype=np.float64).reshape(1, 2),
+        camera.table_mark_polygon(float(state[3])),
+    ]
     if clutter_vertices is not None and len(clutter_vertices):
         pts.append(clutter_vertices)
-    px = np.concatenate([pts[0], pts[1].reshape(1, 2), *pts[2:]]) - _VIEW_CENTRE
+    px = np.concatenate(pts) - _VIEW_CENTRE
     px *= _TO_PIXELS
     px += _PIXEL_OFFSET
     fixed = np.rint(px).astype(np.int32)
 
-    start = 17
+    cv2.fillConvexPoly(img, fixed[17:21], TABLE_MARK, cv2.LINE_8, _SHIFT)
+    start = 21
     for k in np.asarray(part_sizes).tolist():  # one call each: overlapping objects must not XOR
         cv2.fillPoly(img, [fixed[start : start + k]], CLUTTER, cv2.LINE_8, _SHIFT)
         start += k

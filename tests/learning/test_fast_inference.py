@@ -80,16 +80,17 @@ def test_scene_frames_change_a_minority_of_the_features(policy: Policy, frames: 
     shares = [len(delta.changed_features(b)[0]) for b in preprocess.binarise(frames)]
     share = np.median(shares) / policy.architecture.features
     assert 0.02 < share < 0.3, share  # about 0.19 with 8 objects
-    # The turntable's rotation does not change the table's drawing: turning it moves the goal
-    # (carried along) and nothing else.
+    # Turning the table moves the goal (carried along) and the table's mark, nothing else.
     world = World(scenes.sample_scene(np.random.default_rng(1), clutter=(0, 0)))
     before = preprocess.binarise(render.render(world))
     world.step(np.array([0.0, 0.0, 0.0, STEP_BOUNDS[3]]))
     after = preprocess.binarise(render.render(world))
-    goal = np.array(render.binary_code(render.GOAL), dtype=bool)
     moved = (before != after).any(-1)
     assert moved.any()
-    assert ((before == goal).all(-1) | (after == goal).all(-1))[moved].all()
+    for colour in (render.GOAL, render.TABLE_MARK):
+        code = np.array(render.binary_code(colour), dtype=bool)
+        moved &= ~((before == code).all(-1) | (after == code).all(-1))
+    assert not moved.any()
 
 
 def test_camera_noise_and_a_big_arm_stay_exact(policy: Policy) -> None:

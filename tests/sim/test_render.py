@@ -65,6 +65,7 @@ def test_goal_clutter_and_gripper_stay_visible_after_binarising():
     assert counts["clutter"] > 400  # two objects of about 10 cm at 3 mm per pixel
     assert counts["gripper"] > 60
     assert counts["table"] > 0 and counts["wall"] > 0 and counts["shaft"] > 0
+    assert counts["table_mark"] > 100
 
 
 def test_things_are_drawn_where_the_camera_puts_them():
@@ -85,6 +86,23 @@ def test_things_are_drawn_where_the_camera_puts_them():
     assert code_at([0.0, camera.WALL_INNER_RADIUS + 0.007]) == _code(render.WALL)
     assert code_at([-0.15, -0.15]) == _code(render.TABLE)
     assert code_at([0.36, 0.28]) == _code(render.BACKGROUND)
+
+
+def test_the_turntable_mark_turns_with_the_table_and_shows_after_binarising():
+    mark = _code(render.TABLE_MARK)
+    for phi in (-2.5, 0.0, 0.7, 3.0):
+        state = np.array([0.0, 0.10, 0.12, phi])
+        codes = _binary(render.render_state(state, np.array([0.0, 0.0]), 0.03))
+        rows, cols = np.nonzero(codes == mark)
+        assert len(rows) > 100  # a bar of about 11 x 1.2 cm at 3 mm per pixel
+        # where it is says the table's angle
+        centre = camera.pixel_to_world(np.array([cols.mean(), rows.mean()]))
+        assert abs(np.angle(np.exp(1j * (np.arctan2(centre[1], centre[0]) - phi)))) < 0.05
+    # the analytical tier's goal mask does not see it
+    from backend.supervisors.analytical import goal_mask
+
+    frame = render.render_state(np.array([0.0, 0.10, 0.12, 1.0]), np.array([0.5, 0.5]), 0.03)
+    assert not goal_mask(frame).any()
 
 
 def test_the_view_shows_the_whole_table_and_the_arms_base_near_the_bottom():
@@ -141,3 +159,10 @@ def test_the_geometry_description_is_json_and_matches_the_camera():
     left, right = g["fingers"] @ lateral - g["palm_centre"] @ lateral
     assert np.isclose(left.min() - right.max(), 0.1)  # the opening is the gripper state
     assert np.isclose(left.max() - left.min(), d["finger_width"])
+    # and the turntable's mark
+    phi, mark = 0.4, d["table_mark"]
+    poly = camera.table_mark_polygon(phi)
+    along = poly @ np.array([np.cos(phi), np.sin(phi)])
+    across = poly @ np.array([-np.sin(phi), np.cos(phi)])
+    assert np.allclose(sorted(set(np.round(along, 9))), [mark["inner"], mark["outer"]])
+    assert np.isclose(across.max() - across.min(), mark["width"])
