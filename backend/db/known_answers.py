@@ -15,9 +15,9 @@ They are used twice:
   their **quality score** (`quality_scores`).
 
 Agreement is backend.supervisors.agreement's normalised distance over the components people
-correct (rotation, extension), with a tolerance looser than the supervisors' EPSILON_TILDE: a
-person dragging a mouse is not a planner, and 25% of a step bound (3.75°, 2.5 mm RMS) is the
-precision the overlay lets one aim for comfortably.
+correct (HUMAN_COMPONENTS: rotation, extension, turntable), with a tolerance looser than the
+supervisors' EPSILON_TILDE: a person dragging a mouse is not a planner, and 25% of a step bound
+(3.75°, 2.5 mm RMS, 3.75° of table) is the precision the overlay lets one aim for comfortably.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ from backend.supervisors.agreement import HUMAN_COMPONENTS, control_distance
 
 KNOWN_ANSWER_PURPOSE = "known_answers"
 KNOWN_ANSWER_RUN_NAME = "Known-answer frames (simulated expert)"
-# Normalised mean squared distance over rotation and extension: RMS 25% of the step bound.
+# Normalised mean squared distance over the corrected components: RMS 25% of the step bound.
 AGREEMENT_TOLERANCE: float = 0.25**2
 # How many known-answer frames go unannounced into each real assignment.
 MIXED_PER_ASSIGNMENT: int = 2
@@ -135,9 +135,10 @@ def generate_frames(count: int, *, seed: int = 7) -> list[GeneratedFrame]:
     Each scene is driven some steps by the simulated crowd (so the arm is where a learner would
     take it: mid-approach, often beside clutter), and the frame there is answered by the
     simulated expert planning on a copy of the world. Frames where the expert's answer is mostly
-    a turn of the table are skipped: people correct rotation and extension only, so those make
-    poor practice. The analytical supervisor's control is the frame's `policy_control` (the
-    starting value a person corrects, as with a real, imperfect policy's frames).
+    a turn of the table are skipped: practice is about aiming the arm, which most frames of real
+    work ask for (the turntable is judged too, so leaving it still is the right answer here).
+    The analytical supervisor's control is the frame's `policy_control` (the starting value a
+    person corrects, as with a real, imperfect policy's frames).
     """
     from backend.sim.render import render
     from backend.sim.scenes import sample_scene
@@ -255,7 +256,8 @@ class Verdict:
 
 
 def judge(control: Sequence[float], expert_control: Sequence[float]) -> Verdict:
-    """How a person's control compares with the expert's (rotation and extension only)."""
+    """How a person's control compares with the expert's (the corrected components only: the
+    gripper is the policy's own)."""
     checked = check_control(control)
     distance = control_distance(checked, expert_control, HUMAN_COMPONENTS)
     return Verdict(distance, distance <= AGREEMENT_TOLERANCE, list(expert_control), checked)
@@ -300,6 +302,11 @@ def feedback_message(verdict: Verdict) -> str:
         parts.append(f"rotate {abs(math.degrees(d_rot)):.1f}° further to the {side}")
     if abs(d_ext) > 0.25 * limits.STEP_BOUNDS[1]:
         parts.append(f"{'extend' if d_ext > 0 else 'retract'} {abs(d_ext) * 1000:.1f} mm more")
+    d_turn = verdict.expert_control[3] - verdict.control[3]
+    if abs(d_turn) > 0.25 * limits.STEP_BOUNDS[3]:
+        # The turntable angle is counter-clockwise positive, and so it looks on screen.
+        way = "counter-clockwise" if d_turn > 0 else "clockwise"
+        parts.append(f"turn the table {abs(math.degrees(d_turn)):.1f}° further {way}")
     hint = "; ".join(parts) if parts else "close, but not within the tolerance"
     return f"Not quite: the simulated expert would {hint}."
 

@@ -10,6 +10,11 @@ Roll-outs run in the gym env `Ladder/GraspInClutter-v0` exactly as `ladder sim e
 supervisor (backend.supervisors.evaluate.run_episode): reset with the configuration and the seed,
 the controller shown Observation(state, frame, world) at each step, its control sent as the env's
 float32 action. So a supervisor scores the same here as there, episode for episode.
+
+A label for a policy's frame is what the tier corrects and the policy's own control elsewhere
+(backend.supervisors.base.as_label): the simulated people correct rotation, extension and the
+turntable, as the labelling page lets a person, and their label's gripper is the policy's own.
+Both ways of labelling (riding along, `label_rollout`) apply it here.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from backend.sim.limits import (
     normalise_control,
 )
 from backend.sim.world import World
-from backend.supervisors.base import Observation
+from backend.supervisors.base import Observation, as_label
 from backend.supervisors.evaluate import make_env
 
 
@@ -146,10 +151,8 @@ def rollout(
             if supervisor is controller:  # asking twice would advance a noisy supervisor twice
                 labels[t] = own[t]
             elif supervisor is not None:
-                labels[t] = checked_control(
-                    supervisor.control(Observation(state.copy(), frame, world=world)),
-                    "supervisor",
-                )
+                control = supervisor.control(Observation(state.copy(), frame, world=world))
+                labels[t] = as_label(supervisor, checked_control(control, "supervisor"), own[t])
             # The env's action is the control scaled to [-1, 1] in float32; record what the
             # world was given.
             action = np.clip(normalise_control(labels[t] if mixed[t] else own[t]), -1, 1)
@@ -180,7 +183,8 @@ def label_rollout(supervisor: Controller, stored: Rollout) -> np.ndarray:
     """A programmatic tier's labels for every frame of a stored roll-out, (T, 4) physical.
 
     The supervisor is shown each frame with its state and the world restored from its snapshot,
-    exactly what it would have seen riding along during the roll-out.
+    exactly what it would have seen riding along during the roll-out; components it does not
+    correct are the roll-out's policy controls (as_label), as when riding along.
     """
     if stored.snapshots is None or len(stored.snapshots) != len(stored):
         raise ValueError("label_rollout needs the roll-out's world snapshots (keep_worlds=True)")
@@ -190,7 +194,8 @@ def label_rollout(supervisor: Controller, stored: Rollout) -> np.ndarray:
         obs = Observation(
             stored.states[t].copy(), stored.frames[t], world=World.from_snapshot(snapshot)
         )
-        labels[t] = checked_control(supervisor.control(obs), "supervisor")
+        control = checked_control(supervisor.control(obs), "supervisor")
+        labels[t] = as_label(supervisor, control, stored.policy_controls[t])
     return labels
 
 

@@ -10,9 +10,11 @@ over components rather than summed, so the threshold does not depend on how many
 compared). Two controls *agree* when d(u, v) <= epsilon_tilde; DESIGN.md §3 sets
 epsilon_tilde = 0.01, i.e. a root-mean-square difference of 10% of the step bound.
 
-By default all four components [rotation, extension, gripper, turntable] are compared. Human tiers
-correct only rotation and extension (their gripper and turntable default to the policy's control),
-so comparisons involving them can pass components=HUMAN_COMPONENTS.
+By default all four components [rotation, extension, gripper, turntable] are compared. People
+correct rotation, extension and the turntable on the labelling page (DESIGN.md §3, "What a tier
+can correct"); the gripper stays as the policy's own control. So do the simulated people
+(sim_crowd, sim_expert: their `corrects`). Comparisons involving them can pass
+components=HUMAN_COMPONENTS.
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ from backend.sim.limits import CONTROL_NAMES, normalise_control
 
 EPSILON_TILDE: float = 0.01  # DESIGN.md §3: agreement threshold for transfer_agree and X_{m,m+1}
 ALL_COMPONENTS: tuple[int, ...] = (0, 1, 2, 3)
-HUMAN_COMPONENTS: tuple[int, ...] = (0, 1)  # rotation, extension: what people correct
+# rotation, extension, turntable: what the labelling page lets people (and simulated people)
+# correct; the gripper component of their labels is the policy's own control.
+HUMAN_COMPONENTS: tuple[int, ...] = (0, 1, 3)
 
 
 def _as_controls(controls: np.ndarray | Sequence, name: str) -> np.ndarray:

@@ -1,4 +1,10 @@
-"""The interface every tier implements: a state and a frame in, a bounded physical control out."""
+"""The interface every tier implements: a state and a frame in, a bounded physical control out.
+
+A tier may say which control components it corrects (`corrects`, indices into
+limits.CONTROL_NAMES; all four when absent). The simulated people correct what the labelling
+page lets a person correct (agreement.HUMAN_COMPONENTS, DESIGN.md §3): their label for a frame
+of a policy's roll-out takes the policy's own control on the other components (`as_label`).
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+
+from backend.supervisors.agreement import ALL_COMPONENTS
 
 if TYPE_CHECKING:
     from backend.sim.world import World
@@ -35,3 +43,17 @@ class Supervisor(Protocol):
     def control(self, obs: Observation) -> np.ndarray:
         """A physical control [Δθ, Δr, Δg, Δφ] within limits.STEP_BOUNDS."""
         ...
+
+
+def corrected_components(supervisor: object) -> tuple[int, ...]:
+    """The control components a tier corrects: its `corrects`, else all four (a program's)."""
+    return tuple(getattr(supervisor, "corrects", ALL_COMPONENTS))
+
+
+def as_label(supervisor: object, control: np.ndarray, policy_control: np.ndarray) -> np.ndarray:
+    """A tier's label for a frame where the policy's own control was `policy_control`: the
+    tier's control on the components it corrects, the policy's on the others."""
+    label = np.array(policy_control, dtype=np.float64)
+    picked = list(corrected_components(supervisor))
+    label[picked] = np.asarray(control, dtype=np.float64)[picked]
+    return label

@@ -10,14 +10,17 @@ what a sensible worker does:
    the table there while the arm is still retracted. Among equally clear lanes it prefers the one
    needing the least turning and the shortest reach.
 2. *Reach*: rotate the base to point at the goal, then extend, tracking the goal as it moves,
-   until the goal's centre sits `depth` in front of the palm between the open fingers; the gripper
-   is held a little wider than the goal. Clutter that still lies in the lane is pushed aside by
-   the palm on the way in.
+   until the goal's centre sits `depth` in front of the palm between the open fingers. Clutter
+   that still lies in the lane is pushed aside by the palm on the way in.
 3. Hold still once the goal is between the fingers.
 
-The paper's human labels only correct rotation and extension. This simulated tier also uses the
-turntable and the gripper (documented choice): going around is what makes it clutter-aware in a
-world where the arm can only reach along rays from its fixed base.
+What it corrects is what the labelling page lets a person correct (DESIGN.md §3, "What a tier can
+correct"; `corrects` = agreement.HUMAN_COMPONENTS): rotation, extension and the turntable, which
+the paper's crowd did not have but the page offers, since going around is what makes a worker
+clutter-aware in a world where the arm reaches only along rays from its fixed base. It never
+commands the gripper: it holds the current opening and plans with it, and where it labels a
+policy's roll-out the gripper component of its label is the policy's own control
+(backend.supervisors.base.as_label, applied by backend.learning.rollouts).
 
 Human-like imperfection, all drawn from one generator seeded per (seed, scene), so a given seed
 gives the same labels for the same episode whatever order episodes are labelled in:
@@ -37,7 +40,7 @@ import json
 import math
 import zlib
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -45,6 +48,7 @@ from backend.sim import camera, limits
 from backend.sim.config import SceneConfig
 from backend.sim.outcome import is_enclosed
 from backend.sim.shapes import get_shape
+from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
 from backend.supervisors.base import Observation
 from backend.supervisors.tiers import COST_PER_DEMO
@@ -226,12 +230,6 @@ OFFSET_FADE: float = 0.12
 # Goal centre ahead of the palm's face: the analytical tier's grasp depth (clear of the palm
 # for the largest goal, short of the finger tips), so tiers agree where neither has reason not to.
 DEFAULT_DEPTH: float = AnalyticalSupervisor.depth
-OPENING_MARGIN: float = 0.03  # the gripper is held this much wider than the goal
-
-
-def default_opening(goal_radius: float, margin: float = OPENING_MARGIN) -> float:
-    """The opening a worker holds: a little wider than the goal, within the gripper's limits."""
-    return float(np.clip(2.0 * goal_radius + margin, *_JL[2]))
 
 
 TURN_TOLERANCE: float = math.radians(2.0)
@@ -247,7 +245,8 @@ class Approach:
     aim_offset: sideways offset (m, to the arm's left) of the point aimed at while the palm is
       still far from the goal; it fades out over the last `OFFSET_FADE` metres, so the arm comes
       in from one side of the lane and ends centred on the goal.
-    opening: gripper opening (m) held while reaching.
+    opening: the gripper opening (m) the plan is judged with: the current one, since the
+      simulated people do not command the gripper (approach_control holds it).
     depth: where the goal's centre should end up in front of the palm's face (m).
     """
 
@@ -260,9 +259,9 @@ class Approach:
 def approach_control(world: World, state: np.ndarray, plan: Approach) -> np.ndarray:
     """The physical control (before noise, clipped) that carries out `plan` from this state."""
     goal = world.goal_position()
-    rotation, extension, gripper, turntable = (float(v) for v in state)
+    rotation, extension, _, turntable = (float(v) for v in state)
+    # control[2] stays 0: the gripper is not a simulated person's to correct (module doc).
     control = np.zeros(4)
-    control[2] = float(np.clip(plan.opening, *_JL[2])) - gripper
     d_turn = plan.turntable - turntable
     if abs(d_turn) > TURN_TOLERANCE:
         # Turn the table with the arm pulled back, so the turn does not drag clutter into the goal.
@@ -359,6 +358,7 @@ class SimCrowdSupervisor:
 
     seed: int = 0
     tier: str = "sim_crowd"
+    corrects: ClassVar[tuple[int, ...]] = HUMAN_COMPONENTS
     cost_per_demo: float = COST_PER_DEMO["sim_crowd"]
     motor_noise: float = 0.1
     lag: float = 0.35
@@ -366,7 +366,6 @@ class SimCrowdSupervisor:
     p_no_detour: float = 0.15
     judgement_noise: float = 0.03
     depth: float = DEFAULT_DEPTH
-    opening_margin: float = OPENING_MARGIN
     _rng: np.random.Generator | None = field(default=None, init=False, repr=False)
     _plan: Approach | None = field(default=None, init=False, repr=False)
     _previous: np.ndarray | None = field(default=None, init=False, repr=False)
@@ -376,7 +375,7 @@ class SimCrowdSupervisor:
     def __post_init__(self) -> None:
         if not isinstance(self.seed, int | np.integer) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
-        for name in ("motor_noise", "judgement_noise", "opening_margin"):
+        for name in ("motor_noise", "judgement_noise"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value}")
@@ -401,7 +400,7 @@ class SimCrowdSupervisor:
         self._scene = scene_key(world)
         self._rng = np.random.default_rng([int(self.seed), self._scene])
         self._previous = None
-        opening = default_opening(world.goal_radius, self.opening_margin)
+        opening = float(world.state[2])  # held as it is: the gripper is not corrected
         if self._rng.random() < self.p_no_detour:
             turntable = float(world.state[3])
             self._plan = Approach(turntable=turntable, opening=opening, depth=self.depth)

@@ -6,9 +6,14 @@ every label is a round of the cross-entropy method over approach manoeuvres, eac
 simulating it forward on a private copy of the pymunk world, with a receding horizon.
 
 - The decision variables are the parameters of an approach (sim_crowd.Approach: the table angle
-  to turn to before reaching in, a sideways aim offset, the gripper opening, the grasp depth);
-  a candidate's controls over the horizon come from the same bounded feedback law the crowd
-  uses (sim_crowd.approach_control), so every simulated control lies within STEP_BOUNDS.
+  to turn to before reaching in, a sideways aim offset, the grasp depth); a candidate's controls
+  over the horizon come from the same bounded feedback law the crowd uses
+  (sim_crowd.approach_control), so every simulated control lies within STEP_BOUNDS.
+- Like the crowd, it corrects what the labelling page lets a person correct (`corrects` =
+  agreement.HUMAN_COMPONENTS: rotation, extension, turntable). It never commands the gripper:
+  every candidate holds the current opening (the plan's opening is pinned to it), so the
+  look-ahead simulates what is executed; on a policy's roll-out the gripper component of its
+  label is the policy's own control (base.as_label, applied by backend.learning.rollouts).
 - Each label: the incumbent plan (warm start: the previous frame's best, carried over when
   frames arrive in order) and the crowd's by-eye choice are rolled out on copies for `horizon`
   steps (or to the episode's end, whichever is sooner). If one of them already predicts a clean
@@ -33,15 +38,17 @@ Deterministic for a given seed: each label's samples come from a generator seede
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pickle
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
 from backend.sim import camera, limits
 from backend.sim.outcome import ENCLOSED, is_enclosed
+from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.base import Observation
 from backend.supervisors.sim_crowd import (
     DEFAULT_DEPTH,
@@ -49,7 +56,6 @@ from backend.supervisors.sim_crowd import (
     approach_control,
     clearest_approach,
     clutter_between_fingers,
-    default_opening,
     require_world,
     scene_key,
 )
@@ -114,6 +120,7 @@ class SimExpertSupervisor:
 
     seed: int = 0
     tier: str = "sim_expert"
+    corrects: ClassVar[tuple[int, ...]] = HUMAN_COMPONENTS
     cost_per_demo: float = COST_PER_DEMO["sim_expert"]
     samples: int = 6
     iterations: int = 2
@@ -148,10 +155,13 @@ class SimExpertSupervisor:
     # --- planning -----------------------------------------------------------------------------
 
     def _bounds(self, world: World) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper bounds of the plan vector [turntable, aim_offset, opening, depth]."""
-        lo_open = min(2.0 * world.goal_radius + 0.006, float(_JL[2, 1]))
-        lo = np.array([_JL[3, 0], -_OFFSET_RANGE, lo_open, _DEPTH_RANGE[0]])
-        hi = np.array([_JL[3, 1], _OFFSET_RANGE, float(_JL[2, 1]), _DEPTH_RANGE[1]])
+        """Lower and upper bounds of the plan vector [turntable, aim_offset, opening, depth].
+
+        The opening is pinned to the current one: the gripper is not the expert's to command.
+        """
+        opening = float(world.state[2])
+        lo = np.array([_JL[3, 0], -_OFFSET_RANGE, opening, _DEPTH_RANGE[0]])
+        hi = np.array([_JL[3, 1], _OFFSET_RANGE, opening, _DEPTH_RANGE[1]])
         return lo, hi
 
     @staticmethod
@@ -192,15 +202,15 @@ class SimExpertSupervisor:
         blob = pickle.dumps(world, protocol=pickle.HIGHEST_PROTOCOL)
         lo, hi = self._bounds(world)
 
-        opening = float(np.clip(default_opening(world.goal_radius), lo[2], hi[2]))
-        by_eye, _ = clearest_approach(world, depth=DEFAULT_DEPTH, opening=opening)
+        by_eye, _ = clearest_approach(world, depth=DEFAULT_DEPTH, opening=float(lo[2]))
         conventional = self._vector(by_eye)
         seeds = [by_eye]
         if warm:
             assert self._incumbent is not None
-            seeds.insert(0, self._incumbent)
+            # at today's opening: on a policy's roll-out the policy may have moved the gripper
+            seeds.insert(0, dataclasses.replace(self._incumbent, opening=float(lo[2])))
         mean = self._vector(seeds[0])
-        std = np.array([math.radians(40.0), 0.02, 0.02, 0.006])
+        std = np.array([math.radians(40.0), 0.02, 0.0, 0.006])  # no search over the opening
 
         evaluated: list[Rollout] = []
         # The warm start and the by-eye plan first: while one of them predicts a clean grasp,

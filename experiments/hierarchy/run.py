@@ -49,7 +49,7 @@ from backend.supervisors.agreement import (  # noqa: E402
     HUMAN_COMPONENTS,
     disagreement,
 )
-from backend.supervisors.base import Observation, Supervisor  # noqa: E402
+from backend.supervisors.base import Observation, Supervisor, as_label  # noqa: E402
 from backend.supervisors.registry import make_supervisor  # noqa: E402
 from backend.supervisors.tiers import COST_PER_DEMO, SIMULATED_TIERS  # noqa: E402
 
@@ -89,7 +89,10 @@ def run_episode(job: Job) -> dict[str, Any]:
         ms.append((time.perf_counter() - start) * 1e3)
         cpu_ms.append((time.process_time() - cpu_start) * 1e3)
         if rider is not None:
-            rider_controls.append(rider.control(Observation(state.copy(), frame, world)))
+            # As in DAgger (backend.learning.rollouts): the rider's label keeps the roll-out's
+            # own control on what the rider does not correct (a simulated person's gripper).
+            label = rider.control(Observation(state.copy(), frame, world))
+            rider_controls.append(as_label(rider, label, control))
         controls.append(control)
         world.step(control)
     return {
@@ -166,7 +169,7 @@ def summarise(episodes: list[dict[str, Any]], args: argparse.Namespace) -> dict[
             "states": int(a.shape[0]),
             "measured_on": f"states visited by {lower}'s own roll-outs (worker 0)",
             "disagreement": disagreement(a, b),
-            "disagreement_rotation_extension": disagreement(a, b, components=HUMAN_COMPONENTS),
+            "disagreement_corrected": disagreement(a, b, components=HUMAN_COMPONENTS),
             "score_gain": {"mean": float(gain.mean()), "ci95": bootstrap_ci(gain, rng)},
         }
     return {
@@ -239,13 +242,14 @@ def report(results: dict[str, Any]) -> str:
         "roll-outs visit, the upper tier labelling them alongside. Score gain: paired over "
         "configurations.",
         "",
-        "| pair | states | X: rotation, extension | X: all 4 components | score gain | 95% CI |",
+        "| pair | states | X: rotation, extension, turntable | X: all 4 components | score gain "
+        "| 95% CI |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for pair, r in results["adjacent"].items():
         gain = r["score_gain"]
         lines.append(
-            f"| {pair} | {r['states']} | {r['disagreement_rotation_extension']:.2f} "
+            f"| {pair} | {r['states']} | {r['disagreement_corrected']:.2f} "
             f"| {r['disagreement']:.2f} | {gain['mean']:+.2f} | {_fmt_ci(gain['ci95'])} |"
         )
     s = [results["tiers"][t]["score"] for t in HIERARCHY]
@@ -258,9 +262,10 @@ def report(results: dict[str, Any]) -> str:
         + ("holds" if holds else "does NOT hold")
         + ("; both gains' 95% CIs exclude 0." if gains_clear else "; a gain's 95% CI includes 0."),
         "",
-        "Rotation and extension are what the paper's people corrected; the all-component X also "
-        "counts the gripper and turntable, where the analytical tier always commands the gripper "
-        "fully open and never turns the table, so it disagrees with any tier that does.",
+        "Rotation, extension and turntable are what the labelling page lets people correct, "
+        "and so what the simulated people correct (DESIGN.md §3); their label's gripper is the "
+        "roll-out's own control, so the all-component X differs only where the analytical tier "
+        "labels a simulated tier's states and commands the gripper open.",
         "",
         "## The tiers",
         "",
@@ -270,7 +275,7 @@ def report(results: dict[str, Any]) -> str:
         "turns the turntable there, then reaches in; human-like misjudgement of where objects "
         "are, skipped detours, reaction lag, signal-dependent motor noise and occasional slips "
         "(backend/supervisors/sim_crowd.py). Unlike the paper's people it also uses the "
-        "turntable and the gripper.",
+        "turntable (the labelling page offers it); it holds the gripper as it is.",
         "- `sim_expert`: cross-entropy-method look-ahead over the same family of approaches, "
         "each scored by simulating it on a copy of the physics world; receding horizon, "
         "warm-started, tie-broken toward the by-eye plan (backend/supervisors/sim_expert.py).",

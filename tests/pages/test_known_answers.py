@@ -18,16 +18,18 @@ from backend.db.models import Frame, Label
 from backend.sim import limits
 
 
-def test_an_answer_agrees_within_the_tolerance_on_rotation_and_extension_only():
+def test_an_answer_agrees_within_the_tolerance_on_the_corrected_components_only():
     expert = [0.1, 0.005, 0.0, 0.2]
-    assert ka.judge([0.1, 0.005, -0.005, -0.2], expert).agrees  # gripper, turntable ignored
-    near = ka.judge([0.1 + 0.2 * limits.STEP_BOUNDS[0], 0.005, 0, 0], expert)
-    assert near.agrees and near.distance == pytest.approx(0.2**2 / 2)
-    far = ka.judge([-0.1, -0.005, 0, 0], expert)
+    assert ka.judge([0.1, 0.005, -0.005, 0.2], expert).agrees  # the gripper is ignored
+    near = ka.judge([0.1 + 0.2 * limits.STEP_BOUNDS[0], 0.005, 0, 0.2], expert)
+    assert near.agrees and near.distance == pytest.approx(0.2**2 / 3)
+    far = ka.judge([-0.1, -0.005, 0, -0.2], expert)
     assert not far.agrees
     message = ka.feedback_message(far)
     assert f"rotate {math.degrees(0.2):.1f}° further to the left" in message
     assert "extend 10.0 mm more" in message
+    assert f"turn the table {math.degrees(0.4):.1f}° further counter-clockwise" in message
+    assert not ka.judge([0.1, 0.005, 0.0, -0.2], expert).agrees  # the turntable counts
     with pytest.raises(ValueError, match="rotation"):
         ka.judge([1.0, 0, 0, 0], expert)
 

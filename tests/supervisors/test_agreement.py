@@ -56,11 +56,14 @@ def test_disagreement_is_share_of_states_beyond_threshold():
     assert control_distances(a, b).shape == (4,)
 
 
-def test_human_components_ignore_gripper_and_turntable():
+def test_human_components_ignore_the_gripper_but_not_the_turntable():
+    # people correct rotation, extension and the turntable; the gripper is the policy's own
     u = np.zeros(4)
-    v = np.array([0.0, 0.0, STEP_BOUNDS[2], STEP_BOUNDS[3]])
+    v = np.array([0.0, 0.0, STEP_BOUNDS[2], 0.0])
     assert control_distance(u, v, components=HUMAN_COMPONENTS) == 0.0
     assert control_distance(u, v) > EPSILON_TILDE
+    w = np.array([0.0, 0.0, 0.0, STEP_BOUNDS[3]])
+    assert control_distance(u, w, components=HUMAN_COMPONENTS) > EPSILON_TILDE
 
 
 @pytest.mark.parametrize(

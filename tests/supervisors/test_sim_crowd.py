@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from backend.sim.config import SceneConfig
-from backend.sim.limits import STEP_BOUNDS
+from backend.sim.limits import INITIAL_STATE, STEP_BOUNDS
 from backend.sim.outcome import ENCLOSED, TOUCH
 from backend.sim.render import render
 from backend.sim.scenes import TEST_SET
 from backend.sim.world import World
+from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
 from backend.supervisors.base import Observation, Supervisor
 from backend.supervisors.registry import make_supervisor
@@ -28,6 +29,15 @@ def test_controls_stay_within_step_bounds_even_when_very_noisy(drive):
     _, controls = drive(noisy, TEST_SET[5], 40)
     assert np.all(np.abs(controls) <= STEP_BOUNDS)
     assert np.all(np.isfinite(controls))
+
+
+def test_holds_the_gripper_as_a_person_on_the_page_does(drive):
+    # the page lets a person correct rotation, extension and the turntable, not the gripper
+    assert SimCrowdSupervisor.corrects == HUMAN_COMPONENTS
+    world, controls = drive(SimCrowdSupervisor(seed=2), TEST_SET[5], 40)
+    assert np.all(controls[:, 2] == 0.0)
+    assert world.state[2] == INITIAL_STATE[2]
+    assert np.any(controls[:, 3] != 0) or np.any(controls[:, 0] != 0)
 
 
 def test_same_seed_same_labels_other_seed_other_labels(drive):

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from backend.sim.limits import STEP_BOUNDS
+from backend.sim.limits import INITIAL_STATE, STEP_BOUNDS
 from backend.sim.outcome import ENCLOSED
 from backend.sim.render import render
 from backend.sim.scenes import TEST_SET
 from backend.sim.world import World
+from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
 from backend.supervisors.base import Observation, Supervisor
 from backend.supervisors.registry import make_supervisor
@@ -31,6 +32,15 @@ def test_encloses_the_goal_on_an_easy_scene(drive, easy_scene):
     assert world.outcome() == ENCLOSED
     assert clutter_between_fingers(world) == 0.0
     assert np.all(np.abs(controls) <= STEP_BOUNDS)
+
+
+def test_holds_the_gripper_and_plans_with_the_opening_it_holds(drive, easy_scene):
+    assert SimExpertSupervisor.corrects == HUMAN_COMPONENTS
+    expert = SimExpertSupervisor(seed=0, **QUICK)
+    world, controls = drive(expert, easy_scene, 20)
+    assert np.all(controls[:, 2] == 0.0)
+    assert world.state[2] == INITIAL_STATE[2]
+    assert all(r.plan.opening == INITIAL_STATE[2] for r in expert.last_rollouts)
 
 
 def test_grasps_cleanly_where_the_analytical_tier_scoops_up_clutter(drive, blocked_scene):

@@ -1,0 +1,71 @@
+"""Labels for a policy's roll-out: a tier's control on what it corrects, the policy's elsewhere.
+
+The simulated people correct what the labelling page lets a person correct (rotation, extension,
+turntable; DESIGN.md §3): the gripper component of their label is the policy's own control,
+whether they ride along or label the stored roll-out later. The analytical tier is a program and
+keeps its full control.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backend.learning.rollouts import label_rollout, rollout
+from backend.sim.limits import STEP_BOUNDS
+from backend.sim.scenes import TEST_SET
+from backend.supervisors.agreement import ALL_COMPONENTS, HUMAN_COMPONENTS
+from backend.supervisors.analytical import AnalyticalSupervisor
+from backend.supervisors.base import Observation, as_label, corrected_components
+from backend.supervisors.sim_crowd import SimCrowdSupervisor
+from backend.supervisors.sim_expert import SimExpertSupervisor
+
+STEPS = 6
+
+
+class ClosingPolicy:
+    """A stand-in policy that reaches in and closes the gripper every step."""
+
+    def control(self, obs: Observation) -> np.ndarray:
+        return np.array([0.01, 0.5 * STEP_BOUNDS[1], -STEP_BOUNDS[2], 0.0])
+
+
+def test_which_components_each_tier_corrects():
+    assert HUMAN_COMPONENTS == (0, 1, 3)
+    assert corrected_components(SimCrowdSupervisor()) == HUMAN_COMPONENTS
+    assert corrected_components(SimExpertSupervisor()) == HUMAN_COMPONENTS
+    assert corrected_components(AnalyticalSupervisor()) == ALL_COMPONENTS
+    label = as_label(SimCrowdSupervisor(), np.array([1.0, 2.0, 3.0, 4.0]), np.full(4, 9.0))
+    assert label.tolist() == [1.0, 2.0, 9.0, 4.0]
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: SimCrowdSupervisor(seed=3),
+        lambda: SimExpertSupervisor(samples=4, iterations=1, horizon=20),
+    ],
+)
+def test_a_simulated_persons_label_keeps_the_policys_gripper(make):
+    policy = ClosingPolicy()
+    ridden = rollout(policy, TEST_SET[2], seed=5, supervisor=make(), keep_worlds=True, steps=STEPS)
+    labels = ridden.supervisor_controls
+    np.testing.assert_array_equal(labels[:, 2], ridden.policy_controls[:, 2])
+    assert np.all(labels[:, 2] == -STEP_BOUNDS[2])
+    # the same labels when the stored roll-out is labelled later, as the worker does
+    np.testing.assert_array_equal(label_rollout(make(), ridden), labels)
+
+
+def test_under_beta_mixing_the_gripper_executed_is_the_policys():
+    done = rollout(
+        ClosingPolicy(), TEST_SET[1], seed=2, beta=1.0, supervisor=SimCrowdSupervisor(), steps=4
+    )
+    assert done.mixed_steps.all()
+    np.testing.assert_allclose(done.executed_controls[:, 2], -STEP_BOUNDS[2])
+
+
+def test_the_analytical_tier_keeps_its_own_gripper_control():
+    done = rollout(
+        ClosingPolicy(), TEST_SET[0], seed=1, supervisor=AnalyticalSupervisor(), steps=STEPS
+    )
+    assert np.all(done.supervisor_controls[:, 2] == STEP_BOUNDS[2])  # it opens the gripper
