@@ -47,28 +47,22 @@ from backend.db.online import (
 )
 from backend.db.policies import add_policy_version, policy_store
 from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling
-from backend.db.runs import get_run
+from backend.db.runs import get_run, run_spec
 from backend.db.schemas import FrameIn
-from backend.learning.dagger import RoundPlan
+from backend.learning.dagger import HierarchicalDAgger, RoundPlan
 from backend.learning.evaluation import evaluate
 from backend.learning.policy import PolicyController
 from backend.learning.rollouts import label_rollout, rollout
 from backend.supervisors.tiers import HUMAN_TIERS
 from worker.loop import Deferred, JobContext, Worker, fail_run
 from worker.runstate import (
-    OnlineDAgger,
-    affordable_demos,
-    check_run_settings,
-    dagger_config,
     dataset_bytes,
     dataset_store,
     evaluation_configs,
     frame_store,
-    initial_policy,
     load_dataset,
     load_policy,
     policy_bytes,
-    programmatic_supervisor,
     stored_rollout,
 )
 
@@ -100,12 +94,6 @@ def train_key(run_id: int, global_round: int) -> str:
 
 def evaluate_key(run_id: int, version: int) -> str:
     return f"run:{run_id}:policy:{version}:evaluate"
-
-
-def stored_seed(seed: int) -> int:
-    """A roll-out's 32-bit unsigned seed as the signed 32-bit integer the column holds
-    (two's complement: `stored % 2**32` gives the seed back)."""
-    return seed - 2**32 if seed >= 2**31 else seed
 
 
 def _enqueue(
@@ -218,13 +206,9 @@ def handle_start_run(ctx: JobContext) -> None:
         if get_run_loop(session, run.id) is not None:
             ctx.result = {"skipped": "already started"}
             return
-        try:
-            config = check_run_settings(run)
-        except ValueError as exc:
-            raise ValueError(f"run {run.id} has a bad setting: {exc}") from None
-        policy = initial_policy(run)
-        first_tier = config.tiers[0].tier
-        loop = OnlineDAgger(config, policy)
+        spec = run_spec(run)  # InvalidRunSpec: final, the run fails naming the setting
+        loop = HierarchicalDAgger(spec)
+        policy, first_tier = loop.policy, loop.current_tier
         weights = policy_bytes(policy, 0, {"run_id": run.id, "untrained": True})
     store = policy_store(ctx.settings.policies_dir)
     with ctx.commit() as session:
@@ -267,16 +251,14 @@ def handle_plan_round(ctx: JobContext) -> None:
         if loop_row is None or loop_row.plan is not None or loop_row.finished:
             ctx.result = {"skipped": "round already planned or run finished"}
             return
-        loop = OnlineDAgger(dagger_config(run), initial_policy(run))
+        loop = HierarchicalDAgger(run_spec(run))
         loop.load_state_dict(loop_row.dagger_state)
         if loop.state_dict()["global_round"] != g - 1:  # a stale job otherwise
             ctx.result = {"skipped": f"the loop is past round {g}"}
             return
-        spent = total_cost(session, run.id)
-        tier = loop.current_tier
-        plan = None if tier is None else loop.plan_round_within(affordable_demos(run, spent, tier))
-        if plan is None and not loop.done:
-            loop.finish("budget")
+        # The ledger is what the run has spent (people's labels included); the loop trims the
+        # round to what the budget still affords, or finishes the run.
+        plan = loop.plan_round(spent=total_cost(session, run.id))
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
         loop_row = get_run_loop(session, run.id)
@@ -321,7 +303,8 @@ def handle_rollout(ctx: JobContext) -> None:
             return
         spec = next(s for s in plan.rollouts if s.rollout_id == index)
         policy = load_policy(session, ctx.settings, run.id, plan.policy_version)
-        supervisor = programmatic_supervisor(run, plan.tier, spec.seed) if plan.beta > 0 else None
+        # β > 0 only with programmatic tiers (RunSpec refuses it with people).
+        supervisor = run_spec(run).supervisor(plan.tier, spec.seed) if plan.beta > 0 else None
     done = rollout(
         PolicyController(policy),
         spec.config,
@@ -350,7 +333,7 @@ def handle_rollout(ctx: JobContext) -> None:
             frames,
             store,
             tier=plan.tier,
-            seed=stored_seed(spec.seed),
+            seed=spec.seed,
             config=spec.config.to_dict(),
             outcome=done.outcome,
         )
@@ -383,7 +366,7 @@ def handle_label(ctx: JobContext) -> None:
             return
         row = session.get(Rollout, rollout_id)
         if row is None or row.run_id != run.id:
-            raise ValueError(f"roll-out {rollout_id} is not run {run.id}'s")
+            raise RuntimeError(f"roll-out {rollout_id} is not run {run.id}'s")
         if row.status == "labelled":
             ctx.result = {"skipped": f"roll-out {rollout_id} is already labelled"}
             return
@@ -391,8 +374,8 @@ def handle_label(ctx: JobContext) -> None:
         stored = stored_rollout(
             frame_store(ctx.settings), row.config, row.seed, row.outcome, frames
         )
-        supervisor = programmatic_supervisor(run, tier, int(row.seed or 0) % 2**32)
-    labels = label_rollout(supervisor, stored)
+        supervisor = run_spec(run).supervisor(tier)
+    labels = label_rollout(supervisor, stored)  # reseeds it with the roll-out's own seed
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
         entry = record_programmatic_labels(
@@ -445,8 +428,8 @@ def handle_train(ctx: JobContext) -> None:
         if plan is None:
             return
         policy = load_policy(session, ctx.settings, run.id, plan.policy_version)
-        loop = OnlineDAgger(
-            dagger_config(run), policy, load_dataset(ctx.settings, loop_row.dataset_key)
+        loop = HierarchicalDAgger(
+            run_spec(run), policy, load_dataset(ctx.settings, loop_row.dataset_key)
         )
         loop.load_state_dict(loop_row.dagger_state)
         old_dataset_key = loop_row.dataset_key
@@ -518,7 +501,7 @@ def handle_evaluate(ctx: JobContext) -> None:
             ctx.result = {"skipped": f"policy version {version} is already evaluated"}
             return
         policy = load_policy(session, ctx.settings, run.id, version)
-        configs = evaluation_configs(run)
+        configs = evaluation_configs(run_spec(run))
     result = evaluate(PolicyController(policy), configs, processes=1)
     from backend.db.policies import add_evaluation
 

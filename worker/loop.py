@@ -8,9 +8,11 @@ Guarantees, whatever happens to the process:
   someone else claimed the job, applies nothing.
 - A heartbeat thread renews the lease while the handler computes, with a conditional update that
   also tells the worker when the lease was lost.
-- A failed job is queued again with exponential backoff; a ValueError is a decision, not a glitch,
-  and fails the job (and its run) at once. After its last attempt a job is dead, its run failed,
-  and both are visible to admins (GET /api/v1/jobs?status=dead, the run's `error`).
+- A failed job is queued again with exponential backoff, its traceback in the job's record
+  (`last_error`): an exception in a handler is a bug or a glitch, whatever its type. Only the
+  run specification's own validation (InvalidRunSpec) is final and fails the job and its run at
+  once. After its last attempt a job is dead, its run failed, and both are visible to admins
+  (GET /api/v1/jobs?status=dead, the run's `error`).
 - SIGTERM (or SIGINT): the job in hand is finished, or released for another worker after
   `grace_seconds` (or at a second signal); since effects are one transaction, a released or
   killed job leaves nothing half-applied. kill -9: the lease runs out and another worker retries.
@@ -42,6 +44,7 @@ from backend.db.jobs import claim_job, fail_job
 from backend.db.models import Job
 from backend.db.online import TERMINAL_RUN_STATUSES, lock_run
 from backend.db.session import Database
+from backend.learning.spec import InvalidRunSpec
 from backend.settings import Settings
 from worker.settings import WorkerSettings
 
@@ -306,20 +309,14 @@ class Worker:
             self.processed += 1
 
     def _settle_failure(self, ctx: JobContext, exc: Exception) -> None:
-        decision = isinstance(exc, ValueError)
+        final = isinstance(exc, InvalidRunSpec)  # retrying cannot fix the run's settings
         error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
-        log.error(
-            "job %s %s attempt %s failed: %s\n%s",
-            ctx.job_id,
-            ctx.kind,
-            ctx.attempts,
-            error,
-            "".join(traceback.format_tb(exc.__traceback__)[-5:]),
-        )
-        retry = None if decision else self.worker_settings.retry_delay(ctx.attempts)
+        record = error if final else "".join(traceback.format_exception(exc)).strip()
+        log.error("job %s %s attempt %s failed: %s", ctx.job_id, ctx.kind, ctx.attempts, record)
+        retry = None if final else self.worker_settings.retry_delay(ctx.attempts)
         try:
             with self.db.session() as session:
-                job = fail_job(session, ctx.job_id, self.name, error, retry_in_seconds=retry)
+                job = fail_job(session, ctx.job_id, self.name, record, retry_in_seconds=retry)
                 if job.status in ("dead", "failed"):
                     fail_run(
                         session,

@@ -5,45 +5,158 @@
 
 writes runs/demo/policy.pt (the final policy) and runs/demo/history.json, rewritten after every
 round: {"rounds": [{"tier", "round", "demos", "labels", "loss", "cumulative_cost",
-"policy_version", ...}, ...], "config": {...}, ...}. Progress goes to stderr.
+"policy_version", ...}, ...], "spec": {...}}. Progress goes to stderr.
+
+Every run setting is a flag generated from the run specification (backend.learning.spec.RunSpec:
+the same fields, defaults and help as `POST /api/v1/runs`), so offline and online runs train
+alike; a setting that does not validate is one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
+import types
+import typing
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from backend.supervisors.tiers import HUMAN_TIERS, PROGRAMMATIC_TIERS, validate_tier
+from pydantic import ValidationError
+from pydantic.fields import FieldInfo
 
-# What `ladder train` trains with when --optimizer is not given. DaggerConfig keeps the paper's
-# momentum SGD as its default, but in the few iterations a short offline run affords, SGD at
-# lr 0.001 only learns the labels' mean (held-out loss 0.19 vs 0.22 for the mean after 200
-# iterations on 30 analytical demos); Adam at 0.001 fits and generalises (0.14 on 150 demos;
-# the policy then scores 1.2/2 on random no-clutter scenes; experiments/learning/README.md).
-# Adam's first steps move every weight by about lr, so the change in fc1's pre-activations grows
-# with its fan-in: lr 0.001 fitted stride=4 (18,000 features) but saturated the paper's network
-# (288,000 features; loss stuck at 2.69 from iteration 10). Without --lr, Adam's rate is scaled
-# down by the fan-in beyond that measured one.
-CLI_OPTIMIZER = "adam"
-CLI_ADAM_LR = 0.001
-CLI_ADAM_LR_FEATURES = 18_000
+from backend.learning.spec import RunSpec
+from backend.supervisors.tiers import HUMAN_TIERS, PROGRAMMATIC_TIERS
 
-
-def default_learning_rate(optimizer: str, features: int) -> float | None:
-    """`ladder train`'s learning rate when --lr is not given (None: DaggerConfig's default)."""
-    if optimizer != "adam":
-        return None
-    return CLI_ADAM_LR * min(1.0, CLI_ADAM_LR_FEATURES / features)
-
-
+# Fields whose flag takes a compact text form rather than JSON or a scalar.
 TIERS_HELP = (
     "the hierarchy, cheapest first: tier:demos[:cost_per_demo],... with tiers from "
     f"{', '.join(PROGRAMMATIC_TIERS)}"
 )
+# Older spellings of some flags, still accepted.
+ALIASES: dict[str, tuple[str, ...]] = {
+    "learning_rate": ("--lr",),
+    "max_rounds_per_tier": ("--max-rounds",),
+}
+# Online-only settings (the worker's evaluation); the other fields all have flags.
+NOT_FLAGS: frozenset[str] = frozenset({"eval_configs"})
+
+
+def parse_tiers(spec: str) -> list[dict[str, Any]]:
+    """'analytical:100,sim_crowd:120:0.2' -> [{"tier", "demos"[, "cost_per_demo"]}, ...]
+    (the values are checked by RunSpec)."""
+    tiers = []
+    for item in (part.strip() for part in spec.split(",")):
+        fields = item.split(":")
+        if not item or not 2 <= len(fields) <= 3:
+            raise ValueError(f"bad tier {item!r} in --tiers: expected tier:demos[:cost_per_demo]")
+        if fields[0] in HUMAN_TIERS:
+            raise ValueError(
+                f"tier {fields[0]!r} is labelled by people through the web app; ladder train "
+                f"runs the programmatic tiers {', '.join(PROGRAMMATIC_TIERS)}"
+            )
+        tiers.append(dict(zip(("tier", "demos", "cost_per_demo"), fields, strict=False)))
+    return tiers
+
+
+def parse_clutter(spec: str) -> list[str]:
+    """'2-6' -> ['2', '6']; '4' -> ['4', '4'] (the values are checked by RunSpec)."""
+    parts = spec.split("-")
+    if not 1 <= len(parts) <= 2:
+        raise ValueError(f"--clutter must be LO-HI, got {spec!r}")
+    return [parts[0], parts[-1]]
+
+
+def _json(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"expected JSON, got {text!r}: {exc}") from None
+
+
+PARSERS: dict[str, Any] = {"tiers": parse_tiers, "clutter": parse_clutter, "supervisors": _json}
+METAVARS: dict[str, str] = {"tiers": "TIER:DEMOS,...", "clutter": "LO-HI", "supervisors": "JSON"}
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _optional(annotation: Any) -> tuple[Any, bool]:
+    """(the type inside `X | None`, whether None is allowed)."""
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return args[0], len(args) < len(typing.get_args(annotation))
+    return annotation, False
+
+
+def add_spec_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per RunSpec field, with its default and description as the help. Values are
+    kept as text here and converted and checked by RunSpec (spec_from_args), so the flags and
+    the REST body validate alike."""
+    for name, info in RunSpec.model_fields.items():
+        if name in NOT_FLAGS:
+            continue
+        flags = (flag(name), *ALIASES.get(name, ()))
+        kind, nullable = _optional(info.annotation)
+        text = TIERS_HELP if name == "tiers" else (info.description or name)
+        default = _shown_default(info)
+        if default is not None:
+            text += f" (default: {default})"
+        options: dict[str, Any] = {"dest": name, "default": argparse.SUPPRESS, "help": text}
+        if kind is bool:
+            parser.add_argument(*flags, action=argparse.BooleanOptionalAction, **options)
+            continue
+        if name in PARSERS:  # parsed in spec_from_args: argparse's own errors are two lines
+            options["metavar"] = METAVARS[name]
+        elif isinstance(kind, type) and issubclass(kind, Enum):
+            options["metavar"] = "{" + ",".join(m.value for m in kind) + "}"
+        else:
+            options["metavar"] = {int: "N", float: "X"}.get(kind, "TEXT")
+        if info.is_required() and name != "name":  # the name defaults to --out's folder name
+            options["required"] = True
+        parser.add_argument(*flags, **options)
+
+
+def _shown_default(info: FieldInfo) -> str | None:
+    if info.is_required():
+        return None
+    default = info.get_default(call_default_factory=True)
+    if isinstance(default, Enum):
+        return str(default.value)
+    if isinstance(default, tuple):
+        return "-".join(map(str, default))
+    return "none" if default is None else str(default)
+
+
+def spec_from_args(args: argparse.Namespace) -> RunSpec:
+    """The RunSpec the given flags make; ValueError of one line naming the flag otherwise."""
+    given: dict[str, Any] = {}
+    for name, info in RunSpec.model_fields.items():
+        if not hasattr(args, name):
+            continue
+        value = getattr(args, name)
+        if name in PARSERS:
+            value = PARSERS[name](value)
+        elif _optional(info.annotation)[1] and value.lower() in ("none", "null"):
+            value = None
+        given[name] = value
+    given.setdefault("name", args.out.name or "ladder train")
+    try:
+        return RunSpec.model_validate(given)
+    except ValidationError as exc:
+        raise ValueError(one_line(exc)) from None
+
+
+def one_line(exc: ValidationError) -> str:
+    """A RunSpec's validation errors as one line, each led by the flag it is about."""
+    parts = []
+    for error in exc.errors(include_url=False, include_input=False):
+        where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in error["loc"][1:])
+        lead = f"{flag(str(error['loc'][0]))}{where}: " if error["loc"] else ""
+        parts.append(lead + error["msg"].removeprefix("Value error, "))
+    return "; ".join(parts)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -52,31 +165,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="run hierarchical DAgger offline with programmatic supervisors",
         description=__doc__.splitlines()[0],
     )
-    parser.add_argument("--tiers", required=True, help=TIERS_HELP)
-    # Unset settings take DaggerConfig's defaults (shown in the help, defined there).
-    settings = [
-        ("--strategy", str, "switching strategy: aggregate, transfer, transfer_agree (default)"),
-        ("--epsilon", float, "move up a tier when the round's loss is <= this (0.05)"),
-        ("--rollouts-per-round", int, "roll-outs (demonstrations) a round (10)"),
-        ("--max-rounds", int, "K: rounds per tier at most (10)"),
-        ("--iterations", int, "training iterations a round (100)"),
-        ("--batch-size", int, "training batch (200)"),
-        ("--optimizer", str, "adam (default here) or sgd (momentum, the paper's)"),
-        ("--lr", float, "learning rate (sgd 0.001; adam 0.001 x min(1, 18000 / fc1 inputs))"),
-        ("--beta", float, "probability of executing the supervisor's control (0)"),
-        ("--first-round-beta", float, "β of the first round (1: the first tier demonstrates)"),
-        ("--seed", int, "seeds the roll-out configurations, the tiers' noise and training (0)"),
-    ]
-    for flag, kind, text in settings:
-        metavar = {int: "N", float: "X", str: "NAME"}[kind]
-        parser.add_argument(flag, type=kind, default=None, metavar=metavar, help=text)
-    parser.add_argument("--clutter", default="0-8", metavar="LO-HI", help="clutter objects")
-    parser.add_argument(
-        "--architecture",
-        default="",
-        metavar="K=V,...",
-        help="policy architecture settings, e.g. stride=4,hidden=64 (default: the paper's)",
-    )
+    add_spec_flags(parser)
     parser.add_argument(
         "--out", required=True, type=Path, help="folder for policy.pt, history.json"
     )
@@ -84,115 +173,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def parse_tiers(spec: str) -> list[dict[str, Any]]:
-    """'analytical:100,sim_crowd:120:0.2' -> [{"tier", "demos"[, "cost_per_demo"]}, ...]."""
-    tiers = []
-    for item in (part.strip() for part in spec.split(",")):
-        fields = item.split(":")
-        if not item or not 2 <= len(fields) <= 3:
-            raise ValueError(f"bad tier {item!r} in --tiers: expected tier:demos[:cost_per_demo]")
-        name = validate_tier(fields[0])
-        if name in HUMAN_TIERS:
-            raise ValueError(
-                f"tier {name!r} is labelled by people through the web app; ladder train runs "
-                f"the programmatic tiers {', '.join(PROGRAMMATIC_TIERS)}"
-            )
-        try:
-            demos = int(fields[1])
-        except ValueError:
-            raise ValueError(
-                f"demos of tier {name!r} must be an integer, got {fields[1]!r}"
-            ) from None
-        if demos < 1:
-            raise ValueError(f"demos of tier {name!r} must be a positive integer, got {demos}")
-        tier: dict[str, Any] = {"tier": name, "demos": demos}
-        if len(fields) == 3:
-            try:
-                cost = float(fields[2])
-            except ValueError:
-                raise ValueError(
-                    f"cost of tier {name!r} must be a number, got {fields[2]!r}"
-                ) from None
-            if not math.isfinite(cost) or cost < 0:
-                raise ValueError(f"cost of tier {name!r} must be a finite number >= 0, got {cost}")
-            tier["cost_per_demo"] = cost
-        tiers.append(tier)
-    return tiers
-
-
-def parse_clutter(spec: str) -> tuple[int, int]:
-    """'2-6' -> (2, 6); '4' -> (4, 4)."""
-    parts = spec.split("-")
-    try:
-        lo, hi = (int(parts[0]), int(parts[-1])) if 1 <= len(parts) <= 2 else (None, None)
-    except ValueError:
-        lo = hi = None
-    if lo is None or hi is None or lo < 0 or hi < lo:
-        raise ValueError(f"--clutter must be LO-HI with 0 <= LO <= HI, got {spec!r}")
-    return lo, hi
-
-
-def parse_architecture(spec: str) -> dict[str, int]:
-    settings: dict[str, int] = {}
-    for item in filter(None, (part.strip() for part in spec.split(","))):
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"bad --architecture item {item!r}: expected key=value")
-        try:
-            settings[key.strip()] = int(value)
-        except ValueError:
-            raise ValueError(
-                f"--architecture {key.strip()} must be an integer, got {value!r}"
-            ) from None
-    return settings
-
-
 def run(args: argparse.Namespace) -> int:
-    from backend.learning.dagger import DaggerConfig, run_offline
-    from backend.learning.policy import Policy, PolicyArchitecture
-    from backend.supervisors.registry import make_supervisor
+    from backend.learning.dagger import run_offline
 
-    architecture = PolicyArchitecture.from_dict(parse_architecture(args.architecture))
-    optimizer = args.optimizer if args.optimizer is not None else CLI_OPTIMIZER
-    lr = args.lr if args.lr is not None else default_learning_rate(optimizer, architecture.features)
-    given = {
-        "strategy": args.strategy,
-        "epsilon": args.epsilon,
-        "rollouts_per_round": args.rollouts_per_round,
-        "max_rounds": args.max_rounds,
-        "iterations": args.iterations,
-        "batch_size": args.batch_size,
-        "optimizer": optimizer,
-        "learning_rate": lr,
-        "beta": args.beta,
-        "first_round_beta": args.first_round_beta,
-        "seed": args.seed,
-    }
-    config = DaggerConfig(
-        tiers=parse_tiers(args.tiers),
-        clutter=parse_clutter(args.clutter),
-        **{name: value for name, value in given.items() if value is not None},
-    )
+    spec = spec_from_args(args)
     out: Path = args.out
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    # Simulated tiers are reseeded per roll-out from the run's seed (rollouts.reset_for_episode).
-    supervisors = {t.tier: make_supervisor(t.tier) for t in config.tiers}
 
     def save_history(loop, record) -> None:
-        write_history(out / "history.json", config, loop.history)
+        write_history(out / "history.json", spec, loop.history)
 
-    policy, history = run_offline(
-        config,
-        supervisors,
-        policy=Policy(architecture),
-        progress=not args.quiet,
-        on_round=save_history,
-    )
+    # The run's own supervisors and untrained policy, reseeded from its seed (RunSpec).
+    policy, history = run_offline(spec, progress=not args.quiet, on_round=save_history)
     version = history[-1].policy_version if history else 0
-    policy.save(out / "policy.pt", version=version, extra={"dagger": config.to_dict()})
-    write_history(out / "history.json", config, history)
+    policy.save(out / "policy.pt", version=version, extra={"spec": spec.model_dump(mode="json")})
+    write_history(out / "history.json", spec, history)
     if not args.quiet:
         cost = history[-1].cumulative_cost if history else 0.0
         print(
@@ -203,10 +200,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def write_history(path: Path, config, history) -> None:
+def write_history(path: Path, spec: RunSpec, history: list) -> None:
     payload = {
         "rounds": [record.to_dict() for record in history],
-        "config": config.to_dict(),
+        "spec": spec.model_dump(mode="json"),
     }
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(payload, indent=2) + "\n")

@@ -21,7 +21,7 @@ from typing import Any
 
 ADMIN_USERNAME = "admin"
 DEMO_RUN_NAME = "demo"
-# Small enough that a laptop finishes it in minutes: a reduced policy network, short training,
+# Small enough that a laptop finishes it in minutes: short training,
 # a few demonstrations per tier. Tiers and costs are the paper's.
 DEMO_RUN: dict[str, Any] = {
     "name": DEMO_RUN_NAME,
@@ -35,12 +35,10 @@ DEMO_RUN: dict[str, Any] = {
     "rollouts_per_round": 2,
     "max_rounds_per_tier": 3,
     "seed": 0,
-    "options": {
-        "architecture": {"stride": 4, "hidden": 32},
-        "iterations": 40,
-        "batch_size": 64,
-        "eval_configs": 10,
-    },
+    # Short training (the default network) and half the test set per evaluation.
+    "min_iterations": 40,
+    "max_iterations": 200,
+    "eval_configs": 10,
 }
 BOTS: tuple[tuple[str, int], ...] = (("crowd", 2), ("expert", 1))
 

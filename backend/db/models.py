@@ -16,6 +16,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     CheckConstraint,
     Float,
     ForeignKey,
@@ -49,6 +50,11 @@ ASSIGNMENT_STATUSES: tuple[str, ...] = ("active", "submitted", "expired")
 JOB_STATUSES: tuple[str, ...] = ("queued", "running", "done", "failed", "dead")
 
 
+# Seeds are unsigned 32-bit (backend.sim.seeds): a 64-bit column holds every one unchanged.
+# SQLite's INTEGER is 64-bit already (and a BIGINT there would not be a rowid alias).
+Seed = BigInteger().with_variant(Integer(), "sqlite")
+
+
 def _in(column: str, values: tuple[str, ...]) -> str:
     return f"{column} IN ({', '.join(repr(v) for v in values)})"
 
@@ -75,7 +81,7 @@ class Run(Base):
     strategy: Mapped[str] = mapped_column(String(32))
     epsilon: Mapped[float] = mapped_column(Float)
     rollouts_per_round: Mapped[int] = mapped_column(Integer)
-    seed: Mapped[int] = mapped_column(Integer)
+    seed: Mapped[int] = mapped_column(Seed)
     max_rounds_per_tier: Mapped[int] = mapped_column(Integer)  # K
     beta: Mapped[float] = mapped_column(Float)
     budget: Mapped[float | None] = mapped_column(Float)
@@ -107,7 +113,7 @@ class Rollout(Base):
     round: Mapped[int] = mapped_column(Integer)
     tier: Mapped[str | None] = mapped_column(String(16))  # the tier whose round it belongs to
     policy_version: Mapped[int | None] = mapped_column(Integer)  # None: no policy yet
-    seed: Mapped[int | None] = mapped_column(Integer)
+    seed: Mapped[int | None] = mapped_column(Seed)
     config: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # SceneConfig.to_dict()
     outcome: Mapped[int | None] = mapped_column(Integer)  # 0/1/2 at the roll-out's end
     status: Mapped[str] = mapped_column(String(16), default="recorded")

@@ -7,30 +7,50 @@ from sqlalchemy.orm import Session
 
 from backend.db.errors import NotFound
 from backend.db.models import RUN_STATUSES, Run
-from backend.db.schemas import RunCreate
+from backend.learning.spec import InvalidRunSpec, RunSpec
 from backend.supervisors.tiers import validate_tier
 
+# RunSpec fields with a column of their own in `runs` (API.md's run fields; `budget` changes as
+# the run goes); every other setting is stored, defaults filled in, in the `options` column.
+RUN_COLUMNS: tuple[str, ...] = (
+    "name",
+    "tiers",
+    "strategy",
+    "epsilon",
+    "rollouts_per_round",
+    "seed",
+    "max_rounds_per_tier",
+    "beta",
+    "budget",
+)
 
-def create_run(session: Session, data: RunCreate) -> Run:
-    """A new run in status `pending`, at the first tier of its hierarchy, round 0."""
+
+def create_run(session: Session, spec: RunSpec) -> Run:
+    """A new run in status `pending`, at the first tier of its hierarchy, round 0.
+
+    Every setting is stored as validated, defaults included, so a later change of a default
+    does not change a run that exists."""
+    settings = spec.model_dump(mode="json")
     run = Run(
-        name=data.name,
-        tiers=[t.model_dump() for t in data.tiers],
-        strategy=data.strategy,
-        epsilon=data.epsilon,
-        rollouts_per_round=data.rollouts_per_round,
-        seed=data.seed,
-        max_rounds_per_tier=data.max_rounds_per_tier,
-        beta=data.beta,
-        budget=data.budget,
-        options=dict(data.options),
+        **{name: settings.pop(name) for name in RUN_COLUMNS},
+        options=settings,
         status="pending",
-        current_tier=data.tiers[0].tier,
+        current_tier=spec.tiers[0].tier.value,
         round=0,
     )
     session.add(run)
     session.flush()
     return run
+
+
+def run_spec(run: Run) -> RunSpec:
+    """The run's specification as stored; InvalidRunSpec (final) if it no longer validates."""
+    try:
+        return RunSpec.model_validate(
+            {**(run.options or {}), **{name: getattr(run, name) for name in RUN_COLUMNS}}
+        )
+    except ValueError as exc:
+        raise InvalidRunSpec(f"run {run.id} has a bad setting: {exc}") from None
 
 
 def get_run(session: Session, run_id: int) -> Run:

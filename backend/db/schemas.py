@@ -1,80 +1,27 @@
 """What callers hand the services: validated run settings and frames to store.
 
-The API uses RunCreate/TierSetting as its request bodies, so the HTTP contract and the domain
-validate in one place.
+The API uses RunCreate (the run specification, backend.learning.spec.RunSpec) as its request
+body, so the HTTP contract, the stored run and the algorithm validate in one place.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from backend.learning.spec import RunSpec, Strategy, Tier, TierSetting
 from backend.sim.limits import CONTROL_NAMES, STEP_BOUNDS
-from backend.supervisors.tiers import TIERS
 
-# Tier switching strategies of hierarchical DAgger (DESIGN.md §3).
-STRATEGIES: tuple[str, ...] = ("aggregate", "transfer", "transfer_agree")
+# The run specification is the learning loop's own (backend.learning.spec); these names are the
+# ones the database and the API use for it.
+RunCreate = RunSpec
+TierName = Tier
+StrategyName = Strategy
 
-TierName = Literal["analytical", "sim_crowd", "sim_expert", "crowd", "expert"]
-StrategyName = Literal["aggregate", "transfer", "transfer_agree"]
-assert set(TierName.__args__) == set(TIERS)  # type: ignore[attr-defined]
-assert set(StrategyName.__args__) == set(STRATEGIES)  # type: ignore[attr-defined]
-
-
-class TierSetting(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    tier: TierName
-    demos: int = Field(ge=1, le=1_000_000, description="cap on this tier's demonstrations")
-    cost_per_demo: float | None = Field(
-        default=None,
-        ge=0,
-        le=1e9,
-        allow_inf_nan=False,
-        description="overrides tiers.COST_PER_DEMO for this run",
-    )
-
-
-class RunCreate(BaseModel):
-    """A run's settings. Missing optional settings take these defaults."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    name: str = Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]+$")
-    tiers: list[TierSetting] = Field(min_length=1, max_length=len(TIERS))
-    strategy: StrategyName = "transfer_agree"
-    epsilon: float = Field(default=0.05, ge=0, le=1e6, allow_inf_nan=False)
-    rollouts_per_round: int = Field(default=10, ge=1, le=10_000)
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    max_rounds_per_tier: int = Field(default=10, ge=1, le=10_000, description="K")
-    beta: float = Field(default=0.0, ge=0, le=1, allow_inf_nan=False)
-    budget: float | None = Field(default=None, ge=0, le=1e12, allow_inf_nan=False)
-    options: dict[str, Any] = Field(default_factory=dict, description="training settings")
-
-    @field_validator("options")
-    @classmethod
-    def _plain_json(cls, value: dict[str, Any]) -> dict[str, Any]:
-        # Stored as JSON on every backend: finite numbers only (PostgreSQL refuses NaN in JSON).
-        try:
-            encoded = json.dumps(value, allow_nan=False)
-        except (ValueError, TypeError) as exc:
-            raise ValueError(f"options must be plain JSON with finite numbers: {exc}") from None
-        if len(encoded) > 65_536:
-            raise ValueError("options are limited to 64 KiB of JSON")
-        return value
-
-    @model_validator(mode="after")
-    def _distinct_tiers(self) -> RunCreate:
-        names = [t.tier for t in self.tiers]
-        repeated = sorted({n for n in names if names.count(n) > 1})
-        if repeated:
-            raise ValueError(f"each tier may appear once in a hierarchy; repeated: {repeated}")
-        return self
+__all__ = ["FrameIn", "RunCreate", "StrategyName", "TierName", "TierSetting", "check_control"]
 
 
 # Plain floats: the check runs for every label of every submission, so keep it cheap.

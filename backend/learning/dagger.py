@@ -28,12 +28,12 @@ refuses a plan that is no longer the current one, so a retried job cannot apply 
 
 Driving it from jobs (what run_offline does in one process):
 
-    loop = HierarchicalDAgger(DaggerConfig.from_dict(settings), Policy(), LabelledDataset())
-    plan = loop.plan_round()                      # None: the run is done
+    loop = HierarchicalDAgger(RunSpec.model_validate(settings))   # its untrained policy
+    plan = loop.plan_round(spent)                 # None: the run is done (or its budget)
     for spec in plan.rollouts:                    # roll out policy version plan.policy_version
         r = rollout(PolicyController(loop.policy), spec.config, seed=spec.seed, beta=plan.beta,
                     supervisor=tier_supervisor_if_beta_or_programmatic, keep_worlds=True)
-    labels = [label_rollout(make_supervisor(plan.tier), r) for r in rs]   # programmatic tiers
+    labels = [label_rollout(loop.config.supervisor(plan.tier), r) for r in rs]  # programmatic
              # ... or, hours later, people's labels for every frame, in frame order
     record = loop.complete_round(plan, rs, labels)   # rs need frames, policy_controls, outcome
     save loop.state_dict() (JSON), loop.policy.save(path, version=loop.policy_version),
@@ -54,190 +54,18 @@ from tqdm import tqdm
 from backend.learning.dataset import LabelledDataset
 from backend.learning.policy import Policy, PolicyController
 from backend.learning.rollouts import Controller, Rollout, check_labels, rollout
+from backend.learning.spec import RunSpec, Strategy, seeded_policy
 from backend.learning.training import TrainingConfig, mean_loss, train
 from backend.sim.config import SceneConfig
 from backend.sim.scenes import sample_scene
-from backend.sim.shapes import shape_set
-from backend.supervisors.agreement import (
-    ALL_COMPONENTS,
-    EPSILON_TILDE,
-    HUMAN_COMPONENTS,
-    agrees,
-)
-from backend.supervisors.tiers import COST_PER_DEMO, HUMAN_TIERS, validate_tier
-
-STRATEGIES: tuple[str, ...] = ("aggregate", "transfer", "transfer_agree")
+from backend.sim.seeds import derive_seed
+from backend.supervisors.agreement import ALL_COMPONENTS, HUMAN_COMPONENTS, agrees
+from backend.supervisors.tiers import HUMAN_TIERS
 
 # Reasons for moving up a tier, in the order they are checked.
 CONVERGED, DEMOS_EXHAUSTED, MAX_ROUNDS = "converged", "demos_exhausted", "max_rounds"
 
-STATE_FORMAT = 1
-
-
-# --- settings -----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TierSpec:
-    """One level of the hierarchy: a tier, its cap on demonstrations, its cost per demonstration."""
-
-    tier: str
-    demos: int
-    cost_per_demo: float | None = None  # None: tiers.COST_PER_DEMO[tier]
-
-    def __post_init__(self) -> None:
-        validate_tier(self.tier)
-        if not isinstance(self.demos, int) or isinstance(self.demos, bool) or self.demos < 1:
-            raise ValueError(
-                f"demos for tier {self.tier!r} must be a positive integer, got {self.demos!r}"
-            )
-        if self.cost_per_demo is not None and not (
-            math.isfinite(self.cost_per_demo) and self.cost_per_demo >= 0
-        ):
-            raise ValueError(
-                f"cost_per_demo for tier {self.tier!r} must be a finite number >= 0, "
-                f"got {self.cost_per_demo!r}"
-            )
-
-    @property
-    def cost(self) -> float:
-        """Cost of one demonstration (a roll-out labelled in full) of this tier."""
-        return COST_PER_DEMO[self.tier] if self.cost_per_demo is None else float(self.cost_per_demo)
-
-    @classmethod
-    def parse(cls, spec: TierSpec | Mapping[str, Any] | Sequence[Any]) -> TierSpec:
-        """A TierSpec from itself, {"tier", "demos"[, "cost_per_demo"]} or (tier, demos[, cost])."""
-        if isinstance(spec, TierSpec):
-            return spec
-        if isinstance(spec, Mapping):
-            unknown = set(spec) - {"tier", "demos", "cost_per_demo"}
-            if unknown:
-                raise ValueError(f"unknown tier settings: {', '.join(sorted(unknown))}")
-            if "tier" not in spec or "demos" not in spec:
-                raise ValueError(f"a tier needs 'tier' and 'demos', got {dict(spec)!r}")
-            return cls(spec["tier"], spec["demos"], spec.get("cost_per_demo"))
-        if isinstance(spec, (str, bytes)) or not 2 <= len(spec) <= 3:
-            raise ValueError(
-                f"a tier is (tier, demos) or (tier, demos, cost_per_demo), got {spec!r}"
-            )
-        return cls(*spec)
-
-
-@dataclass(frozen=True)
-class DaggerConfig:
-    """The settings of one hierarchical-DAgger run. JSON round-trippable (to_dict/from_dict)."""
-
-    tiers: tuple[TierSpec, ...]
-    strategy: str = "transfer_agree"
-    epsilon: float = 0.05  # move up when the round's loss (training.mean_loss units) is <= this
-    eps_agree: float = EPSILON_TILDE  # ε̃ of transfer_agree, agreement.control_distance units
-    max_rounds: int = 10  # K: rounds per tier at most
-    beta: float = 0.0  # per-step probability of executing the supervisor's control
-    # β of the run's very first round. DAgger's first iteration is the supervisor's own
-    # demonstrations (Ross et al. 2011: β_1 = 1): the untrained policy's roll-outs teach little.
-    # None: 1 when the first tier is programmatic, 0 when it is people (they cannot drive).
-    first_round_beta: float | None = None
-    rollouts_per_round: int = 10
-    iterations: int = 100  # training iterations per round (batches of `batch_size`)
-    batch_size: int = 200
-    optimizer: str = "sgd"  # training.OPTIMIZERS; the paper used momentum SGD
-    # Momentum SGD at 0.01 saturated the paper's network on the simulated crowd's labels (loss
-    # 2.6 -> 3.0 in 40 batches of 200), 0.001 learned (2.6 -> 0.09). None: training.DEFAULT_LR.
-    learning_rate: float | None = 0.001
-    seed: int = 0
-    shapes: str = "train"  # roll-out configurations are drawn from these shapes
-    clutter: tuple[int, int] = (0, 8)
-
-    def __post_init__(self) -> None:
-        if isinstance(self.tiers, (str, bytes)) or not isinstance(self.tiers, Sequence):
-            raise ValueError(f"tiers must be a list of tiers, got {self.tiers!r}")
-        tiers = tuple(TierSpec.parse(t) for t in self.tiers)
-        if not tiers:
-            raise ValueError("tiers must name at least one tier")
-        names = [t.tier for t in tiers]
-        repeated = sorted({n for n in names if names.count(n) > 1})
-        if repeated:
-            raise ValueError(f"tier {repeated[0]!r} appears more than once in the hierarchy")
-        object.__setattr__(self, "tiers", tiers)
-        object.__setattr__(self, "clutter", tuple(self.clutter))
-        if self.strategy not in STRATEGIES:
-            raise ValueError(
-                f"unknown strategy {self.strategy!r}; expected one of {', '.join(STRATEGIES)}"
-            )
-        for name in ("epsilon", "eps_agree"):
-            value = getattr(self, name)
-            if not _is_number(value) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        for name in ("max_rounds", "rollouts_per_round", "iterations", "batch_size"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        for name in ("beta", "first_round_beta"):
-            value = getattr(self, name)
-            if value is None and name == "first_round_beta":
-                continue
-            if not _is_number(value) or not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value!r}")
-        people = [t.tier for t in tiers if t.tier in HUMAN_TIERS]
-        if self.beta > 0 and people:
-            raise ValueError(
-                f"beta > 0 executes the supervisor's controls during roll-outs, which tier "
-                f"{people[0]!r} (people labelling later) cannot do; use beta = 0"
-            )
-        if tiers[0].tier in HUMAN_TIERS and (self.first_round_beta or 0.0) > 0:
-            raise ValueError(
-                f"first_round_beta > 0 needs a programmatic first tier, not {tiers[0].tier!r}"
-            )
-        self.training(seed=0)  # raises a ValueError naming a bad optimizer or learning rate
-        shape_set(self.shapes)  # raises a ValueError naming an unknown shape set
-        lo_hi = self.clutter
-        if (
-            len(lo_hi) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) for v in lo_hi)
-            or lo_hi[0] < 0
-            or lo_hi[1] < lo_hi[0]
-        ):
-            raise ValueError(f"clutter must be (lo, hi) integers with 0 <= lo <= hi, got {lo_hi!r}")
-
-    def training(self, seed: int) -> TrainingConfig:
-        """How each round retrains the policy (continuing from its current weights)."""
-        return TrainingConfig(
-            iterations=self.iterations,
-            batch_size=self.batch_size,
-            optimizer=self.optimizer,
-            lr=self.learning_rate,
-            seed=seed,
-            progress=False,
-        )
-
-    @property
-    def initial_beta(self) -> float:
-        if self.first_round_beta is not None:
-            return float(self.first_round_beta)
-        return 0.0 if self.tiers[0].tier in HUMAN_TIERS else 1.0
-
-    def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["tiers"] = [asdict(t) for t in self.tiers]
-        data["clutter"] = list(self.clutter)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> DaggerConfig:
-        """From to_dict() or a run's settings as API.md's POST /runs body gives them."""
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown DAgger settings: {', '.join(sorted(unknown))}")
-        if "tiers" not in data:
-            raise ValueError("DAgger settings need 'tiers'")
-        return cls(**dict(data))
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+STATE_FORMAT = 2  # 2: the config is a RunSpec
 
 
 # --- what a round needs, and what it did -------------------------------------------------------
@@ -342,10 +170,14 @@ class HierarchicalDAgger:
     """Hierarchical DAgger as a state machine: plan_round() -> (drive) -> complete_round()."""
 
     def __init__(
-        self, config: DaggerConfig, policy: Policy, dataset: LabelledDataset | None = None
+        self,
+        config: RunSpec,
+        policy: Policy | None = None,
+        dataset: LabelledDataset | None = None,
     ) -> None:
+        """`policy` None: the run's untrained policy (RunSpec.initial_policy, seeded by the run)."""
         self.config = config
-        self.policy = policy
+        self.policy = policy if policy is not None else config.initial_policy()
         self.dataset = dataset if dataset is not None else LabelledDataset()
         self.history: list[RoundRecord] = []
         self._p = _Progress(demos_used=[0] * len(config.tiers))
@@ -383,21 +215,44 @@ class HierarchicalDAgger:
 
     # -- which states need labels next ----------------------------------------------------------
 
-    def plan_round(self) -> RoundPlan | None:
-        """The next round to roll out and label, or None when the run is done."""
+    def affordable_demos(self, spent: float) -> int | None:
+        """Demonstrations of the current tier that what is left of the budget pays for, having
+        spent `spent` (None: no budget, or the tier is free)."""
+        tier = self.config.tiers[min(self._p.tier_index, len(self.config.tiers) - 1)]
+        if self.config.budget is None or tier.cost <= 0:
+            return None
+        return max(0, math.floor((self.config.budget - spent) / tier.cost + 1e-9))
+
+    def plan_round(self, spent: float | None = None) -> RoundPlan | None:
+        """The next round to roll out and label, or None when the run is done.
+
+        Under a budget the round is cut to what the budget still affords, having spent `spent`
+        (default: this loop's own account; a driver with a ledger passes the ledger's total). A
+        cut round is the full round's first k roll-outs, as deterministic as a full one. When
+        not one more demonstration is affordable the run finishes ("budget").
+        """
         if self.done:
             return None
+        affordable = self.affordable_demos(self.cumulative_cost if spent is None else spent)
+        if affordable == 0:
+            self.finish("budget")
+            return None
+        return self._plan(affordable)
+
+    def _plan(self, most: int | None) -> RoundPlan:
         p, spec = self._p, self.config.tiers[self._p.tier_index]
         demos = min(self.config.rollouts_per_round, spec.demos - p.demos_used[p.tier_index])
+        if most is not None:
+            demos = min(demos, most)
         global_round = p.global_round + 1
         rollouts = tuple(
             RolloutSpec(
                 rollout_id=p.next_rollout_id + i,
-                seed=_rollout_seed(self.config.seed, global_round, i),
+                seed=derive_seed(self.config.seed, global_round, i),
                 config=sample_scene(
                     np.random.default_rng([self.config.seed, global_round, i]),
                     clutter=self.config.clutter,
-                    shapes=self.config.shapes,
+                    shapes=self.config.shapes.value,
                     name=f"round-{global_round}-{i}",
                 ),
             )
@@ -405,7 +260,7 @@ class HierarchicalDAgger:
         )
         first = p.global_round == 0
         return RoundPlan(
-            tier=spec.tier,
+            tier=spec.tier.value,
             tier_index=p.tier_index,
             round=p.round + 1,
             global_round=global_round,
@@ -432,33 +287,42 @@ class HierarchicalDAgger:
                 f"{len(rollouts)} roll-outs and {len(labels_per_rollout)} label sets"
             )
         p, spec, cfg = self._p, self.config.tiers[plan.tier_index], self.config
-        frames, labels, own, rollout_ids, ts = _stack_round(plan, rollouts, labels_per_rollout)
+        tier = spec.tier.value
+        frames, states, labels, own, rollout_ids, ts = _stack_round(
+            plan, rollouts, labels_per_rollout
+        )
 
         # The ε test: the current policy against this tier on the states it visited this round.
-        loss = float(mean_loss(self.policy, frames, labels))
+        loss = float(mean_loss(self.policy, frames, labels, states))
 
         # Update the dataset. Moving up already restarted it under transfer and transfer_agree.
-        self.dataset.add(frames, labels, tier=spec.tier, rollout_id=rollout_ids, t=ts)
+        self.dataset.add(frames, labels, states=states, tier=tier, rollout_id=rollout_ids, t=ts)
         agreed = 0
-        if cfg.strategy == "transfer_agree" and plan.tier_index > 0:
+        if cfg.strategy == Strategy.transfer_agree and plan.tier_index > 0:
             # Where the new tier agrees with the policy (which carries the tiers below), the
             # policy's own control is added as a label too. The dataset knows only real tiers,
             # so these rows carry the new tier's name; they follow the round's own labels.
             # People correct only rotation and extension (their gripper and turntable default
             # to the policy's own), so only those two are compared for a human tier.
-            compared = HUMAN_COMPONENTS if spec.tier in HUMAN_TIERS else ALL_COMPONENTS
+            compared = HUMAN_COMPONENTS if tier in HUMAN_TIERS else ALL_COMPONENTS
             same = agrees(labels, own, cfg.eps_agree, compared)
             agreed = int(same.sum())
             if agreed:
                 self.dataset.add(
                     frames[same],
                     own[same],
-                    tier=spec.tier,
+                    states=states[same],
+                    tier=tier,
                     rollout_id=rollout_ids[same],
                     t=ts[same],
                 )
 
-        # Retrain, continuing from the current weights.
+        # Retrain, from the current weights or (warm_start=False) from a fresh initialisation.
+        if not cfg.warm_start:
+            fresh = seeded_policy(
+                self.policy.architecture, derive_seed(cfg.seed, plan.global_round, 1)
+            )
+            self.policy.load_state_dict(fresh.state_dict())
         train_losses = train(self.policy, self.dataset, self._training_config(plan.global_round))
         p.policy_version += 1
 
@@ -475,13 +339,13 @@ class HierarchicalDAgger:
             advance = CONVERGED
         elif p.demos_used[plan.tier_index] >= spec.demos:
             advance = DEMOS_EXHAUSTED
-        elif p.round >= cfg.max_rounds:
+        elif p.round >= cfg.max_rounds_per_tier:
             advance = MAX_ROUNDS
         else:
             advance = None
 
         record = RoundRecord(
-            tier=spec.tier,
+            tier=tier,
             round=plan.round,
             global_round=plan.global_round,
             demos=plan.demos,
@@ -504,16 +368,16 @@ class HierarchicalDAgger:
     def _move_up(self) -> None:
         self._p.tier_index += 1
         self._p.round = 0
-        if self.config.strategy in ("transfer", "transfer_agree") and not self.done:
+        if self.config.strategy != Strategy.aggregate and not self.done:
             # Keep only the weights: the next tier's labels start a new dataset.
             self.dataset = self.dataset.subset(np.zeros(len(self.dataset), dtype=bool))
 
     def _check_current(self, plan: RoundPlan) -> None:
         """A plan completes once, and only while it is the current one (a retried job's stale
-        plan must not be applied twice)."""
+        plan must not be applied twice); a plan cut to a budget is checked as cut."""
         if self.done:
             raise ValueError(f"the run is done; round {plan.global_round} cannot be completed")
-        expected = self.plan_round()
+        expected = self._plan(plan.demos)
         if plan != expected:
             raise ValueError(
                 f"plan for {plan.tier} round {plan.round} (run round {plan.global_round}, policy "
@@ -524,7 +388,7 @@ class HierarchicalDAgger:
 
     def _training_config(self, global_round: int) -> TrainingConfig:
         # A fresh, reproducible shuffle per round.
-        return self.config.training(seed=self.config.seed * 1_000_003 + global_round)
+        return self.config.training(seed=derive_seed(self.config.seed, global_round))
 
     # -- persistence ----------------------------------------------------------------------------
 
@@ -533,7 +397,7 @@ class HierarchicalDAgger:
         p = self._p
         return {
             "format": STATE_FORMAT,
-            "config": self.config.to_dict(),
+            "config": self.config.model_dump(mode="json"),
             "tier_index": p.tier_index,
             "round": p.round,
             "global_round": p.global_round,
@@ -551,7 +415,7 @@ class HierarchicalDAgger:
             raise ValueError(
                 f"DAgger state format {state.get('format')!r}, expected {STATE_FORMAT}"
             )
-        if DaggerConfig.from_dict(state["config"]) != self.config:
+        if not RunSpec.model_validate(state["config"]).same_run(self.config):
             raise ValueError("the saved DAgger state belongs to a run with different settings")
         demos_used = [int(n) for n in state["demos_used"]]
         if len(demos_used) != len(self.config.tiers):
@@ -573,20 +437,16 @@ class HierarchicalDAgger:
         cls, state: Mapping[str, Any], policy: Policy, dataset: LabelledDataset
     ) -> HierarchicalDAgger:
         """A loop rebuilt from state_dict() with its saved policy and dataset."""
-        loop = cls(DaggerConfig.from_dict(state["config"]), policy, dataset)
+        loop = cls(RunSpec.model_validate(state["config"]), policy, dataset)
         loop.load_state_dict(state)
         return loop
 
 
-def _rollout_seed(seed: int, global_round: int, index: int) -> int:
-    return int(np.random.SeedSequence([seed, global_round, index]).generate_state(1)[0])
-
-
 def _stack_round(
     plan: RoundPlan, rollouts: Sequence[Rollout], labels_per_rollout: Sequence[np.ndarray]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One round's frames, labels, policy controls, roll-out ids and steps, stacked."""
-    frames, labels, own, ids, ts = [], [], [], [], []
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One round's frames, robot states, labels, policy controls, roll-out ids and steps."""
+    frames, states, labels, own, ids, ts = [], [], [], [], [], []
     for spec, done, given in zip(plan.rollouts, rollouts, labels_per_rollout, strict=True):
         n = len(done)
         if n < 1:
@@ -594,12 +454,14 @@ def _stack_round(
         if done.policy_controls.shape != (n, 4):
             raise ValueError(f"roll-out {spec.rollout_id} needs one policy control per frame")
         frames.append(done.frames)
+        states.append(np.asarray(done.states, dtype=np.float64).reshape(n, 4))
         labels.append(check_labels(given, n, f"labels of roll-out {spec.rollout_id}"))
         own.append(np.asarray(done.policy_controls, dtype=np.float64))
         ids.append(np.full(n, spec.rollout_id, dtype=np.int64))
         ts.append(np.arange(n, dtype=np.int64))
     return (
         np.concatenate(frames),
+        np.concatenate(states),
         np.concatenate(labels),
         np.concatenate(own),
         np.concatenate(ids),
@@ -611,8 +473,8 @@ def _stack_round(
 
 
 def run_offline(
-    config: DaggerConfig,
-    supervisors_by_tier: Mapping[str, Controller],
+    config: RunSpec,
+    supervisors_by_tier: Mapping[str, Controller] | None = None,
     *,
     policy: Policy | None = None,
     dataset: LabelledDataset | None = None,
@@ -623,12 +485,16 @@ def run_offline(
 
     Each round's tier rides along in the roll-outs and labels every visited state there and then;
     everything else is plan_round/complete_round, as the worker runs it. `on_round(loop, record)`
-    is called after every round (to save the history as it grows, say).
+    is called after every round (to save the history as it grows, say). Without
+    `supervisors_by_tier`, each tier is the run's own (RunSpec.supervisor); `policy` None is the
+    run's untrained policy.
     """
-    missing = [t.tier for t in config.tiers if t.tier not in supervisors_by_tier]
+    if supervisors_by_tier is None:
+        supervisors_by_tier = {t.tier.value: config.supervisor(t.tier.value) for t in config.tiers}
+    missing = [t.tier.value for t in config.tiers if t.tier not in supervisors_by_tier]
     if missing:
         raise ValueError(f"no supervisor given for tier {missing[0]!r}")
-    loop = HierarchicalDAgger(config, policy if policy is not None else Policy(), dataset)
+    loop = HierarchicalDAgger(config, policy, dataset)
     while (plan := loop.plan_round()) is not None:
         supervisor = supervisors_by_tier[plan.tier]
         controller = PolicyController(loop.policy)

@@ -82,6 +82,78 @@ def test_invalid_runs_are_422(world, change):
     assert "detail" in r.json()
 
 
+def detail_fields(response) -> set[str]:
+    """The fields a 422 names (FastAPI's detail: [{"loc": ["body", field, ...], ...}])."""
+    return {str(e["loc"][1]) for e in response.json()["detail"] if len(e["loc"]) > 1}
+
+
+def test_a_run_that_could_not_run_is_422_naming_every_bad_field_at_once(world):
+    body = {
+        **DEMO,  # crowd and expert tiers: people cannot drive a roll-out, so β must be 0
+        "beta": 0.5,
+        "optimizer": "bogus",
+        "iterations": -3,
+        "max_rounds_per_tier": 0,
+        "seed": 2**32,
+        "clutter": [5, 2],
+    }
+    r = world.client.post("/api/v1/runs", json=body, headers=world.user("admin"))
+    assert r.status_code == 422, r.text
+    assert detail_fields(r) == {
+        "beta",
+        "optimizer",
+        "iterations",
+        "max_rounds_per_tier",
+        "seed",
+        "clutter",
+    }
+    assert "people" in json.dumps(r.json())
+    # The same settings under `options` (where training settings used to go) are refused alike.
+    r = world.client.post(
+        "/api/v1/runs",
+        json={**DEMO, "options": {"optimizer": "bogus", "iterations": -3, "epochs": 0}},
+        headers=world.user("admin"),
+    )
+    assert r.status_code == 422, r.text
+    assert detail_fields(r) == {"optimizer", "iterations", "epochs"}
+    with world.db.session(write=False) as session:
+        from backend.db.runs import list_runs
+
+        assert list_runs(session) == []
+
+
+def test_training_settings_are_fields_stored_with_the_specs_defaults(world):
+    from backend.learning.spec import RunSpec
+
+    admin = world.user("admin")
+    body = {**DEMO, "network": "paper", "epochs": 5, "optimizer": "sgd", "warm_start": False}
+    r = world.client.post("/api/v1/runs", json=body, headers=admin)
+    assert r.status_code == 201, r.text
+    run = r.json()
+    stored = run["options"]
+    assert (stored["network"], stored["epochs"], stored["optimizer"], stored["warm_start"]) == (
+        "paper",
+        5.0,
+        "sgd",
+        False,
+    )
+    # Everything not given is the one spec's default, stored with the run.
+    defaults = RunSpec(name="x", tiers=[{"tier": "crowd", "demos": 1}])
+    assert stored["batch_size"] == defaults.batch_size
+    assert stored["learning_rate"] == defaults.learning_rate
+    # The old place still works, and the largest seed of the unsigned range is a seed.
+    r = world.client.post(
+        "/api/v1/runs",
+        json={**DEMO, "seed": 2**32 - 1, "options": {"epochs": 2, "eval_configs": 3}},
+        headers=admin,
+    )
+    assert r.status_code == 201, r.text
+    assert r.json()["seed"] == 2**32 - 1
+    assert (r.json()["options"]["epochs"], r.json()["options"]["eval_configs"]) == (2.0, 3)
+    got = world.client.get(f"/api/v1/runs/{r.json()['id']}", headers=admin).json()
+    assert got["seed"] == 2**32 - 1
+
+
 @pytest.mark.parametrize("role", ["crowd", "expert"])
 def test_people_may_read_runs_but_only_admins_create_them_or_see_money(world, role):
     admin, person = world.user("admin"), world.user(role)

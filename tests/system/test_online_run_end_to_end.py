@@ -36,9 +36,9 @@ RUN = {
     "rollouts_per_round": 2,
     "max_rounds_per_tier": 3,
     "seed": 3,
-    "options": {
-        "architecture": {"conv_channels": 2, "hidden": 16, "stride": 8},
-        "iterations": 3,
+    "options": {  # training settings are fields; `options` is still accepted for them
+        "min_iterations": 3,
+        "max_iterations": 3,
         "batch_size": 32,
         "eval_configs": 2,
         "clutter": [0, 3],

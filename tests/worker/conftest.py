@@ -24,10 +24,10 @@ PG_ADMIN_URL = os.environ.get("LADDER_TEST_PG_ADMIN", "postgresql://postgres@127
 _counter = itertools.count()
 
 # A run small enough to go from start to done in seconds: two analytical demonstrations in one
-# round, a tiny network, two training iterations, one test configuration per evaluation.
-TINY_OPTIONS = {
-    "architecture": {"conv_channels": 2, "hidden": 8, "stride": 8},
-    "iterations": 2,
+# round, two training iterations a round, one test configuration per evaluation.
+TINY_SETTINGS = {
+    "min_iterations": 2,
+    "max_iterations": 2,
     "batch_size": 16,
     "eval_configs": 1,
     "clutter": [0, 2],
@@ -132,7 +132,7 @@ def make_run(db: Database) -> Callable[..., int]:
             "rollouts_per_round": 2,
             "epsilon": 0.0,
             "max_rounds_per_tier": 2,
-            "options": dict(TINY_OPTIONS),
+            **TINY_SETTINGS,
         }
         body.update(fields)
         with db.session() as session:

@@ -130,11 +130,35 @@ def test_a_failing_job_is_retried_with_backoff_then_dead_and_its_run_failed(
         assert f"flaky job {job_id} dead after 3 attempt(s)" in run.error
 
 
-def test_a_value_error_is_a_decision_it_fails_the_job_and_run_at_once(db, make_worker, make_run):
+def test_a_bug_in_a_handler_is_retried_with_its_traceback_in_the_jobs_record(
+    db, make_worker, make_run
+):
+    # A ValueError from deep in a handler (a shape error, a bad seed) is a bug, not a decision.
+    run_id = make_run()
+
+    def shapes_disagree(ctx: JobContext) -> None:
+        import numpy as np
+
+        np.zeros((3, 4)) @ np.zeros((5, 4))
+
+    worker = make_worker(handlers={"buggy": shapes_disagree}, sweep=no_sweep)
+    job_id = enqueue(db, "buggy", run_id=run_id)
+    worker.run_once()
+    retried = job(db, job_id)
+    assert (retried.status, retried.attempts) == ("queued", 1)
+    assert "Traceback (most recent call last)" in retried.last_error
+    assert "in shapes_disagree" in retried.last_error and "ValueError" in retried.last_error
+    with db.session(write=False) as session:
+        assert get_run(session, run_id).status == "pending"
+
+
+def test_only_the_run_specifications_own_errors_are_final(db, make_worker, make_run):
+    from backend.learning.spec import InvalidRunSpec
+
     run_id = make_run()
 
     def refuse(ctx: JobContext) -> None:
-        raise ValueError("options.eval_configs must be an integer 1-20, got 0")
+        raise InvalidRunSpec("run has a bad setting: eval_configs must be 1-20, got 0")
 
     worker = make_worker(handlers={"refuse": refuse}, sweep=no_sweep)
     job_id = enqueue(db, "refuse", run_id=run_id)

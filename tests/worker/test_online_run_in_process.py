@@ -108,10 +108,18 @@ def test_a_budget_trims_the_last_round_and_finishes_the_run(db, make_worker, mak
         assert [e.policy_version for e in scores_for_run(session, run_id)] == [0, 1, 2]
 
 
-def test_a_run_with_a_bad_setting_fails_with_a_message_naming_it(db, make_worker, make_run):
-    run_id = make_run(options={"architecture": {"stride": 0}})
+def test_a_stored_run_whose_settings_no_longer_validate_fails_naming_the_setting(
+    db, make_worker, make_run
+):
+    # POST /runs validates every setting; a run stored by an older version may not.
+    run_id = make_run()
+    with db.session() as session:
+        run = get_run(session, run_id)
+        run.options = {**run.options, "batch_size": 0}
     make_worker().run(idle_exit_seconds=0.5)
     with db.session(write=False) as session:
         run = get_run(session, run_id)
         assert run.status == "failed"
-        assert "stride" in run.error
+        assert "batch_size" in run.error
+        start = session.scalars(select(Job).where(Job.kind == "start_run")).one()
+        assert (start.status, start.attempts) == ("failed", 1)  # final: not retried

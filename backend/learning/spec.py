@@ -1,0 +1,367 @@
+"""One run specification: every setting of a hierarchical-DAgger run, typed and validated once.
+
+`RunSpec` is at once the `POST /api/v1/runs` body, the run's stored settings (backend.db.runs),
+the configuration `HierarchicalDAgger` runs with (offline and in the worker) and, generated from
+its fields, the `ladder train` flags (backend.cli.train). Its defaults are the only defaults:
+offline and online runs train alike unless told otherwise. A spec that validates can run, so
+what the worker meets later is a bug (retried), never a bad setting.
+
+Settings that used to travel in `options` are first-class fields; an `options` object is still
+accepted for compatibility and its keys are validated as the fields they name.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import TYPE_CHECKING, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+from backend.learning.policy import Network, build_policy
+from backend.sim.scenes import TEST_SET
+from backend.sim.seeds import MAX_SEED
+from backend.sim.shapes import SHAPE_SETS
+from backend.supervisors.agreement import EPSILON_TILDE
+from backend.supervisors.tiers import COST_PER_DEMO, HUMAN_TIERS, PROGRAMMATIC_TIERS, TIERS
+
+if TYPE_CHECKING:
+    from backend.learning.policy import Policy
+    from backend.learning.training import TrainingConfig
+    from backend.supervisors.base import Supervisor
+
+
+class Tier(StrEnum):
+    analytical = "analytical"
+    sim_crowd = "sim_crowd"
+    sim_expert = "sim_expert"
+    crowd = "crowd"
+    expert = "expert"
+
+
+class Strategy(StrEnum):
+    """How hierarchical DAgger switches tiers (DESIGN.md §3)."""
+
+    aggregate = "aggregate"
+    transfer = "transfer"
+    transfer_agree = "transfer_agree"
+
+
+class Optimizer(StrEnum):
+    adam = "adam"
+    sgd = "sgd"  # momentum SGD, the paper's
+
+
+ShapeSet = StrEnum("ShapeSet", {name: name for name in SHAPE_SETS})  # type: ignore[misc]
+assert [t.value for t in Tier] == list(TIERS)
+
+# Settings a run may change while it goes on (an admin's PATCH of the budget).
+MUTABLE_FIELDS: frozenset[str] = frozenset({"budget"})
+MAX_CLUTTER = 16
+
+
+class InvalidRunSpec(ValueError):
+    """A run's settings do not validate: final, retrying cannot help (unlike a bug in a job)."""
+
+
+class TierSetting(BaseModel):
+    """One level of the hierarchy: a tier, its cap on demonstrations, its cost per demonstration."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    tier: Tier
+    demos: int = Field(ge=1, le=1_000_000, description="cap on this tier's demonstrations")
+    cost_per_demo: float | None = Field(
+        default=None,
+        ge=0,
+        le=1e9,
+        allow_inf_nan=False,
+        description="overrides the tier's default cost per demonstration for this run",
+    )
+
+    @property
+    def cost(self) -> float:
+        """Cost of one demonstration (a roll-out labelled in full) of this tier."""
+        return COST_PER_DEMO[self.tier] if self.cost_per_demo is None else self.cost_per_demo
+
+
+class RunSpec(BaseModel):
+    """A run's settings. Missing optional settings take these defaults (the only defaults)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # -- the run and its hierarchy ---------------------------------------------------------------
+    name: str = Field(
+        min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]+$", description="the run's name"
+    )
+    tiers: list[TierSetting] = Field(
+        min_length=1,
+        max_length=len(TIERS),
+        description="the hierarchy, cheapest first, each tier at most once",
+    )
+    strategy: Strategy = Field(
+        default=Strategy.transfer_agree, description="how the dataset changes on moving up a tier"
+    )
+    epsilon: float = Field(
+        default=0.05,
+        ge=0,
+        le=1e6,
+        allow_inf_nan=False,
+        description="move up a tier once the round's loss against it is <= this",
+    )
+    eps_agree: float = Field(
+        default=EPSILON_TILDE,
+        ge=0,
+        le=1e6,
+        allow_inf_nan=False,
+        description="transfer_agree's ε̃: the new tier agrees with the policy within this",
+    )
+    max_rounds_per_tier: int = Field(default=10, ge=1, le=10_000, description="K: rounds a tier")
+    rollouts_per_round: int = Field(
+        default=10, ge=1, le=10_000, description="roll-outs (demonstrations) a round"
+    )
+    beta: float = Field(
+        default=0.0,
+        ge=0,
+        le=1,
+        allow_inf_nan=False,
+        description="per-step probability of executing the supervisor's control in a roll-out",
+    )
+    first_round_beta: float | None = Field(
+        default=None,
+        ge=0,
+        le=1,
+        allow_inf_nan=False,
+        description="β of the run's first round (none: 1 for a programmatic first tier, "
+        "which then demonstrates, 0 for people)",
+    )
+    seed: int = Field(
+        default=0,
+        ge=0,
+        le=MAX_SEED,
+        description="seeds the configurations, the tiers' noise, the initial weights, training",
+    )
+    budget: float | None = Field(
+        default=None,
+        ge=0,
+        le=1e12,
+        allow_inf_nan=False,
+        description="total cost the run may spend (none: no limit)",
+    )
+    shapes: ShapeSet = Field(  # type: ignore[valid-type]
+        default=ShapeSet("train"),
+        description="roll-out configurations are built from this shape set",
+    )
+    clutter: tuple[int, int] = Field(
+        default=(0, 8), description="clutter objects per roll-out configuration: lo-hi"
+    )
+
+    # -- the policy and its training ---------------------------------------------------------------
+    network: Network = Field(default=Network.KEYPOINT, description="the policy's network")
+    epochs: float = Field(
+        default=30.0,
+        gt=0,
+        le=1e6,
+        allow_inf_nan=False,
+        description="passes over the dataset a round's training makes, within min/max_iterations",
+    )
+    min_iterations: int = Field(
+        default=200, ge=1, le=10_000_000, description="training iterations a round, at least"
+    )
+    max_iterations: int = Field(
+        default=1500, ge=1, le=10_000_000, description="training iterations a round, at most"
+    )
+    batch_size: int = Field(default=64, ge=1, le=100_000, description="training batch")
+    optimizer: Optimizer = Field(default=Optimizer.adam, description="the training optimizer")
+    learning_rate: float | None = Field(
+        default=1e-3,
+        gt=0,
+        le=10,
+        allow_inf_nan=False,
+        description="learning rate (none: the optimizer's default)",
+    )
+    momentum: float = Field(default=0.9, ge=0, lt=1, description="momentum (sgd only)")
+    weight_decay: float = Field(
+        default=0.0, ge=0, le=1e3, allow_inf_nan=False, description="L2 weight decay"
+    )
+    rotation_weight: float = Field(
+        default=1.0,
+        ge=0,
+        le=1e6,
+        allow_inf_nan=False,
+        description="weight of the rotation component in the loss",
+    )
+    hold_weight: float = Field(
+        default=1.0,
+        ge=0,
+        le=1e6,
+        allow_inf_nan=False,
+        description="weight of frames labelled all-zero (hold) in the loss",
+    )
+    warm_start: bool = Field(
+        default=True,
+        description="each round continues from the current weights (else from a fresh init)",
+    )
+
+    # -- online runs -------------------------------------------------------------------------------
+    eval_configs: int = Field(
+        default=len(TEST_SET),
+        ge=1,
+        le=len(TEST_SET),
+        description="test-set configurations each policy version is scored on",
+    )
+    supervisors: dict[Tier, dict[str, Any]] = Field(
+        default_factory=dict,
+        description="constructor settings per programmatic tier, e.g. "
+        '{"sim_expert": {"samples": 4}}',
+    )
+
+    # -- validation across fields (each names its field) -----------------------------------------
+
+    @model_validator(mode="before")
+    @classmethod
+    def _options_are_fields(cls, data: Any) -> Any:
+        """`options` (the old place of training settings): each key is validated as its field."""
+        if not isinstance(data, dict) or "options" not in data:
+            return data
+        data = dict(data)
+        options = data.pop("options")
+        if options is None:
+            return data
+        if not isinstance(options, dict):
+            raise ValueError("options must be an object of run settings")
+        for key, value in options.items():
+            # An unknown key is reported with the other errors, by name, as extra input.
+            if key in data:
+                raise ValueError(f"{key} is given twice, as a field and in options")
+            data[key] = value
+        return data
+
+    @field_validator("tiers")
+    @classmethod
+    def _distinct_tiers(cls, tiers: list[TierSetting]) -> list[TierSetting]:
+        names = [t.tier.value for t in tiers]
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:
+            raise ValueError(f"each tier may appear once in a hierarchy; repeated: {repeated}")
+        return tiers
+
+    @field_validator("beta")
+    @classmethod
+    def _beta_needs_a_programmatic_hierarchy(cls, beta: float, info: ValidationInfo) -> float:
+        people = [t.tier.value for t in info.data.get("tiers", ()) if t.tier in HUMAN_TIERS]
+        if beta > 0 and people:
+            raise ValueError(
+                f"beta > 0 executes the supervisor's controls during roll-outs, which tier "
+                f"{people[0]!r} (people, labelling later) cannot do; use beta = 0"
+            )
+        return beta
+
+    @field_validator("first_round_beta")
+    @classmethod
+    def _first_beta_needs_a_programmatic_first_tier(
+        cls, beta: float | None, info: ValidationInfo
+    ) -> float | None:
+        tiers = info.data.get("tiers") or ()
+        if tiers and tiers[0].tier in HUMAN_TIERS and (beta or 0.0) > 0:
+            raise ValueError(
+                f"first_round_beta > 0 needs a programmatic first tier, not {tiers[0].tier.value!r}"
+            )
+        return beta
+
+    @field_validator("clutter")
+    @classmethod
+    def _clutter_range(cls, clutter: tuple[int, int]) -> tuple[int, int]:
+        lo, hi = clutter
+        if not 0 <= lo <= hi <= MAX_CLUTTER:
+            raise ValueError(
+                f"clutter must be lo-hi with 0 <= lo <= hi <= {MAX_CLUTTER}, got {lo}-{hi}"
+            )
+        return clutter
+
+    @field_validator("max_iterations")
+    @classmethod
+    def _iteration_bounds(cls, most: int, info: ValidationInfo) -> int:
+        least = info.data.get("min_iterations")
+        if least is not None and most < least:
+            raise ValueError(f"max_iterations ({most}) must be >= min_iterations ({least})")
+        return most
+
+    @field_validator("supervisors")
+    @classmethod
+    def _supervisors_can_be_built(
+        cls, settings: dict[Tier, dict[str, Any]]
+    ) -> dict[Tier, dict[str, Any]]:
+        from backend.supervisors.registry import make_supervisor
+
+        for tier, kwargs in settings.items():
+            if tier not in PROGRAMMATIC_TIERS:
+                raise ValueError(f"{tier.value!r} is labelled by people, it has no settings here")
+            make_supervisor(tier.value, **kwargs)  # ValueError naming a bad setting
+        return settings
+
+    # -- what the run is made of ---------------------------------------------------------------
+
+    @property
+    def initial_beta(self) -> float:
+        """β of the run's very first round. DAgger's first iteration is the supervisor's own
+        demonstrations (Ross et al. 2011: β_1 = 1): the untrained policy's roll-outs teach
+        little; people cannot drive, so a human first tier starts at 0."""
+        if self.first_round_beta is not None:
+            return self.first_round_beta
+        return 0.0 if self.tiers[0].tier in HUMAN_TIERS else 1.0
+
+    def training(self, seed: int) -> TrainingConfig:
+        """How a round retrains the policy, seeded for that round."""
+        from backend.learning.training import TrainingConfig
+
+        # Iterations follow the dataset's size (TrainingConfig.iterations_for); warm_start is
+        # the loop's (HierarchicalDAgger re-initialises the policy before a cold round).
+        return TrainingConfig(
+            epochs=self.epochs,
+            min_iterations=self.min_iterations,
+            max_iterations=self.max_iterations,
+            batch_size=self.batch_size,
+            optimizer=self.optimizer.value,
+            lr=self.learning_rate,
+            momentum=self.momentum,
+            weight_decay=self.weight_decay,
+            rotation_weight=self.rotation_weight,
+            hold_weight=self.hold_weight,
+            seed=seed,
+            progress=False,
+        )
+
+    def initial_policy(self) -> Policy:
+        """The run's untrained policy (version 0): its network, initialised from the run's seed
+        without disturbing the caller's torch generator."""
+
+        return seeded_policy(self.network, self.seed)
+
+    def supervisor(self, tier: str, seed: int | None = None) -> Supervisor:
+        """A fresh supervisor of a programmatic tier with this run's settings for it, reseeded
+        with `seed` (a roll-out's) where it keeps per-episode noise."""
+        from backend.supervisors.registry import make_supervisor
+
+        supervisor = make_supervisor(tier, **self.supervisors.get(Tier(tier), {}))
+        if seed is not None and hasattr(supervisor, "reset"):
+            supervisor.reset(seed=seed)
+        return supervisor
+
+    def same_run(self, other: RunSpec) -> bool:
+        """Whether `other` is this run's spec, up to what a run may change as it goes."""
+        return self.model_dump(exclude=set(MUTABLE_FIELDS)) == other.model_dump(
+            exclude=set(MUTABLE_FIELDS)
+        )
+
+
+def seeded_policy(network: Any, seed: int) -> Policy:
+    """build_policy(network) (a preset or an architecture) initialised from `seed`, leaving the
+    caller's torch generator as it was."""
+    import torch
+
+    state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        return build_policy(network)
+    finally:
+        torch.random.set_rng_state(state)
