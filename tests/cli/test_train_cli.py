@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from backend.cli import main
-from backend.learning.policy import Policy, PolicyArchitecture
+from backend.learning.policy import PaperArchitecture, Policy, build_policy
+from backend.learning.spec import RunSpec
 from backend.supervisors.tiers import COST_PER_DEMO
 
 HISTORY_KEYS = {"tier", "round", "demos", "labels", "loss", "cumulative_cost", "policy_version"}
-TINY = "conv_channels=2,kernel=11,hidden=16,stride=8"
 
 
 def test_a_tiny_run_writes_the_policy_and_its_history(tmp_path):
@@ -33,7 +33,9 @@ def test_a_tiny_run_writes_the_policy_and_its_history(tmp_path):
         "0",
         "--rollouts-per-round",
         "1",
-        "--iterations",
+        "--min-iterations",
+        "2",
+        "--max-iterations",
         "2",
         "--batch-size",
         "16",
@@ -41,8 +43,7 @@ def test_a_tiny_run_writes_the_policy_and_its_history(tmp_path):
         "0-2",
         "--seed",
         "3",
-        "--architecture",
-        TINY,
+        "--no-warm-start",
         "--out",
         str(out),
     ]
@@ -63,11 +64,29 @@ def test_a_tiny_run_writes_the_policy_and_its_history(tmp_path):
     assert policy.version == 3
     assert "[sim_crowd round 1]" in done.stderr  # progress goes to stderr
     assert done.stdout == ""
+    # The flags are the run specification's fields; what was not given is its default, the
+    # same an online run gets from POST /runs.
+    spec = RunSpec.model_validate(history["spec"])
+    assert (spec.seed, spec.min_iterations, spec.warm_start, spec.name) == (3, 2, False, "run")
+    defaults = RunSpec(name="run", tiers=[{"tier": "analytical", "demos": 1}])
+    for name in ("network", "optimizer", "learning_rate", "epochs", "momentum", "hold_weight"):
+        assert getattr(spec, name) == getattr(defaults, name)
+
+
+def test_every_run_setting_is_a_flag_with_the_specs_default_in_its_help(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    shown = capsys.readouterr().out
+    for name in RunSpec.model_fields:
+        if name != "eval_configs":  # the worker's evaluation only
+            assert "--" + name.replace("_", "-") in shown, name
+    assert "--optimizer {adam,sgd}" in shown and "--network {keypoint,paper}" in shown
+    assert "(default: adam)" in shown and "(default: 0.001)" in shown
 
 
 def test_ladder_sim_evaluate_scores_a_trained_policy(tmp_path, capsys):
     torch.manual_seed(0)
-    Policy(PolicyArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)).save(
+    build_policy(PaperArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)).save(
         tmp_path / "policy.pt", version=4
     )
     for target in (tmp_path / "policy.pt", tmp_path):  # the file, or the folder train wrote
@@ -84,15 +103,20 @@ def test_ladder_sim_evaluate_scores_a_trained_policy(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("flags", "message"),
     [
-        (["--tiers", "foo:3"], "unknown tier 'foo'"),
-        (["--tiers", "analytical:-1"], "demos of tier 'analytical' must be a positive integer"),
+        (["--tiers", "foo:3"], "--tiers[0].tier: Input should be 'analytical'"),
+        (["--tiers", "analytical:-1"], "--tiers[0].demos: Input should be greater than or equal"),
         (["--tiers", "analytical"], "expected tier:demos"),
-        (["--tiers", "analytical:x"], "must be an integer"),
+        (["--tiers", "analytical:x"], "--tiers[0].demos: Input should be a valid integer"),
         (["--tiers", "crowd:3"], "labelled by people"),
-        (["--tiers", "analytical:3", "--strategy", "greedy"], "unknown strategy 'greedy'"),
-        (["--tiers", "analytical:3", "--epsilon", "-0.5"], "epsilon must be"),
+        (["--tiers", "analytical:3", "--strategy", "greedy"], "--strategy: Input should be"),
+        (["--tiers", "analytical:3", "--epsilon", "-0.5"], "--epsilon: Input should be"),
         (["--tiers", "analytical:3", "--clutter", "5-2"], "--clutter"),
-        (["--tiers", "analytical:3", "--architecture", "hidden=0"], "hidden"),
+        (["--tiers", "analytical:3", "--optimizer", "bogus"], "--optimizer: Input should be"),
+        (["--tiers", "analytical:3", "--beta", "1.5"], "--beta"),
+        (["--tiers", "analytical:3", "--seed", str(2**32)], "--seed"),
+        (["--tiers", "analytical:3", "--min-iterations", "9", "--max-iterations", "3"], "max_it"),
+        (["--tiers", "analytical:3", "--network", "resnet"], "--network"),
+        (["--tiers", "analytical:3", "--supervisors", "{"], "expected JSON"),
     ],
 )
 def test_bad_settings_give_one_line_and_exit_status_2(tmp_path, capsys, flags, message):
@@ -104,11 +128,10 @@ def test_bad_settings_give_one_line_and_exit_status_2(tmp_path, capsys, flags, m
     assert not (tmp_path / "run" / "policy.pt").exists()
 
 
-def test_adams_default_rate_shrinks_with_fc1_fan_in_and_sgd_keeps_the_configs():
-    from backend.cli.train import default_learning_rate
-
-    assert default_learning_rate("sgd", 288_000) is None
-    small = default_learning_rate("adam", 9_000)  # a stride-4 network: the measured 0.001
-    paper = default_learning_rate("adam", 288_000)  # the paper's 240x240x5 features
-    assert small == pytest.approx(0.001)
-    assert paper == pytest.approx(0.001 * 18_000 / 288_000)
+def test_every_bad_setting_is_named_at_once(tmp_path, capsys):
+    flags = ["--tiers", "analytical:0", "--beta", "2", "--optimizer", "bogus", "--epochs", "-3"]
+    assert main(["train", *flags, "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    for flag in ("--tiers[0].demos", "--beta", "--optimizer", "--epochs"):
+        assert flag in err

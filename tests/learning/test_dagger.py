@@ -8,19 +8,20 @@ import json
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
 from backend.learning.dagger import (
     CONVERGED,
     DEMOS_EXHAUSTED,
     MAX_ROUNDS,
-    DaggerConfig,
     HierarchicalDAgger,
     RoundPlan,
     run_offline,
 )
 from backend.learning.dataset import LabelledDataset
-from backend.learning.policy import Policy, PolicyArchitecture, PolicyController
+from backend.learning.policy import PaperArchitecture, Policy, PolicyController, build_policy
 from backend.learning.rollouts import label_rollout, rollout
+from backend.learning.spec import RunSpec
 from backend.sim.limits import STEP_BOUNDS, T
 from backend.sim.scenes import TEST_SET
 from backend.supervisors.analytical import AnalyticalSupervisor
@@ -28,7 +29,7 @@ from backend.supervisors.sim_crowd import SimCrowdSupervisor
 from backend.supervisors.tiers import COST_PER_DEMO
 
 # A small network so that rounds train in well under a second; the loop is the same.
-TINY = PolicyArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)
+TINY = PaperArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)
 HISTORY_KEYS = {"tier", "round", "demos", "labels", "loss", "cumulative_cost", "policy_version"}
 
 
@@ -43,23 +44,32 @@ def one_torch_thread():
 
 def tiny_policy(seed: int = 0) -> Policy:
     torch.manual_seed(seed)
-    return Policy(TINY)
+    return build_policy(TINY)
 
 
-def config(**overrides) -> DaggerConfig:
+def config(**overrides) -> RunSpec:
+    """A small run; tiers as (tier, demos[, cost_per_demo]) for brevity."""
     settings = {
+        "name": "test",
         "tiers": [("analytical", 4), ("crowd", 4)],
         "strategy": "aggregate",
         "epsilon": 0.0,
-        "max_rounds": 10,
+        "max_rounds_per_tier": 10,
         "rollouts_per_round": 1,
-        "iterations": 2,
+        "min_iterations": 2,
+        "max_iterations": 2,
         "batch_size": 16,
         "seed": 0,
         "clutter": (0, 2),
     }
     settings.update(overrides)
-    return DaggerConfig(**settings)
+    settings["tiers"] = [
+        dict(zip(("tier", "demos", "cost_per_demo"), t, strict=False))
+        if isinstance(t, tuple)
+        else t
+        for t in settings["tiers"]
+    ]
+    return RunSpec(**settings)
 
 
 def crowd_labels(done) -> np.ndarray:
@@ -109,7 +119,7 @@ def test_a_tier_whose_loss_is_within_epsilon_hands_over_after_one_round():
 
 def test_a_tier_that_never_reaches_epsilon_hands_over_after_k_rounds():
     loop = HierarchicalDAgger(
-        config(tiers=[("analytical", 50), ("crowd", 50)], max_rounds=2),
+        config(tiers=[("analytical", 50), ("crowd", 50)], max_rounds_per_tier=2),
         tiny_policy(),
     )
     records = drive(loop)
@@ -182,48 +192,86 @@ def test_costs_add_up_to_demos_times_cost_per_demo():
 
 
 @pytest.mark.parametrize(
-    ("overrides", "message"),
+    ("overrides", "field"),
     [
-        ({"tiers": [("foo", 3)]}, "unknown tier 'foo'"),
-        ({"tiers": [("analytical", -1)]}, "demos for tier 'analytical'"),
-        ({"tiers": [("analytical", 0)]}, "demos for tier 'analytical'"),
-        ({"tiers": []}, "at least one tier"),
-        ({"tiers": [("analytical", 2), ("analytical", 2)]}, "more than once"),
-        ({"strategy": "greedy"}, "unknown strategy 'greedy'"),
+        ({"tiers": [("foo", 3)]}, "tiers"),
+        ({"tiers": [("analytical", -1)]}, "tiers"),
+        ({"tiers": [("analytical", 0)]}, "tiers"),
+        ({"tiers": []}, "tiers"),
+        ({"tiers": [("analytical", 2), ("analytical", 2)]}, "tiers"),
+        ({"strategy": "greedy"}, "strategy"),
         ({"epsilon": -0.1}, "epsilon"),
         ({"epsilon": float("nan")}, "epsilon"),
         ({"eps_agree": -1.0}, "eps_agree"),
-        ({"max_rounds": 0}, "max_rounds"),
+        ({"max_rounds_per_tier": 0}, "max_rounds_per_tier"),
         ({"rollouts_per_round": 0}, "rollouts_per_round"),
         ({"beta": 1.5}, "beta"),
-        ({"beta": 0.5}, "tier 'crowd'"),  # people cannot drive the robot during a roll-out
+        ({"beta": 0.5}, "beta"),  # people cannot drive the robot during a roll-out
         ({"clutter": (3, 1)}, "clutter"),
-        ({"shapes": "odd"}, "shape set"),
-        ({"tiers": [("analytical", 2, -1.0)]}, "cost_per_demo"),
+        ({"shapes": "odd"}, "shapes"),
+        ({"tiers": [("analytical", 2, -1.0)]}, "tiers"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 2**32}, "seed"),
+        ({"min_iterations": 5, "max_iterations": 4}, "max_iterations"),
+        ({"optimizer": "bogus"}, "optimizer"),
+        ({"network": "resnet"}, "network"),
+        ({"supervisors": {"sim_expert": {"samples": 0}}}, "supervisors"),
+        ({"supervisors": {"crowd": {}}}, "supervisors"),
+        ({"iterations": 3}, "iterations"),  # not a setting: training runs for epochs
     ],
 )
-def test_bad_settings_are_refused_naming_the_problem(overrides, message):
-    with pytest.raises(ValueError, match=message):
+def test_bad_settings_are_refused_naming_the_field(overrides, field):
+    with pytest.raises(ValidationError) as refused:
         config(**overrides)
+    assert field in {str(e["loc"][0]) for e in refused.value.errors() if e["loc"]}
 
 
 def test_settings_round_trip_through_json_and_accept_the_api_run_body():
     cfg = config(tiers=[("analytical", 4), ("crowd", 3, 0.2)], strategy="transfer_agree")
-    assert DaggerConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert RunSpec.model_validate(json.loads(cfg.model_dump_json())) == cfg
     body = {
+        "name": "demo",
         "tiers": [{"tier": "analytical", "demos": 100}, {"tier": "crowd", "demos": 60}],
         "strategy": "transfer_agree",
         "epsilon": 0.05,
         "rollouts_per_round": 10,
         "seed": 0,
     }
-    from_api = DaggerConfig.from_dict(body)
+    from_api = RunSpec.model_validate(body)
     assert [(t.tier, t.demos, t.cost) for t in from_api.tiers] == [
         ("analytical", 100, COST_PER_DEMO["analytical"]),
         ("crowd", 60, COST_PER_DEMO["crowd"]),
     ]
-    with pytest.raises(ValueError, match="unknown DAgger settings: colour"):
-        DaggerConfig.from_dict({**body, "colour": "red"})
+    with pytest.raises(ValidationError, match="colour"):
+        RunSpec.model_validate({**body, "colour": "red"})
+
+
+def test_a_budget_trims_the_last_round_and_finishes_the_run_offline(capsys):
+    # 0.01 per analytical demonstration: two in round 1, then only one more is affordable.
+    policy, history = run_offline(
+        config(
+            tiers=[("analytical", 10)], rollouts_per_round=2, budget=0.03, max_rounds_per_tier=5
+        ),
+        {"analytical": AnalyticalSupervisor()},
+        policy=tiny_policy(),
+        progress=False,
+    )
+    assert [r.demos for r in history] == [2, 1]
+    assert history[-1].cumulative_cost == pytest.approx(0.03)
+
+
+def test_plans_cut_to_a_budget_complete_and_seeds_are_in_the_unsigned_range():
+    loop = HierarchicalDAgger(config(tiers=[("analytical", 10)], rollouts_per_round=4, budget=0.02))
+    plan = loop.plan_round(spent=0.0)  # what a driver's ledger says
+    assert plan.demos == 2
+    assert all(0 <= s.seed < 2**32 for s in plan.rollouts)
+    analytical = AnalyticalSupervisor()
+    done = [
+        rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
+        for s in plan.rollouts
+    ]
+    loop.complete_round(plan, done, [r.supervisor_controls for r in done])
+    assert loop.plan_round(spent=0.02) is None and loop.state_dict()["stopped"] == "budget"
 
 
 # --- a driver that waits, persists and resumes ------------------------------------------------

@@ -13,13 +13,14 @@ import pytest
 import torch
 
 from backend.learning import preprocess
-from backend.learning.dagger import DaggerConfig, HierarchicalDAgger
-from backend.learning.policy import Policy, PolicyArchitecture, PolicyController
+from backend.learning.dagger import HierarchicalDAgger
+from backend.learning.policy import PaperArchitecture, PolicyController, build_policy
 from backend.learning.rollouts import rollout
+from backend.learning.spec import RunSpec
 from backend.sim.limits import STEP_BOUNDS, T, normalise_control
 from backend.supervisors.analytical import AnalyticalSupervisor
 
-TINY = PolicyArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)
+TINY = PaperArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)
 EVEN = np.arange(T) % 2 == 0
 
 
@@ -32,8 +33,10 @@ def one_torch_thread():
 
 
 def crowd_labels(own: np.ndarray) -> np.ndarray:
+    """Agrees with the policy on even steps (differing only in the gripper, which people do not
+    correct, so it is not compared), and turns the other way on odd ones."""
     labels = own.copy()
-    labels[EVEN, 3] = np.where(own[EVEN, 3] > 0, -STEP_BOUNDS[3], STEP_BOUNDS[3])
+    labels[EVEN, 2] = np.where(own[EVEN, 2] > 0, -STEP_BOUNDS[2], STEP_BOUNDS[2])
     odd = ~EVEN
     away = np.where(own[odd, 0] > 0, -STEP_BOUNDS[0], STEP_BOUNDS[0])
     labels[odd, 0] = away
@@ -44,16 +47,18 @@ def run(strategy: str, second: str = "crowd"):
     """Drive the loop to the end; return it and each round's (tier, frames, labels, own, ids)."""
     torch.manual_seed(0)
     loop = HierarchicalDAgger(
-        DaggerConfig(
-            tiers=[("analytical", 2), (second, 2)],
+        RunSpec(
+            name="strategies",
+            tiers=[{"tier": "analytical", "demos": 2}, {"tier": second, "demos": 2}],
             strategy=strategy,
             epsilon=0.0,
             rollouts_per_round=1,
-            iterations=1,
+            min_iterations=1,
+            max_iterations=1,
             batch_size=8,
             clutter=(0, 2),
         ),
-        Policy(TINY),
+        build_policy(TINY),
     )
     analytical = AnalyticalSupervisor()
     rounds, weights_after = [], None
