@@ -1,0 +1,68 @@
+"""`ladder worker` as a process drives an online run of the simulated tiers, sim_crowd then
+sim_expert, from start to done: roll-outs stored with their seeds unchanged (the upper half of the
+unsigned range included), labelled from their world snapshots, trained, evaluated."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from sqlalchemy import select
+from test_signals import start_worker
+
+from backend.db.ledger import costs_for_run
+from backend.db.models import Job, Rollout
+from backend.db.online import get_run_loop
+from backend.db.policies import scores_for_run
+from backend.db.runs import get_run
+from backend.sim.seeds import derive_seed
+from backend.supervisors.tiers import COST_PER_DEMO
+
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)]
+
+SEED = 0  # both rounds' roll-out seeds are >= 2**31: a signed 32-bit column would fold them
+
+
+def test_a_worker_process_runs_sim_crowd_then_sim_expert_to_done(db, make_run, settings, tmp_path):
+    assert all(derive_seed(SEED, g, 0) >= 2**31 for g in (1, 2))
+    run_id = make_run(
+        tiers=[{"tier": "sim_crowd", "demos": 1}, {"tier": "sim_expert", "demos": 1}],
+        rollouts_per_round=1,
+        max_rounds_per_tier=1,
+        seed=SEED,
+        # A small look-ahead keeps the simulated expert's labelling quick; the loop is the same.
+        supervisors={"sim_expert": {"samples": 2, "elites": 1, "iterations": 1, "horizon": 5}},
+    )
+    worker = start_worker(settings, tmp_path, "--idle-exit", "3")
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            with db.session(write=False) as session:
+                status = get_run(session, run_id).status
+            if status in ("done", "failed") or worker.poll() is not None:
+                break
+            time.sleep(0.5)
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
+    log = (tmp_path / "worker.log").read_text()
+    with db.session(write=False) as session:
+        run = get_run(session, run_id)
+        assert run.status == "done", f"{run.status}: {run.error}\n{log[-3000:]}"
+        jobs = list(session.scalars(select(Job).where(Job.run_id == run_id)))
+        assert {j.status for j in jobs} == {"done"}
+        assert all(j.attempts == 1 for j in jobs), [(j.kind, j.last_error) for j in jobs]
+        seeds = session.scalars(
+            select(Rollout.seed).where(Rollout.run_id == run_id).order_by(Rollout.id)
+        )
+        assert list(seeds) == [derive_seed(SEED, 1, 0), derive_seed(SEED, 2, 0)]
+        history = get_run_loop(session, run_id).dagger_state["history"]
+        assert [(r["tier"], r["labels"]) for r in history] == [
+            ("sim_crowd", 100),
+            ("sim_expert", 100),
+        ]
+        by_tier = costs_for_run(session, run_id).by_tier
+        for tier in ("sim_crowd", "sim_expert"):
+            assert (by_tier[tier].labels, by_tier[tier].demos) == (100, 1)
+            assert by_tier[tier].cost == pytest.approx(COST_PER_DEMO[tier])
+        assert [s.policy_version for s in scores_for_run(session, run_id)] == [0, 1, 2]
