@@ -263,9 +263,10 @@ def report(results: dict[str, Any]) -> str:
         + ("; both gains' 95% CIs exclude 0." if gains_clear else "; a gain's 95% CI includes 0."),
         "",
         "Rotation, extension and turntable are what the labelling page lets people correct, "
-        "and so what the simulated people correct (DESIGN.md §3); their label's gripper is the "
-        "roll-out's own control, so the all-component X differs only where the analytical tier "
-        "labels a simulated tier's states and commands the gripper open.",
+        "and so what the simulated people correct (DESIGN.md §3). Their label's gripper is the "
+        "roll-out's own control, so here (both riders are simulated people) the gripper never "
+        "differs and the all-component X only averages a zero in: a mean over four components "
+        "rather than three, hence no higher.",
         "",
         "## The tiers",
         "",
