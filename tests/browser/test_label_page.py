@@ -18,6 +18,7 @@ pytestmark = pytest.mark.browser
 DEG = math.pi / 180
 KEY_ROT = 1 * DEG  # one arrow press (controls.js KEY_STEP)
 KEY_EXT = 0.001
+KEY_TURN = 1 * DEG  # one Q / E press
 GAIN = 0.2  # overlay.js EXTENSION_DRAG_GAIN
 
 
@@ -32,15 +33,16 @@ class Expected:
         if self.labels[i] is not None:
             return self.labels[i]
         prev = next((self.labels[j] for j in range(i - 1, -1, -1) if self.labels[j]), None)
-        base = prev or self.frames[i]["policy_control"][:2]
+        pc = self.frames[i]["policy_control"]
+        base = prev or [pc[0], pc[1], pc[3]]
         s = state_of(self.frames[i])
-        self.labels[i] = [clamp(0, s[0], base[0]), clamp(1, s[1], base[1])]
+        self.labels[i] = [clamp(0, s[0], base[0]), clamp(1, s[1], base[1]), clamp(3, s[3], base[2])]
         return self.labels[i]
 
     def key(self, i: int, key: str, times: int = 1) -> None:
         s = state_of(self.frames[i])
         for _ in range(times):
-            r, e = self.start(i)
+            r, e, t = self.start(i)
             f = 5 if key.startswith("Shift+") else 1
             k = key.removeprefix("Shift+")
             if k in ("ArrowRight", "d"):
@@ -51,11 +53,21 @@ class Expected:
                 e += KEY_EXT * f
             elif k in ("ArrowDown", "s"):
                 e -= KEY_EXT * f
-            self.labels[i] = [clamp(0, s[0], r), clamp(1, s[1], e)]
+            elif k == "q":
+                t += KEY_TURN * f
+            elif k == "e":
+                t -= KEY_TURN * f
+            self.labels[i] = [clamp(0, s[0], r), clamp(1, s[1], e), clamp(3, s[3], t)]
 
     def control(self, i: int) -> list[float]:
-        pc = self.frames[i]["policy_control"]
-        return [*self.labels[i], pc[2], pc[3]]
+        return stored_control(self.labels[i], self.frames[i])
+
+
+def stored_control(correction: list[float], frame: dict) -> list[float]:
+    """The label a page's correction [rotation, extension, turntable] is stored as: the person's
+    three components, the policy's own gripper."""
+    r, e, t = correction
+    return [r, e, frame["policy_control"][2], t]
 
 
 def page_label(page, i: int) -> list[float]:
@@ -110,7 +122,7 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
 
     # Mouse: drag along the arm from the ghost's palm (outwards, or back if the policy already
     # extends): the palm moves GAIN x the pointer's travel along the arm.
-    r0, e0 = expected.start(0)
+    r0, e0, t0 = expected.start(0)
     s0 = state_of(frames[0])
     geometry = camera.arm_geometry(s0 + np.array([r0, e0, 0, 0]))
     sign = 1.0 if e0 <= 0 else -1.0
@@ -121,7 +133,7 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
     drag(page, palm, end)
     travel = world_of_client(page, *end) - world_of_client(page, *palm)
     dr = float(np.dot(travel, geometry["direction"]))
-    expected.labels[0] = [r0, clamp(1, s0[1], e0 + GAIN * dr)]
+    expected.labels[0] = [r0, clamp(1, s0[1], e0 + GAIN * dr), t0]
     # Within a micrometre (the browser rounds pointer positions); then the page's exact value
     # is the reference the keyboard steps below build on.
     assert page_label(page, 0) == pytest.approx(expected.labels[0], abs=1e-6)
@@ -129,7 +141,7 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
     assert abs(expected.labels[0][1] - e0) > 0.003  # it really moved
 
     # Mouse: drag sideways round the base: the ghost turns by the angle swept round the base.
-    ghost = camera.arm_geometry(s0 + np.array([*expected.labels[0], 0, 0]))
+    ghost = camera.arm_geometry(s0 + np.array([*expected.labels[0][:2], 0, 0]))
     p0 = client_of_world(page, ghost["palm_centre"])
     side = client_of_world(page, ghost["palm_centre"] + 0.03 * ghost["lateral"])
     drag(page, p0, side)
@@ -155,6 +167,7 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
         9: [("w", 2)],
         30: [("Shift+ArrowLeft", 1)],
         60: [("s", 4), ("d", 1)],
+        70: [("q", 2), ("Shift+e", 1)],
     }
     for i in range(n):
         expected.start(i)
@@ -206,6 +219,77 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
     assert costs["total"] == pytest.approx(0.1)
 
 
+def test_a_turntable_correction_goes_into_the_labels_turntable_component(page, server, data):
+    crowd, admin = data.person("crowd"), data.person("admin")
+    run_id = data.run()
+    data.rollout(run_id, 6, "crowd", seed=13)
+    frames = open_label_page(page, server, crowd)
+    n = len(frames)
+    expected = Expected(frames)
+    bound = float(limits.STEP_BOUNDS[3])
+    slider = page.locator("#label-turn")
+    assert float(slider.get_attribute("max")) == pytest.approx(math.degrees(bound))
+    assert page.get_by_label("Turntable correction").count() == 1
+
+    def ghost_mark_pixel(angle: float) -> list[int]:
+        """The canvas pixel at the middle of the table mark turned to `angle` (rad)."""
+        m = camera.geometry_description()["table_mark"]
+        r = (m["inner"] + m["outer"]) / 2
+        u, v = camera.world_to_pixel(np.array([r * math.cos(angle), r * math.sin(angle)]))
+        k = page.evaluate("document.getElementById('overlay').width") / limits.IMAGE_SIZE
+        return page.evaluate(
+            "([x, y]) => Array.from(document.getElementById('overlay').getContext('2d')"
+            ".getImageData(x, y, 1, 1).data)",
+            [int((u + 0.5) * k), int((v + 0.5) * k)],
+        )
+
+    # The slider: 7.5 degrees counter-clockwise on frame 1; the ghost of the table's mark is
+    # painted where that turn puts it, and moves away when the turn is undone.
+    expected.start(0)
+    s0 = state_of(frames[0])
+    slider.fill("7.5")
+    expected.labels[0][2] = clamp(3, s0[3], 7.5 * DEG)
+    assert page_label(page, 0) == pytest.approx(expected.labels[0], abs=1e-9)
+    assert page.locator("#label-turn-value").inner_text() == "+7.5°"
+    turned = ghost_mark_pixel(s0[3] + 7.5 * DEG)
+    slider.fill("-7.5")
+    assert ghost_mark_pixel(s0[3] + 7.5 * DEG) != turned
+    slider.fill("7.5")
+    assert ghost_mark_pixel(s0[3] + 7.5 * DEG) == turned
+    screenshot(page, "label-turntable")
+
+    # The keyboard: the turn carries over to the next frame; E turns clockwise, Shift+Q five
+    # steps counter-clockwise, stopping at the per-step bound.
+    page.locator("#overlay").focus()
+    plan = {1: [("e", 3)], 2: [("Shift+q", 3)], 3: [("0", 1)]}
+    for i in range(n):
+        expected.start(i)
+        for key, times in plan.get(i, []):
+            for _ in range(times):
+                page.keyboard.press(key)
+            if key == "0":
+                expected.labels[i] = [0.0, 0.0, 0.0]
+            else:
+                expected.key(i, key, times)
+        assert page_label(page, i) == pytest.approx(expected.labels[i], abs=1e-9), f"frame {i + 1}"
+        page.keyboard.press("Enter")
+    assert expected.labels[1][2] == pytest.approx(4.5 * DEG)
+    assert expected.labels[2][2] == pytest.approx(bound)
+    page.get_by_role("button", name="Submit all labels").click()
+    page.wait_for_selector("#done:not([hidden])")
+
+    # Stored: the person's turn as the label's 4th component, the policy's own gripper.
+    rows = dataset(server, run_id, "crowd", admin)
+    real = [i for i, f in enumerate(frames) if f["frame_id"] in rows]
+    assert len(real) == 6
+    for i in real:
+        control = rows[frames[i]["frame_id"]]["control"]
+        assert control == pytest.approx(expected.control(i), abs=1e-9), f"frame {i + 1}"
+        assert control[2] == frames[i]["policy_control"][2]
+    turns = [rows[frames[i]["frame_id"]]["control"][3] for i in real]
+    assert turns[0] == pytest.approx(7.5 * DEG) and bound in [pytest.approx(t) for t in turns]
+
+
 def test_an_experts_labels_land_in_the_expert_tier_and_submit_charges_once(page, server, data):
     expert, admin = data.person("expert"), data.person("admin")
     run_id = data.run(current_tier="expert")
@@ -226,12 +310,12 @@ def test_an_experts_labels_land_in_the_expert_tier_and_submit_charges_once(page,
     by_frame = {f["frame_id"]: (lab, f) for lab, f in zip(labels, frames, strict=True)}
     for frame_id, row in rows.items():
         lab, f = by_frame[frame_id]
-        assert row["control"] == pytest.approx([*lab, *f["policy_control"][2:]], abs=1e-12)
+        assert row["control"] == pytest.approx(stored_control(lab, f), abs=1e-12)
     # The same body again (a retried submit) answers 200 and charges nothing more.
     token = page.locator('meta[name="csrf-token"]').get_attribute("content")
     body = {
         "labels": [
-            {"frame_id": f["frame_id"], "control": [*lab, *f["policy_control"][2:]]}
+            {"frame_id": f["frame_id"], "control": stored_control(lab, f)}
             for lab, f in zip(labels, frames, strict=True)
         ]
     }
@@ -278,7 +362,8 @@ def test_a_reload_in_the_middle_keeps_the_draft(page, server, data):
     other.wait_for_selector("#done:not([hidden])")
     rows = dataset(server, run_id, "crowd", admin)
     first = frames[0]
-    assert rows[first["frame_id"]]["control"][:2] == pytest.approx(before["labels"][0], abs=1e-12)
+    r, e, _, t = rows[first["frame_id"]]["control"]
+    assert [r, e, t] == pytest.approx(before["labels"][0], abs=1e-12)
 
 
 def test_an_expired_lease_is_said_plainly(page, server, data):

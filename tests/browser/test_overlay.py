@@ -71,7 +71,7 @@ def test_corrections_stop_at_the_per_step_bounds(page, server, data):
     for _ in range(10):  # 50 degrees and 50 mm asked for: only the bounds are given
         page.keyboard.press("Shift+a")
         page.keyboard.press("Shift+w")
-    rotation, extension = page.evaluate("window.ladder.work.labels[0]")
+    rotation, extension, _ = page.evaluate("window.ladder.work.labels[0]")
     state = state_of(frames[0])
     left = -rightward_sign(state)
     assert rotation == pytest.approx(clamp(0, state[0], left * 10 * rot_bound))
@@ -88,7 +88,7 @@ def test_corrections_stop_at_the_per_step_bounds(page, server, data):
     for k in range(1, 30):
         page.mouse.move(start[0] + 12 * k, start[1])
     page.mouse.up()
-    rotation_after, _ = page.evaluate("window.ladder.work.labels[0]")
+    rotation_after, _, _ = page.evaluate("window.ladder.work.labels[0]")
     assert abs(rotation_after) <= rot_bound + 1e-12 and np.sign(rotation_after) != np.sign(rotation)
     screenshot(page, "label-at-bounds")
 
@@ -110,7 +110,7 @@ def test_every_control_is_labelled_and_reachable_by_keyboard(page, server, data)
     for _ in range(20):
         page.keyboard.press("Tab")
         reached.append(page.evaluate("document.activeElement.id"))
-    for wanted in ["overlay", "prev", "next", "scrub", "label-rot", "label-ext"]:
+    for wanted in ["overlay", "prev", "next", "scrub", "label-rot", "label-ext", "label-turn"]:
         if wanted == "prev":
             continue  # disabled on the first frame
         assert wanted in reached, (wanted, reached)

@@ -120,10 +120,11 @@ def test_a_crowd_worker_does_the_tutorial_then_labels_a_whole_rollout(page, serv
     assert len(rows) == limits.T and {row["labeller"] for row in rows.values()} == {crowd}
     assert {row["rollout_id"] for row in rows.values()} == {rollout_id}
     first = rows[frames[0]["frame_id"]]["control"]
-    assert first[:2] == pytest.approx(dragged, abs=1e-12) and labels[0] == dragged
+    assert [first[0], first[1], first[3]] == pytest.approx(dragged, abs=1e-12)
+    assert labels[0] == dragged
     for f, label in zip(frames, labels, strict=True):
         if f["frame_id"] in rows:
-            expected = [*label, *f["policy_control"][2:]]
+            expected = [label[0], label[1], f["policy_control"][2], label[2]]
             assert rows[f["frame_id"]]["control"] == pytest.approx(expected, abs=1e-12)
     costs = server.api("GET", f"/runs/{run_id}/costs", admin).json()
     assert costs["by_tier"]["crowd"] == {"labels": limits.T, "demos": 1, "cost": pytest.approx(0.1)}

@@ -1,9 +1,10 @@
 // The correction controls beside the overlay: one labelled slider per degree of freedom (base
-// rotation in degrees, arm extension in millimetres) kept in step with the overlay, and the
-// keyboard: arrows or WASD nudge the correction, Shift for larger steps.
+// rotation and turntable in degrees, arm extension in millimetres) kept in step with the overlay,
+// and the keyboard: arrows or WASD nudge the arm, Q/E turn the table, Shift for larger steps.
+// A correction is [rotation, extension, turntable]; the gripper stays the policy's own.
 
 const DEG = Math.PI / 180;
-export const KEY_STEP = { rotation: 1 * DEG, extension: 0.001 }; // one key press
+export const KEY_STEP = { rotation: 1 * DEG, extension: 0.001, turntable: 1 * DEG }; // one key press
 export const SHIFT_FACTOR = 5;
 
 export function formatRotation(rad) {
@@ -16,15 +17,22 @@ export function formatExtension(m) {
   return `${mm >= 0 ? "+" : "−"}${Math.abs(mm).toFixed(1)} mm`;
 }
 
+// The turntable's angle is counter-clockwise positive, and so it turns on screen.
+export function formatTurntable(rad) {
+  return formatRotation(rad);
+}
+
 export class CorrectionControls {
-  // root holds input#rot-slider, output#rot-value, input#ext-slider, output#ext-value.
+  // root holds the sliders [data-dof=rotation|extension|turntable] and their [data-out=...].
   constructor(root, overlay, world) {
     this.overlay = overlay;
     this.rot = root.querySelector("[data-dof=rotation]");
     this.ext = root.querySelector("[data-dof=extension]");
+    this.turn = root.querySelector("[data-dof=turntable]");
     this.rotOut = root.querySelector("[data-out=rotation]");
     this.extOut = root.querySelector("[data-out=extension]");
-    const [rb, eb] = world.step_bounds;
+    this.turnOut = root.querySelector("[data-out=turntable]");
+    const [rb, eb, , tb] = world.step_bounds;
     // Sliders work in display units (degrees, millimetres); the bounds come from the server.
     this.rot.min = (-rb / DEG).toFixed(3);
     this.rot.max = (rb / DEG).toFixed(3);
@@ -32,30 +40,42 @@ export class CorrectionControls {
     this.ext.min = (-eb * 1000).toFixed(3);
     this.ext.max = (eb * 1000).toFixed(3);
     this.ext.step = "0.1";
+    this.turn.min = (-tb / DEG).toFixed(3);
+    this.turn.max = (tb / DEG).toFixed(3);
+    this.turn.step = "0.1";
     root.querySelectorAll("[data-bound=rotation]").forEach((el) => (el.textContent = `±${(rb / DEG).toFixed(0)}°`));
     root.querySelectorAll("[data-bound=extension]").forEach((el) => (el.textContent = `±${(eb * 1000).toFixed(0)} mm`));
-    this.rot.addEventListener("input", () => this.fromSliders());
-    this.ext.addEventListener("input", () => this.fromSliders());
+    root.querySelectorAll("[data-bound=turntable]").forEach((el) => (el.textContent = `±${(tb / DEG).toFixed(0)}°`));
+    this.rot.addEventListener("input", () => this.fromSlider(0, Number(this.rot.value) * DEG));
+    this.ext.addEventListener("input", () => this.fromSlider(1, Number(this.ext.value) / 1000));
+    this.turn.addEventListener("input", () => this.fromSlider(2, Number(this.turn.value) * DEG));
   }
 
-  fromSliders() {
-    const c = this.overlay.setCorrection([Number(this.rot.value) * DEG, Number(this.ext.value) / 1000], "slider");
-    this.update(c);
+  // One slider moved: only its component changes (the others keep their exact values rather
+  // than snapping to their sliders' 0.1 steps).
+  fromSlider(index, value) {
+    const next = [...this.overlay.correction];
+    next[index] = value;
+    this.update(this.overlay.setCorrection(next, "slider"));
   }
 
   // Show a correction (already clamped by the overlay) on the sliders and their outputs.
-  update([dr, de]) {
+  update([dr, de, dt]) {
     this.rot.value = String(dr / DEG);
     this.ext.value = String(de * 1000);
+    this.turn.value = String(dt / DEG);
     this.rotOut.textContent = formatRotation(dr);
     this.extOut.textContent = formatExtension(de);
+    this.turnOut.textContent = formatTurntable(dt);
     this.rot.setAttribute("aria-valuetext", `base rotation correction ${formatRotation(dr)}`);
     this.ext.setAttribute("aria-valuetext", `arm extension correction ${formatExtension(de)}`);
+    this.turn.setAttribute("aria-valuetext", `turntable correction ${formatTurntable(dt)}`);
   }
 
   setEnabled(on) {
     this.rot.disabled = !on;
     this.ext.disabled = !on;
+    this.turn.disabled = !on;
   }
 
   // Nudge from a key press; returns true when the key was one of ours.
@@ -63,14 +83,17 @@ export class CorrectionControls {
     const o = this.overlay;
     if (!o.state || !o.enabled) return false;
     const f = e.shiftKey ? SHIFT_FACTOR : 1;
-    const [dr, de] = o.correction;
+    const [dr, de, dt] = o.correction;
     const key = e.key.length === 1 ? e.key.toLowerCase() : e.key;
     let next = null;
-    if (key === "ArrowLeft" || key === "a") next = [dr - o.rightwardRotationSign() * KEY_STEP.rotation * f, de];
-    else if (key === "ArrowRight" || key === "d") next = [dr + o.rightwardRotationSign() * KEY_STEP.rotation * f, de];
-    else if (key === "ArrowUp" || key === "w") next = [dr, de + KEY_STEP.extension * f];
-    else if (key === "ArrowDown" || key === "s") next = [dr, de - KEY_STEP.extension * f];
-    else if (key === "0") next = [0, 0];
+    if (key === "ArrowLeft" || key === "a") next = [dr - o.rightwardRotationSign() * KEY_STEP.rotation * f, de, dt];
+    else if (key === "ArrowRight" || key === "d") next = [dr + o.rightwardRotationSign() * KEY_STEP.rotation * f, de, dt];
+    else if (key === "ArrowUp" || key === "w") next = [dr, de + KEY_STEP.extension * f, dt];
+    else if (key === "ArrowDown" || key === "s") next = [dr, de - KEY_STEP.extension * f, dt];
+    // Q turns the table counter-clockwise, E clockwise (as they sit left and right of W).
+    else if (key === "q") next = [dr, de, dt + KEY_STEP.turntable * f];
+    else if (key === "e") next = [dr, de, dt - KEY_STEP.turntable * f];
+    else if (key === "0") next = [0, 0, 0];
     if (!next) return false;
     this.update(o.setCorrection(next, "key"));
     return true;

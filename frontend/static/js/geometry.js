@@ -63,6 +63,16 @@ export class Geometry {
     };
   }
 
+  // The turntable's mark (camera.table_mark_polygon) at a table angle: a radial bar, CCW corners.
+  tableMark(turntable) {
+    const m = this.g.table_mark;
+    const d = [Math.cos(turntable), Math.sin(turntable)];
+    const n = [-d[1], d[0]];
+    const h = m.width / 2;
+    const at = (r, l) => [r * d[0] + l * n[0], r * d[1] + l * n[1]];
+    return [at(m.inner, -h), at(m.outer, -h), at(m.outer, h), at(m.inner, h)];
+  }
+
   // The allowed range of one correction component for a state: the per-step bound, narrowed so
   // the corrected state stays inside the joint limits (never an empty range).
   range(index, value) {

@@ -32,7 +32,8 @@ const ui = {
 let world = null;
 let overlay = null;
 let controls = null;
-// The work in hand: {assignment, labels: [[dRot, dExt] | null], done: [bool], index}.
+// The work in hand: {assignment, labels: [[dRot, dExt, dTurn] | null], done: [bool], index}.
+// (A draft saved before the turntable correction has [dRot, dExt]: the turn is the policy's.)
 let work = null;
 let images = [];
 let pollTimer = null;
@@ -125,7 +126,8 @@ function start(state, resumed) {
 // --- frames -----------------------------------------------------------------------------------
 
 function policyCorrection(frame) {
-  return [frame.policy_control[0], frame.policy_control[1]];
+  const pc = frame.policy_control;
+  return [pc[0], pc[1], pc[3]];
 }
 
 // A frame's correction: the one given, else the previous frame's (the starting value the paper's
@@ -263,10 +265,11 @@ async function submit() {
   }
   submitting = true;
   updateProgress();
-  const labels = frames.map((f, i) => ({
-    frame_id: f.frame_id,
-    control: [work.labels[i][0], work.labels[i][1], f.policy_control[2], f.policy_control[3]],
-  }));
+  // The person's rotation, extension and turntable; the gripper is the policy's own.
+  const labels = frames.map((f, i) => {
+    const [dr, de, dt = f.policy_control[3]] = work.labels[i];
+    return { frame_id: f.frame_id, control: [dr, de, f.policy_control[2], dt] };
+  });
   try {
     const { status, data } = await api("POST", `/assignments/${encodeURIComponent(work.assignment.assignment_id)}/labels`, { labels }, {
       expect: [409, 422],

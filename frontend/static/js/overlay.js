@@ -1,7 +1,9 @@
 // The labelling overlay (the paper's Fig. 2): a frame shown at 2x, the arm drawn from the frame's
 // state, a pink ghost where the corrected arm would go, and the per-step bounds. The person drags
 // sideways (around the base) to correct base rotation and along the arm to correct extension; a
-// drag is locked to one degree of freedom, chosen by its first few pixels of movement.
+// drag is locked to one degree of freedom, chosen by its first few pixels of movement. The
+// turntable is corrected with its slider or Q/E: the table's mark (the magenta bar in the frame)
+// is redrawn as a pink ghost where the corrected turn puts it, with the step's bounds on the rim.
 
 import { Geometry } from "./geometry.js";
 
@@ -15,6 +17,7 @@ const COLOURS = {
 };
 const ROT = 0;
 const EXT = 1;
+const TURN = 3; // index in the state and the control; the correction's third component
 // A whole extension bound (1 cm) is only 6.6 screen pixels at 2x: dragging along the arm moves
 // the palm by this fraction of the pointer's travel, so it can be set precisely. Rotation is
 // direct (the ghost follows the pointer round the base): its bound spans tens of pixels.
@@ -27,7 +30,7 @@ export class ArmOverlay {
     this.onChange = onChange;
     this.image = null;
     this.state = null;
-    this.correction = [0, 0];
+    this.correction = [0, 0, 0]; // [rotation, extension, turntable]
     this.policyControl = [0, 0, 0, 0];
     this.expert = null;
     this.drag = null;
@@ -50,16 +53,20 @@ export class ArmOverlay {
     this.state = state;
     this.policyControl = policyControl || [0, 0, 0, 0];
     this.expert = expert;
-    this.correction = this.clamped(correction || [0, 0]);
+    this.correction = this.clamped(correction || [0, 0, this.policyControl[TURN]]);
     if (image && !image.complete) image.addEventListener("load", () => this.draw(), { once: true });
     this.draw();
   }
 
-  clamped([dr, de]) {
-    if (!this.state) return [dr, de];
+  // A correction within this frame's bounds. One of two components (a draft saved before the
+  // page offered the turntable) takes the policy's own turn.
+  clamped([dr, de, dt]) {
+    if (dt === undefined) dt = this.policyControl[TURN];
+    if (!this.state) return [dr, de, dt];
     return [
       this.geom.clamp(ROT, this.state.rotation, dr),
       this.geom.clamp(EXT, this.state.extension, de),
+      this.geom.clamp(TURN, this.state.turntable, dt),
     ];
   }
 
@@ -70,10 +77,10 @@ export class ArmOverlay {
     return this.correction;
   }
 
-  // The full 4-d label: rotation and extension from the person, gripper and turntable the
-  // policy's own (DESIGN.md §4).
+  // The full 4-d label: rotation, extension and turntable from the person, the gripper the
+  // policy's own (DESIGN.md §3, "What a tier can correct").
   label() {
-    return [this.correction[0], this.correction[1], this.policyControl[2], this.policyControl[3]];
+    return [this.correction[0], this.correction[1], this.policyControl[2], this.correction[2]];
   }
 
   ghostState() {
@@ -107,6 +114,7 @@ export class ArmOverlay {
     // Pixel coordinates put integers at pixel centres; canvas puts them at pixel corners.
     ctx.translate(0.5, 0.5);
     ctx.lineJoin = "round";
+    this.drawTable();
     this.drawBounds();
     this.drawArm(this.state, COLOURS.current, COLOURS.currentFill, 1 / k * 2);
     this.drawArm(this.ghostState(), COLOURS.ghost, COLOURS.ghostFill, (1 / k) * 2);
@@ -114,6 +122,7 @@ export class ArmOverlay {
       // On top of the ghost, dashed, so both stay visible where they coincide.
       const expertState = geom.apply(this.state, this.expert);
       this.drawArm(expertState, COLOURS.expert, null, (1 / k) * 3, [4 / k, 3 / k]);
+      this.polygon(geom.tableMark(expertState.turntable), COLOURS.expert, null, (1 / k) * 3, [4 / k, 3 / k]);
     }
     this.drawHandle();
   }
@@ -143,6 +152,31 @@ export class ArmOverlay {
     this.polygon(arm.shaft, stroke, fill, width, dash);
     this.polygon(arm.palm, stroke, fill, width, dash);
     arm.fingers.forEach((f) => this.polygon(f, stroke, fill, width, dash));
+  }
+
+  // The turntable: the mark where it is (outlined) and where the correction turns it (the ghost),
+  // and the arc of the rim the mark may sweep this step.
+  drawTable() {
+    const { ctx, geom, state } = this;
+    const k = this.canvas.width / geom.size;
+    const ghost = this.ghostState();
+    const r = geom.g.table_mark.outer + 0.006;
+    const [lo, hi] = geom.range(TURN, state.turntable);
+    ctx.beginPath();
+    const n = 24;
+    for (let i = 0; i <= n; i += 1) {
+      const a = state.turntable + lo + ((hi - lo) * i) / n;
+      const [u, v] = geom.toPixel([r * Math.cos(a), r * Math.sin(a)]);
+      if (i === 0) ctx.moveTo(u, v);
+      else ctx.lineTo(u, v);
+    }
+    ctx.setLineDash([4 / k, 3 / k]);
+    ctx.strokeStyle = COLOURS.bounds;
+    ctx.lineWidth = 2 / k;
+    ctx.stroke();
+    ctx.setLineDash([]);
+    this.polygon(geom.tableMark(state.turntable), COLOURS.current, null, 1 / k);
+    this.polygon(geom.tableMark(ghost.turntable), COLOURS.ghost, COLOURS.ghostFill, 2 / k);
   }
 
   drawBounds() {

@@ -2,7 +2,7 @@
 // (2) practice frames whose simulated-expert answers are known, with feedback on each.
 
 import { api, setMessage } from "./api.js";
-import { CorrectionControls, formatExtension, formatRotation, keyBelongsToFocus } from "./controls.js";
+import { CorrectionControls, formatExtension, formatRotation, formatTurntable, keyBelongsToFocus } from "./controls.js";
 import { ArmOverlay } from "./overlay.js";
 
 const $ = (id) => document.getElementById(id);
@@ -13,7 +13,7 @@ let part = "sim";
 
 // --- part 1: the virtual robot ---------------------------------------------------------------------
 
-const sim = { overlay: null, controls: null, frame: null, correction: [0, 0], steps: 0, busy: false };
+const sim = { overlay: null, controls: null, frame: null, correction: [0, 0, 0], steps: 0, busy: false };
 
 function loadImage(src) {
   const img = new Image();
@@ -41,7 +41,7 @@ function showSim(frame) {
 }
 
 async function simReset() {
-  sim.correction = [0, 0];
+  sim.correction = [0, 0, 0];
   const { data } = await api("POST", "/tutorial/sim/reset", {});
   setMessage(status, "");
   showSim(data);
@@ -65,7 +65,7 @@ async function simStep() {
 
 // --- part 2: practice frames -----------------------------------------------------------------------
 
-const practice = { overlay: null, controls: null, items: [], index: 0, images: [], checked: false, results: [], correction: [0, 0] };
+const practice = { overlay: null, controls: null, items: [], index: 0, images: [], checked: false, results: [], correction: null };
 
 function showPractice(i) {
   practice.index = i;
@@ -87,17 +87,19 @@ async function checkPractice() {
   const mine = practice.overlay.label();
   const { data } = await api("POST", `/tutorial/practice/${item.id}/answer`, { control: mine });
   practice.checked = true;
-  practice.correction = [mine[0], mine[1]];
+  practice.correction = [mine[0], mine[1], mine[3]];
   practice.results.push(data.agrees);
   practice.overlay.enabled = false;
   practice.controls.setEnabled(false);
-  practice.overlay.show({ image: practice.images[practice.index], state: item.state, policyControl: item.policy_control, correction: [mine[0], mine[1]], expert: data.expert_control });
+  practice.overlay.show({ image: practice.images[practice.index], state: item.state, policyControl: item.policy_control, correction: practice.correction, expert: data.expert_control });
   const verdict = $("feedback-verdict");
   setMessage(verdict, data.message, data.agrees ? "ok" : "warn");
   $("fb-you-rot").textContent = formatRotation(mine[0]);
   $("fb-exp-rot").textContent = formatRotation(data.expert_control[0]);
   $("fb-you-ext").textContent = formatExtension(mine[1]);
   $("fb-exp-ext").textContent = formatExtension(data.expert_control[1]);
+  $("fb-you-turn").textContent = formatTurntable(mine[3]);
+  $("fb-exp-turn").textContent = formatTurntable(data.expert_control[3]);
   $("feedback").hidden = false;
   $("practice-check").hidden = true;
   const last = practice.index === practice.items.length - 1;
