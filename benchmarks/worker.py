@@ -43,9 +43,11 @@ from backend.db.session import Database  # noqa: E402
 from backend.sim.limits import T  # noqa: E402
 from worker.local import LocalSystem  # noqa: E402
 
-THROUGHPUT_OPTIONS = {
-    "architecture": {"conv_channels": 2, "hidden": 16, "stride": 8},
-    "iterations": 2,
+# Two training iterations a round and one test configuration per evaluation: the benchmark
+# measures the roll-out and label jobs' throughput, not training.
+THROUGHPUT_SETTINGS = {
+    "min_iterations": 2,
+    "max_iterations": 2,
     "batch_size": 32,
     "eval_configs": 1,
 }
@@ -92,7 +94,7 @@ def throughput(workers: int, rollouts: int, admin_url: str, root: Path) -> dict[
                     tiers=[{"tier": "analytical", "demos": rollouts}],
                     rollouts_per_round=rollouts,
                     epsilon=0.0,
-                    options=THROUGHPUT_OPTIONS,
+                    **THROUGHPUT_SETTINGS,
                 ),
             ).id
         started = time.monotonic()

@@ -1,5 +1,6 @@
 """Request and response bodies of the REST API (API.md). What a client sends and what it gets
-back are separate types; run settings reuse the domain's RunCreate so both validate alike."""
+back are separate types; run settings are the run specification itself (RunCreate = RunSpec), so
+the body, the stored run and the algorithm validate alike."""
 
 from __future__ import annotations
 
@@ -70,7 +71,9 @@ class RunOut(BaseModel):
     max_rounds_per_tier: int = Field(description="K: most DAgger rounds per tier")
     beta: float
     budget: float | None
-    options: dict[str, Any]
+    options: dict[str, Any] = Field(
+        description="every other setting of the run specification (RunSpec), defaults filled in"
+    )
     error: str | None
     created_at: datetime
     updated_at: datetime

@@ -21,6 +21,7 @@ from backend.api.virtual_robot import VirtualRobots
 from backend.db import known_answers as ka
 from backend.db.schemas import check_control
 from backend.sim import limits
+from backend.sim.seeds import MAX_SEED
 
 router = APIRouter(prefix="/tutorial", tags=["tutorial"])
 _build_lock = threading.Lock()
@@ -55,7 +56,7 @@ def _state(values) -> StateOut:
 
 class SimResetIn(BaseModel):
     seed: int | None = Field(
-        default=None, ge=0, lt=2**31, description="scene seed; random if absent"
+        default=None, ge=0, le=MAX_SEED, description="scene seed; random if absent"
     )
 
 

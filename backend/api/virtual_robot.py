@@ -20,6 +20,7 @@ from backend.db.frames import encode_png
 from backend.sim import limits
 from backend.sim.render import render
 from backend.sim.scenes import sample_scene
+from backend.sim.seeds import MAX_SEED, check_seed
 from backend.sim.world import World
 
 MAX_ROBOTS = 256
@@ -76,9 +77,8 @@ class VirtualRobots:
     def reset(self, person_id: int, seed: int | None = None) -> RobotView:
         """A fresh episode for this person (a random scene unless `seed` is given)."""
         if seed is None:
-            seed = int(np.random.default_rng().integers(0, 2**31 - 1))
-        if not 0 <= seed < 2**31:
-            raise ValueError(f"seed must be in [0, 2**31), got {seed}")
+            seed = int(np.random.default_rng().integers(0, MAX_SEED, endpoint=True))
+        seed = check_seed(seed)
         world = World(sample_scene(np.random.default_rng(seed), clutter=CLUTTER, shapes="train"))
         robot = Robot(world, seed, time.monotonic())
         with self._lock:

@@ -296,7 +296,10 @@ class RunSpec(BaseModel):
         for tier, kwargs in settings.items():
             if tier not in PROGRAMMATIC_TIERS:
                 raise ValueError(f"{tier.value!r} is labelled by people, it has no settings here")
-            make_supervisor(tier.value, **kwargs)  # ValueError naming a bad setting
+            try:
+                make_supervisor(tier.value, **kwargs)
+            except (TypeError, ValueError) as exc:  # a setting of the wrong type, say
+                raise ValueError(f"{tier.value}: {exc}") from None
         return settings
 
     # -- what the run is made of ---------------------------------------------------------------
