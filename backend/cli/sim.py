@@ -2,7 +2,7 @@
 
 ladder sim render   --seed N --out frame.png [--clutter LO-HI] [--shapes train|test] [--test I]
 ladder sim rollout  --supervisor analytical --seed N --out rollout.gif [...]
-ladder sim evaluate --supervisor analytical --set test|random [--clutter LO-HI]
+ladder sim evaluate --supervisor analytical --set test|validation|random [--clutter LO-HI]
                     [--episodes N] [--seed S] [--json]
 """
 
@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from backend.sim.config import SceneConfig
-from backend.sim.scenes import TEST_SET, get_test_config
+from backend.sim.scenes import TEST_SET, VALIDATION_SET, get_test_config
 from backend.supervisors.base import Supervisor
 from backend.supervisors.evaluate import Episode, evaluate_supervisor, make_env, run_episode, score
 from backend.supervisors.registry import SUPERVISORS, make_supervisor
 
-SETS = ("test", "random")
+SETS = ("test", "validation", "random")
+FIXED_SETS = {"test": TEST_SET, "validation": VALIDATION_SET}
 ENV_SHAPE_SETS = ("train", "test")
 DEFAULT_CLUTTER = "0-8"
 DEFAULT_RANDOM_EPISODES = 50
@@ -142,13 +143,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     controller = resolve_controller(args.supervisor)
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.set == "test":
+    if args.set in FIXED_SETS:
+        fixed = FIXED_SETS[args.set]
         if args.clutter is not None or args.shapes is not None:
-            raise ValueError("--clutter and --shapes apply to --set random; the test set is fixed")
-        n = len(TEST_SET) if args.episodes is None else args.episodes
-        if n > len(TEST_SET):
-            raise ValueError(f"--episodes for the test set must be at most {len(TEST_SET)}")
-        episodes: list[Episode] = list(TEST_SET[:n])
+            raise ValueError(
+                f"--clutter and --shapes apply to --set random; the {args.set} set is fixed"
+            )
+        n = len(fixed) if args.episodes is None else args.episodes
+        if n > len(fixed):
+            raise ValueError(f"--episodes for the {args.set} set must be at most {len(fixed)}")
+        episodes: list[Episode] = list(fixed[:n])
         clutter, shapes = (0, 8), "train"
     else:
         clutter = parse_clutter(args.clutter or DEFAULT_CLUTTER)
@@ -210,7 +214,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     evaluate = commands.add_parser("evaluate", help="outcomes and score of a supervisor")
     evaluate.add_argument("--supervisor", required=True, help="tier name, e.g. analytical")
-    evaluate.add_argument("--set", required=True, metavar="test|random", help="episodes to run")
+    evaluate.add_argument(
+        "--set", required=True, metavar="test|validation|random", help="episodes to run"
+    )
     evaluate.add_argument("--episodes", type=int, help="how many (default: 20 test, 50 random)")
     evaluate.add_argument(
         "--seed", type=int, default=0, help="first seed of --set random (default 0)"

@@ -1,10 +1,15 @@
 """The labelled dataset DAgger aggregates: binarised frames packed to bits + normalised labels.
 
+Each row also keeps the robot state the frame was taken at ([rotation, extension, gripper,
+turntable], float32): networks that read the arm's state beside the image need it, and the
+turntable's angle cannot be read off a single frame exactly.
+
 Memory: a frame costs preprocess.BYTES_PER_FRAME = 23,438 bytes (250*250*3 bits), and a label
-with its metadata 16 + 8 + 4 + 1 = 29 bytes more, so the paper's 320,000 labelled frames take
-320,000 * 23,467 B = 7.5 GB — within a 24 GiB machine with room for training (which unpacks
-only the 200 frames of each batch). Growing reallocates by 1.5x, so the peak while growing is
-2.5x the live size at worst (about 19 GB at 320k); `reserve(n)` up front avoids even that.
+with its state and metadata 16 + 16 + 8 + 4 + 1 = 45 bytes more, so the paper's 320,000
+labelled frames take 320,000 * 23,483 B = 7.5 GB — within a 24 GiB machine with room for
+training (which unpacks only the frames of each batch). Growing reallocates by 1.5x, so the
+peak while growing is 2.5x the live size at worst (about 19 GB at 320k); `reserve(n)` up front
+avoids even that.
 """
 
 from __future__ import annotations
@@ -20,19 +25,21 @@ from backend.supervisors.tiers import TIERS, validate_tier
 _TIER_CODES = {tier: i for i, tier in enumerate(TIERS)}
 _NO_ROLLOUT = -1
 _LABEL_SLACK = 1e-6  # labels a hair outside the bounds (rounding) are clipped, further is an error
-_DATASET_FORMAT_VERSION = 1
+_DATASET_FORMAT_VERSION = 2  # 2: per-frame robot states
 
 
 class LabelledDataset:
-    """Frames (packed binarised) with their labels, tier, roll-out id and time step."""
+    """Frames (packed binarised) with their labels, robot states, tier, roll-out id and step."""
 
     def __init__(self, capacity: int = 0) -> None:
         self._n = 0
         self._packed = np.empty((0, preprocess.BYTES_PER_FRAME), np.uint8)
         self._controls = np.empty((0, 4), np.float32)
+        self._states = np.empty((0, 4), np.float32)
         self._tiers = np.empty(0, np.uint8)
         self._rollouts = np.empty(0, np.int64)
         self._ts = np.empty(0, np.int32)
+        self._pooled: dict[int, np.ndarray] = {}  # pooling factor -> pooled frames of rows 0..
         if capacity:
             self.reserve(capacity)
 
@@ -49,7 +56,7 @@ class LabelledDataset:
     @property
     def bytes_per_label(self) -> int:
         """Bytes one labelled frame costs in all: frame bits + label + tier + roll-out + t."""
-        row = (self._controls, self._tiers, self._rollouts, self._ts)
+        row = (self._controls, self._states, self._tiers, self._rollouts, self._ts)
         return self.bytes_per_frame + sum(
             a.itemsize * (a.shape[1] if a.ndim == 2 else 1) for a in row
         )
@@ -71,6 +78,7 @@ class LabelledDataset:
 
         self._packed = grow(self._packed)
         self._controls = grow(self._controls)
+        self._states = grow(self._states)
         self._tiers = grow(self._tiers)
         self._rollouts = grow(self._rollouts)
         self._ts = grow(self._ts)
@@ -78,6 +86,7 @@ class LabelledDataset:
     def clear(self) -> None:
         """Drop every row (keeps the allocated capacity)."""
         self._n = 0
+        self._pooled.clear()
 
     # -- adding --------------------------------------------------------------------------------
 
@@ -86,11 +95,13 @@ class LabelledDataset:
         frames_uint8: np.ndarray,
         controls_physical: np.ndarray,
         *,
+        states: np.ndarray,
         tier: str,
         rollout_id: int | None = None,
         t: np.ndarray | None = None,
     ) -> None:
-        """Append N frames (N, 250, 250, 3) uint8 with their physical controls (N, 4) from `tier`.
+        """Append N frames (N, 250, 250, 3) uint8 with their physical controls (N, 4) from `tier`
+        and the robot states (N, 4) they were taken at.
 
         t: each frame's time step in its roll-out (default 0..N-1 when a rollout_id is given).
         """
@@ -100,7 +111,8 @@ class LabelledDataset:
         packed = preprocess.pack_frames(preprocess.binarise(frames))
         self.add_packed(
             packed,
-            self._normalised(controls_physical, len(frames)),
+            self.normalised(controls_physical, len(frames)),
+            states=states,
             tier=tier,
             rollout_id=rollout_id,
             t=t,
@@ -111,6 +123,7 @@ class LabelledDataset:
         packed: np.ndarray,
         controls_normalised: np.ndarray,
         *,
+        states: np.ndarray,
         tier: str | np.ndarray,
         rollout_id: int | np.ndarray | None = None,
         t: np.ndarray | None = None,
@@ -131,6 +144,12 @@ class LabelledDataset:
         if controls.shape != (n, 4):
             raise ValueError(
                 f"controls must have shape ({n}, 4) for {n} frames, got {controls.shape}"
+            )
+        robot_states = np.asarray(states, dtype=np.float32)
+        if robot_states.shape != (n, 4) or not np.isfinite(robot_states).all():
+            raise ValueError(
+                f"states must be {n} finite robot states of shape ({n}, 4), "
+                f"got {robot_states.shape}"
             )
         if isinstance(tier, str):
             codes = np.full(n, _TIER_CODES[validate_tier(tier)], np.uint8)
@@ -166,6 +185,7 @@ class LabelledDataset:
         end = self._n + n
         self._packed[self._n : end] = packed
         self._controls[self._n : end] = controls
+        self._states[self._n : end] = robot_states
         self._tiers[self._n : end] = codes
         self._rollouts[self._n : end] = rollouts
         self._ts[self._n : end] = steps
@@ -174,11 +194,17 @@ class LabelledDataset:
     def extend(self, other: LabelledDataset) -> None:
         """Append every row of another dataset."""
         self.add_packed(
-            other.packed, other.controls, tier=other.tiers, rollout_id=other.rollout_ids, t=other.ts
+            other.packed,
+            other.controls,
+            states=other.states,
+            tier=other.tiers,
+            rollout_id=other.rollout_ids,
+            t=other.ts,
         )
 
     @staticmethod
-    def _normalised(controls_physical: np.ndarray, n: int) -> np.ndarray:
+    def normalised(controls_physical: np.ndarray, n: int) -> np.ndarray:
+        """Physical controls (n, 4) -> checked labels in [-1, 1] (float32), as add() stores them."""
         controls = np.asarray(controls_physical, dtype=np.float64)
         if controls.shape != (n, 4):
             raise ValueError(
@@ -208,6 +234,11 @@ class LabelledDataset:
         return self._controls[: self._n]
 
     @property
+    def states(self) -> np.ndarray:
+        """(N, 4) float32 robot state of each frame, physical units (limits.CONTROL_NAMES)."""
+        return self._states[: self._n]
+
+    @property
     def tiers(self) -> np.ndarray:
         """(N,) tier name of each label."""
         return np.asarray(TIERS, dtype=object)[self._tiers[: self._n]]
@@ -221,6 +252,20 @@ class LabelledDataset:
     def ts(self) -> np.ndarray:
         """(N,) int32 time step of each frame in its roll-out."""
         return self._ts[: self._n]
+
+    def pooled(self, k: int) -> np.ndarray:
+        """(N, 3, 250 // k, 250 // k) uint8 counts of each frame's k x k blocks (cached).
+
+        A network that average-pools its input first reads these instead of unpacking 187,500
+        bits a frame every batch; rows are only ever appended, so the cache grows with them.
+        """
+        have = self._pooled.get(k)
+        done = 0 if have is None else len(have)
+        if done < self._n:
+            new = preprocess.pool_packed(self.packed[done:], k)
+            have = new if have is None else np.concatenate([have, new])
+            self._pooled[k] = have
+        return have[: self._n]
 
     def frames(self, index: np.ndarray | slice | None = None) -> np.ndarray:
         """Binarised frames (k, 250, 250, 3) bool of the selected rows (all when None)."""
@@ -241,6 +286,7 @@ class LabelledDataset:
             out.add_packed(
                 self.packed[mask],
                 self.controls[mask],
+                states=self.states[mask],
                 tier=self.tiers[mask],
                 rollout_id=self.rollout_ids[mask],
                 t=self.ts[mask],
@@ -259,6 +305,7 @@ class LabelledDataset:
             format_version=np.int64(_DATASET_FORMAT_VERSION),
             packed=self.packed,
             controls=self.controls,
+            states=self.states,
             tier_names=np.asarray(TIERS),
             tier_codes=self._tiers[: self._n],
             rollout_ids=self.rollout_ids,
@@ -287,6 +334,7 @@ class LabelledDataset:
                 out.add_packed(
                     data["packed"],
                     data["controls"],
+                    states=data["states"],
                     tier=tiers,
                     rollout_id=data["rollout_ids"],
                     t=data["ts"],

@@ -11,21 +11,26 @@ Why it is fast (measured on the 2-core Sapphire Rapids box, see benchmarks/train
    scatter-add, so the parameters and their gradient are those of the 11x11 layer.
 2. **bfloat16 on AMX.** The input is 0/1, exact in bfloat16; weights and activations are
    rounded to bfloat16 for the matrix products (accumulated in float32 by the hardware), while
-   the master weights and the optimizer stay float32 (standard mixed precision). This CPU has
-   AMX-BF16; without it torch falls back to slower bf16 kernels (still correct).
+   the master weights and the optimizer stay float32 (standard mixed precision). oneDNN runs
+   these kernels only with AVX-512 (BW/VL/DQ) or AVX-NE-CONVERT (fastest with AMX-BF16); on
+   an AVX2-only CPU it raises instead. `available()` asks torch and tries each kernel once, and
+   everything falls back to the portable float32 module where it says no or where the setting
+   LADDER_PORTABLE=1 forces it.
 3. **No input gradient**, one weight layout per layer: the first fully connected layer's weight
    is kept with its columns in the space-to-depth feature order, so no activation transposes.
-4. **One frame by background subtraction** (FrameDelta, used by Policy.act): fc1 reads only
+4. **One frame by background subtraction** (FrameDelta, used by PaperPolicy.act): fc1 reads only
    the weights of the ~20% of features that differ from the static scene's, as int8 rows;
    a batch (act_batch, training's predict) streams all of fc1 once through oneDNN's packed
    bf16 linear instead.
 
-The reference is policy.Policy.forward (nn.Conv2d/nn.Linear, float32); tests check forward and
+The reference is policy.PaperPolicy.forward (nn.Conv2d/nn.Linear, float32); tests check forward and
 gradients agree to bfloat16 tolerance and benchmarks/train.py shows the loss curves agree.
 """
 
 from __future__ import annotations
 
+import functools
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,7 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from backend.learning import preprocess
-from backend.learning.policy import Policy, PolicyArchitecture
+from backend.learning.policy import PaperArchitecture, PaperPolicy, Policy
 from backend.sim import render
 
 COMPUTE_DTYPE = torch.bfloat16
@@ -54,7 +59,7 @@ class SpaceToDepth:
     in_channels: int
 
     @classmethod
-    def for_architecture(cls, a: PolicyArchitecture) -> SpaceToDepth | None:
+    def for_architecture(cls, a: PaperArchitecture) -> SpaceToDepth | None:
         """The folding for `a`, or None when the fast path does not apply (stride > 1)."""
         if a.stride != 1:
             return None
@@ -149,7 +154,7 @@ class FastNet:
     back to the policy with `write_back()`.
     """
 
-    def __init__(self, policy: Policy, *, own_fc1: bool) -> None:
+    def __init__(self, policy: PaperPolicy, *, own_fc1: bool) -> None:
         layout = SpaceToDepth.for_architecture(policy.architecture)
         if layout is None:
             raise ValueError("the fast path needs a stride-1 convolution")
@@ -435,18 +440,56 @@ def _set_grad(param: torch.Tensor, grad: torch.Tensor) -> None:
         param.grad.copy_(grad)
 
 
+PORTABLE_ENV = "LADDER_PORTABLE"  # set to 1 to force the portable float32 path everywhere
+
+
+def portable_forced() -> bool:
+    """Whether the setting LADDER_PORTABLE=1 forces the portable path."""
+    return os.environ.get(PORTABLE_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+@functools.cache
+def _cpu_runs_bf16_kernels() -> bool:
+    """Whether this CPU and torch build run the fast path's oneDNN bf16 kernels.
+
+    oneDNN's bf16 convolution needs AVX-512 (BW/VL/DQ) or AVX-NE-CONVERT; on an AVX2-only CPU
+    it raises at the first call. torch's own check is asked first, then one tiny call of each
+    kernel the path uses proves it (a build may report support and still lack a kernel).
+    """
+    if not torch.backends.mkldnn.is_available():
+        return False
+    try:
+        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            return False
+        x = torch.zeros((1, 4, 4, 4), dtype=COMPUTE_DTYPE).to(memory_format=torch.channels_last)
+        w = torch.zeros((2, 4, 3, 3), dtype=COMPUTE_DTYPE).to(memory_format=torch.channels_last)
+        torch.ops.mkldnn._convolution_pointwise(
+            x, w, None, [0, 0], [1, 1], [1, 1], 1, "relu", [], ""
+        )
+    except (RuntimeError, AttributeError):
+        return False
+    return True
+
+
+def available() -> bool:
+    """Whether the fast path may be used here: a capable CPU and torch, and not forced off."""
+    return not portable_forced() and _cpu_runs_bf16_kernels()
+
+
 def supports(policy: Policy) -> bool:
-    """Whether the fast path can run this policy (CPU, stride-1 conv)."""
+    """Whether the fast path runs this policy: the paper's stride-1 net, on a capable CPU."""
     return (
-        policy.device.type == "cpu"
+        isinstance(policy, PaperPolicy)
+        and policy.device.type == "cpu"
         and SpaceToDepth.for_architecture(policy.architecture) is not None
+        and available()
     )
 
 
 _SAMPLE_RUNS, _SAMPLE_RUN = 64, 64  # 4096 values a tensor, in 64 runs of 64 consecutive
 
 
-def _weights_key(policy: Policy) -> tuple:
+def _weights_key(policy: PaperPolicy) -> tuple:
     """Identifies the current weights: storage, version counter, and a sample of the values.
 
     The sample catches in-place updates that do not bump the version counter, such as torch's
@@ -465,7 +508,7 @@ def _weights_key(policy: Policy) -> tuple:
     return tuple(key)
 
 
-def _inference_net(policy: Policy) -> FastNet:
+def _inference_net(policy: PaperPolicy) -> FastNet:
     """A FastNet cached on the policy, rebuilt when any parameter changed since."""
     key = _weights_key(policy)
     cached = policy.__dict__.get("_fast_inference")
@@ -477,7 +520,7 @@ def _inference_net(policy: Policy) -> FastNet:
 
 
 @torch.no_grad()
-def fast_forward(policy: Policy, x: torch.Tensor) -> torch.Tensor:
+def fast_forward(policy: PaperPolicy, x: torch.Tensor) -> torch.Tensor:
     """policy(x) for (N, 3, 250, 250) 0/1 input, by the fast path where it applies."""
     if not supports(policy):
         return policy(x)
@@ -485,7 +528,7 @@ def fast_forward(policy: Policy, x: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def fast_forward_packed(policy: Policy, packed: np.ndarray) -> torch.Tensor:
+def fast_forward_packed(policy: PaperPolicy, packed: np.ndarray) -> torch.Tensor:
     """Outputs for (N, 23438) packed frames, unpacking straight to the layout the path uses."""
     if not supports(policy):
         return policy(preprocess.unpack_to_tensor(packed).to(policy.device))
@@ -493,7 +536,7 @@ def fast_forward_packed(policy: Policy, packed: np.ndarray) -> torch.Tensor:
 
 
 @torch.no_grad()
-def fast_act(policy: Policy, frames: np.ndarray) -> torch.Tensor:
+def fast_act(policy: PaperPolicy, frames: np.ndarray) -> torch.Tensor:
     """(N, 250, 250, 3) uint8 frames -> (N, 4) normalised controls, as policy(binarised frames).
 
     One frame goes by background subtraction (FastNet.forward_frame: reads a fifth of fc1),

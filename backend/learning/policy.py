@@ -1,23 +1,32 @@
-"""The paper's visuomotor policy: binarised frame -> conv -> ReLU -> FC -> ReLU -> FC -> tanh.
+"""The policy networks: a frame (and the arm's state) in, a normalised control in [-1, 1] out.
 
-Default architecture (Laskey et al. 2016): one conv layer of 5 channels, 11x11, stride 1, on the
-three binarised colour channels of the 250x250 frame (-> 5x240x240), ReLU, fully connected to 128,
-ReLU, linear to the 4 controls, tanh. Outputs are normalised controls in [-1, 1] per component;
-limits.denormalise_action turns them into physical controls. The architecture is a setting.
+Two networks, each a named preset (the run setting `network`):
 
-The module is the textbook nn.Conv2d/nn.Linear network and is the definition of the function.
-`backend.learning.fastpath` computes the same function (same parameters) faster on CPU for
-training and inference; tests check the two agree.
+- `keypoint` (the default, chosen by the architecture search in experiments/architecture): a
+  small conv trunk on the binarised frame, average-pooled to half size, ending in spatial-softmax
+  keypoints (the expected image position of each learned feature map, Levine et al. 2016), the
+  arm's state beside them ([rotation, extension, gripper] scaled, sin and cos of the table),
+  an MLP head and tanh. It learns where the goal lies relative to the gripper.
+- `paper` (Laskey et al. 2016): one conv layer of 5 channels, 11x11, stride 1, on the three
+  binarised colour channels of the 250x250 frame (-> 5x240x240), ReLU, fully connected to 128,
+  ReLU, linear to the 4 controls, tanh. Kept for the faithful reproduction; it sees only the
+  frame. `backend.learning.fastpath` computes the same function faster on CPUs with bf16
+  matrix kernels; tests check the two agree.
+
+Outputs are normalised controls; limits.denormalise_action turns them into physical controls.
+A policy file records its preset and shape, so `Policy.load` rebuilds the right network.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from backend.learning import preprocess
@@ -25,8 +34,18 @@ from backend.sim.limits import IMAGE_SIZE, STEP_BOUNDS, denormalise_action
 from backend.supervisors.base import Observation
 
 FORMAT = "ladder-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the architecture names its preset; 1 (paper only) is still read
 N_CONTROLS = 4
+
+
+class Network(StrEnum):
+    """The policy networks a run can train (the run setting `network`)."""
+
+    KEYPOINT = "keypoint"
+    PAPER = "paper"
+
+
+DEFAULT_NETWORK = Network.KEYPOINT
 
 
 def device() -> torch.device:
@@ -34,9 +53,19 @@ def device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def _check_positive_ints(arch: Any) -> None:
+    for f in fields(arch):
+        value = getattr(arch, f.name)
+        if f.type in (bool, "bool"):
+            if not isinstance(value, bool):
+                raise ValueError(f"architecture {f.name} must be true or false, got {value!r}")
+        elif not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"architecture {f.name} must be a positive integer, got {value!r}")
+
+
 @dataclass(frozen=True)
-class PolicyArchitecture:
-    """The network's shape. The paper's is the default; it grid-searched these."""
+class PaperArchitecture:
+    """The paper's network's shape (it grid-searched these)."""
 
     conv_channels: int = 5
     kernel: int = 11
@@ -45,11 +74,10 @@ class PolicyArchitecture:
     image_size: int = IMAGE_SIZE
     in_channels: int = 3
 
+    network: ClassVar[Network] = Network.PAPER
+
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"architecture {f.name} must be a positive integer, got {value!r}")
+        _check_positive_ints(self)
         if self.kernel > self.image_size:
             raise ValueError(f"kernel {self.kernel} is larger than the image ({self.image_size})")
         if self.in_channels != 3:
@@ -67,70 +95,118 @@ class PolicyArchitecture:
         """Inputs of the first fully connected layer (5 * 240 * 240 = 288,000 by default)."""
         return self.conv_channels * self.conv_out**2
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PolicyArchitecture:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown architecture settings: {', '.join(sorted(unknown))}")
-        return cls(**data)
+
+@dataclass(frozen=True)
+class KeypointArchitecture:
+    """The keypoint network's shape: trunk width, keypoints, head width, whether it reads state."""
+
+    channels: int = 32  # the trunk's last two conv layers; the first has half
+    keypoints: int = 16
+    hidden: int = 128
+    pool: int = 2  # the binarised frame is average-pooled by this factor first
+    use_state: bool = True
+    small_head: bool = True  # the last layer starts near zero: a new policy holds still
+
+    network: ClassVar[Network] = Network.KEYPOINT
+
+    def __post_init__(self) -> None:
+        _check_positive_ints(self)
+        if self.pool > 8:
+            raise ValueError(f"architecture pool must be at most 8, got {self.pool}")
+
+
+Architecture = PaperArchitecture | KeypointArchitecture
+_ARCHITECTURES: dict[Network, type] = {
+    Network.PAPER: PaperArchitecture,
+    Network.KEYPOINT: KeypointArchitecture,
+}
+
+
+def architecture_from_dict(data: dict[str, Any]) -> Architecture:
+    """An architecture from its saved form: {"network": preset, ...its fields}."""
+    data = dict(data)
+    name = data.pop("network", Network.PAPER.value)  # format 1 files hold the paper's only
+    try:
+        cls = _ARCHITECTURES[Network(name)]
+    except ValueError:
+        known = ", ".join(n.value for n in Network)
+        raise ValueError(f"unknown network {name!r}; this code knows {known}") from None
+    unknown = set(data) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {name} architecture settings: {', '.join(sorted(unknown))}")
+    return cls(**data)
+
+
+def architecture_to_dict(architecture: Architecture) -> dict[str, Any]:
+    return {"network": architecture.network.value, **asdict(architecture)}
+
+
+def build_policy(
+    network: Network | str | Architecture = DEFAULT_NETWORK, **settings: Any
+) -> Policy:
+    """A freshly initialised policy: a preset's name (with shape settings) or an architecture."""
+    if isinstance(network, PaperArchitecture | KeypointArchitecture):
+        architecture = network
+    else:
+        architecture = architecture_from_dict({"network": str(network), **settings})
+    cls = PaperPolicy if isinstance(architecture, PaperArchitecture) else KeypointPolicy
+    return cls(architecture)
 
 
 class Policy(nn.Module):
-    """Frames in, normalised controls in [-1, 1] out."""
+    """Frames (and states) in, normalised controls in [-1, 1] out. Build one by build_policy."""
 
-    def __init__(self, architecture: PolicyArchitecture | None = None) -> None:
-        super().__init__()
-        self.architecture = architecture or PolicyArchitecture()
-        a = self.architecture
-        self.conv = nn.Conv2d(a.in_channels, a.conv_channels, a.kernel, stride=a.stride)
-        self.fc1 = nn.Linear(a.features, a.hidden)
-        self.fc2 = nn.Linear(a.hidden, N_CONTROLS)
+    architecture: Architecture
+
+    @property
+    def uses_state(self) -> bool:
+        """Whether the network reads the robot's state beside the frame."""
+        return False
+
+    @property
+    def network(self) -> Network:
+        return self.architecture.network
 
     @property
     def device(self) -> torch.device:
-        return self.conv.weight.device
+        return next(self.parameters()).device
 
-    def __getstate__(self) -> dict[str, Any]:
-        # The fast path's cached bf16/oneDNN weights are derived data (and oneDNN tensors do
-        # not pickle): leave them out when the policy is sent to another process or copied.
-        state = self.__dict__.copy()
-        state.pop("_fast_inference", None)
-        return state
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 3, 250, 250) binarised 0/1 input and (N, 5) state features -> (N, 4) controls."""
+        raise NotImplementedError
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, 3, 250, 250) binarised 0/1 input (any float dtype) -> (N, 4) normalised controls."""
-        h = torch.relu(self.conv(x))
-        h = torch.relu(self.fc1(h.flatten(1)))
-        return torch.tanh(self.fc2(h))
+    def _state_input(self, states: np.ndarray | None, n: int) -> torch.Tensor | None:
+        if not self.uses_state:
+            return None
+        if states is None:
+            raise ValueError(f"the {self.network} network reads the robot's state: pass states")
+        feats = preprocess.state_features(np.asarray(states).reshape(-1, 4))
+        if len(feats) != n:
+            raise ValueError(f"{n} frames need {n} states, got {len(feats)}")
+        return feats.to(self.device)
 
     # -- acting --------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def act_batch(self, frames: np.ndarray) -> np.ndarray:
-        """(N, 250, 250, 3) uint8 frames -> (N, 4) physical controls (float64)."""
+    def act_batch(self, frames: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:
+        """(N, 250, 250, 3) uint8 frames and (N, 4) states -> (N, 4) physical controls."""
         frames = np.asarray(frames)
         if frames.ndim != 4:
             raise ValueError(f"frames must be (N, 250, 250, 3) uint8, got shape {frames.shape}")
-        if self.device.type != "cpu":
-            out = self(preprocess.frames_to_tensor(frames).to(self.device))
-        else:
-            from backend.learning.fastpath import fast_act
-
-            # One frame by background subtraction, several by one batched product.
-            out = fast_act(self, frames)
+        out = self.act_normalised(frames, states)
         return denormalise_action(out.double().cpu().numpy())
 
-    def act(self, frame: np.ndarray) -> np.ndarray:
-        """One (250, 250, 3) uint8 frame -> one physical control [dθ, dr, dg, dφ] (float64).
+    def act_normalised(self, frames: np.ndarray, states: np.ndarray | None) -> torch.Tensor:
+        """(N, 250, 250, 3) uint8 frames and their states -> (N, 4) normalised controls."""
+        x = preprocess.frames_to_tensor(frames).to(self.device)
+        return self(x, self._state_input(states, len(frames)))
 
-        On CPU this goes by background subtraction (fastpath.FrameDelta): ~2 ms a frame on one
-        core; act_batch is cheaper per frame where many frames are ready at once.
-        """
+    def act(self, frame: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+        """One (250, 250, 3) uint8 frame and its state -> one physical control [dθ, dr, dg, dφ]."""
         frame = np.asarray(frame)
         if frame.ndim != 3:
             raise ValueError(f"frame must be (250, 250, 3) uint8, got shape {frame.shape}")
-        return self.act_batch(frame[None])[0]
+        return self.act_batch(frame[None], None if state is None else np.asarray(state)[None])[0]
 
     # -- persistence ---------------------------------------------------------------------------
 
@@ -143,7 +219,7 @@ class Policy(nn.Module):
         payload = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
-            "architecture": asdict(self.architecture),
+            "architecture": architecture_to_dict(self.architecture),
             "step_bounds": [float(b) for b in STEP_BOUNDS],
             "version": version,
             "extra": dict(extra or {}),
@@ -154,9 +230,9 @@ class Policy(nn.Module):
         tmp.replace(path)  # readers never see a half-written policy
         return path
 
-    @classmethod
-    def load(cls, path: str | Path, map_location: str | torch.device | None = None) -> Policy:
-        """Read a policy written by save(); its metadata is on `policy.metadata`.
+    @staticmethod
+    def load(path: str | Path, map_location: str | torch.device | None = None) -> Policy:
+        """Read a policy written by save(), of whichever network; metadata on `policy.metadata`.
 
         map_location None means CPU (the default everywhere); pass policy.device() for CUDA.
         """
@@ -169,10 +245,10 @@ class Policy(nn.Module):
             raise ValueError(f"{path} is not a readable policy file: {exc}") from exc
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
             raise ValueError(f"{path} is not a Ladder policy file")
-        if payload.get("format_version") != FORMAT_VERSION:
+        if payload.get("format_version") not in (1, FORMAT_VERSION):
             raise ValueError(
                 f"{path} has policy format version {payload.get('format_version')}, "
-                f"this code reads version {FORMAT_VERSION}"
+                f"this code reads versions 1 and {FORMAT_VERSION}"
             )
         bounds = np.asarray(payload["step_bounds"], dtype=np.float64)
         if bounds.shape != STEP_BOUNDS.shape or not np.allclose(bounds, STEP_BOUNDS):
@@ -180,7 +256,10 @@ class Policy(nn.Module):
                 f"{path} was trained with step bounds {bounds.tolist()}, "
                 f"which differ from limits.STEP_BOUNDS {STEP_BOUNDS.tolist()}"
             )
-        policy = cls(PolicyArchitecture.from_dict(payload["architecture"]))
+        try:
+            policy = build_policy(architecture_from_dict(payload["architecture"]))
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
         policy.load_state_dict(payload["state_dict"])
         policy.metadata = {
             k: payload[k] for k in ("version", "extra", "architecture", "step_bounds")
@@ -195,6 +274,114 @@ class Policy(nn.Module):
         return getattr(self, "metadata", {}).get("version")
 
 
+class PaperPolicy(Policy):
+    """The paper's network: binarised frame -> conv -> ReLU -> FC -> ReLU -> FC -> tanh."""
+
+    def __init__(self, architecture: PaperArchitecture | None = None) -> None:
+        super().__init__()
+        self.architecture = architecture or PaperArchitecture()
+        a = self.architecture
+        self.conv = nn.Conv2d(a.in_channels, a.conv_channels, a.kernel, stride=a.stride)
+        self.fc1 = nn.Linear(a.features, a.hidden)
+        self.fc2 = nn.Linear(a.hidden, N_CONTROLS)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The fast path's cached bf16/oneDNN weights are derived data (and oneDNN tensors do
+        # not pickle): leave them out when the policy is sent to another process or copied.
+        state = self.__dict__.copy()
+        state.pop("_fast_inference", None)
+        return state
+
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 3, 250, 250) binarised 0/1 input (any float dtype) -> (N, 4); state is unused."""
+        h = torch.relu(self.conv(x))
+        h = torch.relu(self.fc1(h.flatten(1)))
+        return torch.tanh(self.fc2(h))
+
+    def act_normalised(self, frames: np.ndarray, states: np.ndarray | None) -> torch.Tensor:
+        if self.device.type != "cpu":
+            return super().act_normalised(frames, states)
+        from backend.learning.fastpath import fast_act
+
+        # One frame by background subtraction, several by one batched product (where the
+        # fast path runs on this CPU; the portable float32 module otherwise).
+        return fast_act(self, frames)
+
+
+def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """(N, K, H, W) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] of each map."""
+    n, k, h, w = maps.shape
+    weights = F.softmax(maps.flatten(2) / temperature, dim=-1).view(n, k, h, w)
+    ys = torch.linspace(-1.0, 1.0, h, device=maps.device, dtype=maps.dtype)
+    xs = torch.linspace(-1.0, 1.0, w, device=maps.device, dtype=maps.dtype)
+    x = (weights.sum(2) * xs).sum(-1)
+    y = (weights.sum(3) * ys).sum(-1)
+    return torch.cat([x, y], dim=1)
+
+
+class KeypointPolicy(Policy):
+    """Conv trunk -> spatial-softmax keypoints (+ the arm's state) -> MLP -> tanh."""
+
+    def __init__(self, architecture: KeypointArchitecture | None = None) -> None:
+        super().__init__()
+        self.architecture = architecture or KeypointArchitecture()
+        a = self.architecture
+        c = a.channels
+        self.trunk = nn.Sequential(
+            nn.Conv2d(3, c // 2 or 1, 5, stride=2, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(c // 2 or 1, c, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(c, c, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(c, a.keypoints, 1),
+        )
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        inputs = 2 * a.keypoints + (preprocess.STATE_FEATURES if a.use_state else 0)
+        self.head = nn.Sequential(
+            nn.Linear(inputs, a.hidden),
+            nn.ReLU(),
+            nn.Linear(a.hidden, a.hidden),
+            nn.ReLU(),
+            nn.Linear(a.hidden, N_CONTROLS),
+        )
+        if a.small_head:
+            # A new policy holds still (tanh(0) = 0): the gripper, which people leave at the
+            # policy's own control, stays as it starts instead of drifting with random weights.
+            with torch.no_grad():
+                self.head[-1].weight.mul_(0.01)
+                self.head[-1].bias.zero_()
+
+    @property
+    def uses_state(self) -> bool:
+        return self.architecture.use_state
+
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 3, 250, 250) 0/1 input and (N, 5) state features (when it reads them) -> (N, 4)."""
+        k = self.architecture.pool
+        return self.forward_pooled(F.avg_pool2d(x, k) if k > 1 else x, state)
+
+    def forward_pooled(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """forward() on the already average-pooled input (N, 3, 250 // pool, 250 // pool)."""
+        points = spatial_softmax(self.trunk(x), self.log_temperature.exp())
+        if self.uses_state:
+            if state is None:
+                raise ValueError("this keypoint network reads the robot's state: pass state")
+            points = torch.cat([points, state.to(points.dtype)], dim=1)
+        return torch.tanh(self.head(points))
+
+    def pooled_input(self, counts: np.ndarray) -> torch.Tensor:
+        """preprocess.pool_binary counts (N, 3, s, s) uint8 -> forward_pooled's float input."""
+        k = self.architecture.pool
+        return torch.from_numpy(counts).to(self.device, torch.float32).mul_(1.0 / (k * k))
+
+    def act_normalised(self, frames: np.ndarray, states: np.ndarray | None) -> torch.Tensor:
+        counts = preprocess.pool_binary(preprocess.binarise(frames), self.architecture.pool)
+        return self.forward_pooled(
+            self.pooled_input(counts), self._state_input(states, len(frames))
+        )
+
+
 class PolicyController:
     """A policy where a supervisor's `control(Observation)` is expected (evaluation, roll-outs)."""
 
@@ -204,5 +391,5 @@ class PolicyController:
         self.cost_per_demo = 0.0
 
     def control(self, obs: Observation) -> np.ndarray:
-        """The policy's physical control for the observation's frame (it sees only the frame)."""
-        return self.policy.act(obs.frame)
+        """The policy's physical control for the observation's frame and the robot's state."""
+        return self.policy.act(obs.frame, obs.state)

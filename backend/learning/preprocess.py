@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from backend.sim.limits import BINARY_THRESHOLD, IMAGE_SIZE
+from backend.sim.limits import BINARY_THRESHOLD, IMAGE_SIZE, JOINT_LIMITS
 
 FRAME_SHAPE: tuple[int, int, int] = (IMAGE_SIZE, IMAGE_SIZE, 3)
 BITS_PER_FRAME: int = IMAGE_SIZE * IMAGE_SIZE * 3  # 187,500
@@ -98,3 +98,58 @@ def frames_to_tensor(frames: np.ndarray, dtype: torch.dtype = torch.float32) -> 
         frames = frames[None]
     binary = torch.from_numpy(np.ascontiguousarray(binarise(frames)))
     return binary.reshape(-1, *FRAME_SHAPE).to(dtype).permute(0, 3, 1, 2)
+
+
+STATE_FEATURES: int = 5  # rotation, extension, gripper scaled to [-1, 1]; sin and cos of the table
+
+
+def state_features(states: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """(N, 4) robot states (physical units) -> (N, 5) float32 network inputs.
+
+    Rotation, extension and gripper are scaled to [-1, 1] over their joint limits; the
+    turntable's angle goes in as its sine and cosine, so ±π (the same pose) read alike.
+    """
+    s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+    if s.ndim != 2 or s.shape[1] != 4:
+        raise ValueError(f"states must be (N, 4) robot states, got shape {tuple(s.shape)}")
+    lo, hi = _JOINT_LO, _JOINT_HI
+    scaled = (s[:, :3] - (lo + hi) / 2) / ((hi - lo) / 2)
+    return torch.cat([scaled, torch.sin(s[:, 3:]), torch.cos(s[:, 3:])], dim=1)
+
+
+_JOINT_LO = torch.tensor(JOINT_LIMITS[:3, 0], dtype=torch.float32)
+_JOINT_HI = torch.tensor(JOINT_LIMITS[:3, 1], dtype=torch.float32)
+
+
+def pool_binary(binary: np.ndarray, k: int) -> np.ndarray:
+    """(N, 250, 250, 3) 0/1 frames -> (N, 3, s, s) uint8 counts of 1s in each k x k block.
+
+    s = 250 // k (the last 250 % k rows and columns are dropped, as avg_pool2d drops them).
+    Dividing by k² gives avg_pool2d of the 0/1 frame; the counts are kept as uint8 so that a
+    dataset can cache its pooled frames (11.5 kB a frame at k = 4, half a packed frame).
+    """
+    b = np.asarray(binary)
+    if b.ndim != 4 or b.shape[1:] != FRAME_SHAPE:
+        raise ValueError(f"binary frames must be (N, {IMAGE_SIZE}, {IMAGE_SIZE}, 3), got {b.shape}")
+    if not 1 <= k <= 15:  # a uint8 count holds k² ones only up to k = 15
+        raise ValueError(f"pooling factor must be in 1..15, got {k}")
+    b = b.view(np.uint8) if b.dtype == np.bool_ else b.astype(np.uint8, copy=False)
+    n, s = len(b), IMAGE_SIZE // k
+    m = s * k
+    # Adding k strided slices is several times faster than numpy's sum over a reshaped axis.
+    cols = b[:, :m, :m].reshape(n, m, s, k, 3)
+    acc = cols[:, :, :, 0].copy()
+    for j in range(1, k):
+        acc += cols[:, :, :, j]
+    rows = acc.reshape(n, s, k, s, 3)
+    out = rows[:, :, 0].copy()
+    for j in range(1, k):
+        out += rows[:, :, j]
+    return np.ascontiguousarray(out.transpose(0, 3, 1, 2))
+
+
+def pool_packed(packed: np.ndarray, k: int) -> np.ndarray:
+    """(N, 23438) packed frames -> pool_binary of the unpacked frames."""
+    packed = _check_packed(packed)
+    bits = np.unpackbits(packed, axis=-1, count=BITS_PER_FRAME)
+    return pool_binary(bits.reshape(len(packed), *FRAME_SHAPE), k)

@@ -1,16 +1,25 @@
-"""Training the policy on a LabelledDataset: squared-L2 surrogate loss, minibatch SGD or Adam.
+"""Training the policy on a LabelledDataset: weighted squared-L2 surrogate loss, Adam or SGD.
 
 Loss (the paper's surrogate): for a batch of frames with normalised labels y (limits.
-normalise_control) and policy outputs p, loss = mean over the batch of sum over the 4 controls
-of (p - y)²  — the squared L2 distance per frame, averaged over frames.
+normalise_control) and policy outputs p, the squared L2 distance per frame summed over the 4
+controls, averaged over frames. Two settings weight it, both measured in experiments/architecture:
+`rotation_weight` scales the rotation component (rotation is a few per cent of the analytical
+tier's loss, though turning the wrong way is what fails a grasp), and `hold_weight` scales frames
+whose label is "hold still" in rotation, extension and turntable (most of the simulated expert's
+frames once it holds the goal). The frame-weighted mean is normalised by the weights' sum, so
+with both at 1 this is the paper's loss. DAgger's ε test (mean_loss) is always the unweighted one.
+
+How long: a round trains for `epochs` passes over its dataset, at least `min_iterations` and at
+most `max_iterations` batches (an explicit `iterations` overrides the rule), so a round's training
+grows with the data instead of a fixed count whatever its size.
 
 Batches of `batch_size` are drawn without replacement, epoch by epoch, from a numpy Generator
 seeded with `config.seed`: the same policy, data and config give the same result (on CPU).
 
-Two paths compute the same network: "fast" (backend.learning.fastpath: folded convolution in
-bfloat16 on the CPU's matrix units, float32 master weights; about 5x the reference on the 2-core
-box) and "reference" (nn.Module autograd in float32). "fast" is the default where it applies
-(CPU, stride-1 conv); elsewhere "fast" falls back to the reference silently.
+Paths: the paper's network has a fast path (backend.learning.fastpath: folded convolution in
+bfloat16 on the CPU's bf16 matrix kernels) where the CPU and torch support it; every network has
+the portable float32 path (nn.Module autograd, channels-last). path "fast" uses the fast one where
+it applies and the portable one elsewhere; "portable" (or LADDER_PORTABLE=1) forces the portable.
 """
 
 from __future__ import annotations
@@ -26,52 +35,63 @@ from tqdm import tqdm
 
 from backend.learning import fastpath, preprocess
 from backend.learning.dataset import LabelledDataset
-from backend.learning.policy import Policy
+from backend.learning.policy import KeypointPolicy, Policy
 from backend.sim.limits import normalise_control
 
-OPTIMIZERS: tuple[str, ...] = ("sgd", "adam")
-PATHS: tuple[str, ...] = ("fast", "reference")
-DEFAULT_LR: dict[str, float] = {"sgd": 0.003, "adam": 1e-4}
+OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
+PATHS: tuple[str, ...] = ("fast", "portable")
+DEFAULT_LR: dict[str, float] = {"sgd": 0.003, "adam": 1e-3}
 EVAL_BATCH = 200
+HOLD_TOLERANCE = 1e-3  # |normalised label| below this in rotation, extension, turntable: "hold"
 
 
 @dataclass
 class TrainingConfig:
     """How to train. lr None means the optimizer's default (DEFAULT_LR)."""
 
-    iterations: int
-    batch_size: int = 200
-    optimizer: str = "sgd"  # "sgd" (momentum, as in the paper) or "adam"
+    iterations: int | None = None  # None: from epochs, within [min_iterations, max_iterations]
+    epochs: float = 30.0
+    min_iterations: int = 200
+    max_iterations: int = 1500
+    batch_size: int = 64
+    optimizer: str = "adam"  # "adam" or "sgd" (momentum, as in the paper)
     lr: float | None = None
     momentum: float = 0.9  # sgd only
     weight_decay: float = 0.0
+    rotation_weight: float = 1.0
+    hold_weight: float = 1.0
     seed: int = 0
     progress: bool = True
-    path: str = "fast"  # "fast" or "reference" (see module doc)
+    path: str = "fast"  # "fast" or "portable" (see module doc)
 
     def __post_init__(self) -> None:
-        if not _is_int(self.iterations) or self.iterations < 1:
+        if self.iterations is not None and (not _is_int(self.iterations) or self.iterations < 1):
             raise ValueError(f"iterations must be an integer >= 1, got {self.iterations!r}")
-        if not _is_int(self.batch_size) or self.batch_size < 1:
-            raise ValueError(f"batch_size must be an integer >= 1, got {self.batch_size!r}")
+        for name in ("min_iterations", "max_iterations", "batch_size"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.max_iterations < self.min_iterations:
+            raise ValueError(
+                f"max_iterations ({self.max_iterations}) must be >= min_iterations "
+                f"({self.min_iterations})"
+            )
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(
                 f"unknown optimizer {self.optimizer!r}; expected one of {', '.join(OPTIMIZERS)}"
             )
-        if self.lr is not None and not (
-            isinstance(self.lr, int | float) and math.isfinite(self.lr) and self.lr > 0
-        ):
-            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
+        for name in ("epochs", "lr"):
+            value = getattr(self, name)
+            if value is None and name == "lr":
+                continue
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         if not (isinstance(self.momentum, int | float) and 0 <= self.momentum < 1):
             raise ValueError(f"momentum must be in [0, 1), got {self.momentum!r}")
-        if not (
-            isinstance(self.weight_decay, int | float)
-            and math.isfinite(self.weight_decay)
-            and self.weight_decay >= 0
-        ):
-            raise ValueError(
-                f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}"
-            )
+        for name in ("weight_decay", "rotation_weight", "hold_weight"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if not _is_int(self.seed):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if self.path not in PATHS:
@@ -82,6 +102,13 @@ class TrainingConfig:
     @property
     def learning_rate(self) -> float:
         return float(self.lr) if self.lr is not None else DEFAULT_LR[self.optimizer]
+
+    def iterations_for(self, n_frames: int) -> int:
+        """Batches to train on a dataset of n_frames: the explicit count, or the epochs rule."""
+        if self.iterations is not None:
+            return int(self.iterations)
+        wanted = math.ceil(self.epochs * n_frames / self.batch_size)
+        return int(min(max(wanted, self.min_iterations), self.max_iterations))
 
 
 def _is_int(value: object) -> bool:
@@ -120,6 +147,28 @@ def surrogate_loss(outputs: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return ((outputs - labels) ** 2).sum(dim=1).mean()
 
 
+class LossWeights:
+    """The weighted surrogate's per-component and per-frame weights for a dataset's labels."""
+
+    def __init__(self, labels: torch.Tensor, config: TrainingConfig) -> None:
+        self.component = torch.ones(4)
+        self.component[0] = float(config.rotation_weight)
+        moving = labels[:, (0, 1, 3)].abs().amax(dim=1) >= HOLD_TOLERANCE
+        self.frame = torch.where(moving, 1.0, float(config.hold_weight))
+
+    def loss_and_grad(
+        self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batch's weighted loss and its gradient with respect to the outputs."""
+        w = self.frame[idx]
+        total = w.sum().clamp_min(1e-12)
+        diff = outputs - labels
+        per_frame = (diff * diff * self.component).sum(1)
+        loss = (per_frame * w).sum() / total
+        grad = diff * self.component * (2.0 * w / total)[:, None]
+        return loss, grad
+
+
 def train(
     policy: Policy,
     dataset: LabelledDataset,
@@ -127,7 +176,7 @@ def train(
     *,
     on_iteration: Callable[[int, float], None] | None = None,
 ) -> list[float]:
-    """Train `policy` in place for config.iterations minibatch steps; the loss of each step.
+    """Train `policy` in place; the loss of each step (config.iterations_for(len(dataset)) steps).
 
     on_iteration(i, loss) is called after step i (0-based). With the fast path the policy's
     fc1 weight is written back when training ends (also on an exception), not every step.
@@ -136,24 +185,27 @@ def train(
         raise ValueError(f"dataset must be a LabelledDataset, got {type(dataset).__name__}")
     if len(dataset) == 0:
         raise ValueError("cannot train on an empty dataset")
+    iterations = config.iterations_for(len(dataset))
     sampler = BatchSampler(len(dataset), config.batch_size, config.seed)
-    packed = dataset.packed
     labels = torch.from_numpy(dataset.controls)
+    weights = LossWeights(labels, config)
     fast = config.path == "fast" and fastpath.supports(policy)
     policy.train()
     losses: list[float] = []
     bar = tqdm(
-        total=config.iterations,
-        desc="train",
-        unit="it",
-        file=sys.stderr,
-        disable=not config.progress,
+        total=iterations, desc="train", unit="it", file=sys.stderr, disable=not config.progress
     )
+
+    def step_done(i: int, loss: float) -> None:
+        _record(losses, loss, i, bar, on_iteration)
+
     try:
         if fast:
-            _train_fast(policy, packed, labels, sampler, config, losses, bar, on_iteration)
+            _train_fast(policy, dataset, labels, weights, sampler, config, iterations, step_done)
         else:
-            _train_reference(policy, packed, labels, sampler, config, losses, bar, on_iteration)
+            _train_portable(
+                policy, dataset, labels, weights, sampler, config, iterations, step_done
+            )
     finally:
         bar.close()
         policy.eval()
@@ -180,37 +232,46 @@ def _record(
         on_iteration(i, loss)
 
 
-def _train_reference(policy, packed, labels, sampler, config, losses, bar, on_iteration) -> None:
+def _train_portable(
+    policy, dataset, labels, weights, sampler, config, iterations, step_done
+) -> None:
     dev = policy.device
     opt = _optimizer(list(policy.parameters()), config)
-    for i in range(config.iterations):
+    states = preprocess.state_features(dataset.states) if policy.uses_state else None
+    component = weights.component.to(dev)
+    pooled = isinstance(policy, KeypointPolicy)
+    frames = dataset.pooled(policy.architecture.pool) if pooled else dataset.packed
+    for i in range(iterations):
         idx = sampler.next()
-        # The straightforward input: unpacked to float32, NCHW-contiguous.
-        x = preprocess.unpack_to_tensor(packed[idx]).contiguous().to(dev)
-        loss = surrogate_loss(policy(x), labels[idx].to(dev))
+        s = states[idx].to(dev) if states is not None else None
+        w = weights.frame[idx].to(dev)
+        if pooled:
+            out = policy.forward_pooled(policy.pooled_input(frames[idx]), s)
+        else:
+            out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
+        diff = out - labels[idx].to(dev)
+        loss = ((diff * diff * component).sum(1) * w).sum() / w.sum().clamp_min(1e-12)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        _record(losses, loss.item(), i, bar, on_iteration)
+        step_done(i, loss.item())
 
 
-def _train_fast(policy, packed, labels, sampler, config, losses, bar, on_iteration) -> None:
+def _train_fast(policy, dataset, labels, weights, sampler, config, iterations, step_done) -> None:
     net = fastpath.FastNet(policy, own_fc1=True)
     p = policy
     params = [p.conv.weight, p.conv.bias, net.fc1_weight, p.fc1.bias, p.fc2.weight, p.fc2.bias]
     opt = _optimizer(params, config)
     try:
-        for i in range(config.iterations):
+        for i in range(iterations):
             idx = sampler.next()
-            y = labels[idx]
             with torch.no_grad():
-                out = net.forward_packed(packed[idx], keep=True)
-                diff = out - y
-                loss = float((diff * diff).sum(1).mean())
-                net.backward(diff * (2.0 / len(y)))
+                out = net.forward_packed(dataset.packed[idx], keep=True)
+                loss, grad = weights.loss_and_grad(out, labels[idx], idx)
+                net.backward(grad)
             opt.step()
             net.refresh()
-            _record(losses, loss, i, bar, on_iteration)
+            step_done(i, float(loss))
     finally:
         net.write_back()
         policy.__dict__.pop("_fast_inference", None)
@@ -218,22 +279,44 @@ def _train_fast(policy, packed, labels, sampler, config, losses, bar, on_iterati
 
 @torch.no_grad()
 def predict(
-    policy: Policy, data: LabelledDataset | np.ndarray, *, batch_size: int = EVAL_BATCH
+    policy: Policy,
+    data: LabelledDataset | np.ndarray,
+    states: np.ndarray | None = None,
+    *,
+    batch_size: int = EVAL_BATCH,
 ) -> np.ndarray:
-    """Normalised outputs (N, 4) float32 for a dataset's frames or (N, 250, 250, 3) uint8 frames."""
+    """Normalised outputs (N, 4) float32 for a dataset's frames (and states) or for
+    (N, 250, 250, 3) uint8 frames with their (N, 4) robot states."""
     policy.eval()
+    fast = fastpath.supports(policy)
     outs: list[torch.Tensor] = []
     if isinstance(data, LabelledDataset):
         packed = data.packed
+        feats = preprocess.state_features(data.states) if policy.uses_state else None
+        pooled = (
+            data.pooled(policy.architecture.pool) if isinstance(policy, KeypointPolicy) else None
+        )
         for s in range(0, len(packed), batch_size):
-            outs.append(fastpath.fast_forward_packed(policy, packed[s : s + batch_size]))
+            chunk = slice(s, s + batch_size)
+            f = feats[chunk].to(policy.device) if feats is not None else None
+            if fast:
+                outs.append(fastpath.fast_forward_packed(policy, packed[chunk]))
+            elif pooled is not None:
+                outs.append(policy.forward_pooled(policy.pooled_input(pooled[chunk]), f))
+            else:
+                outs.append(policy(preprocess.unpack_to_tensor(packed[chunk]).to(policy.device), f))
     else:
         frames = np.asarray(data)
         if frames.ndim != 4:
             raise ValueError(f"frames must be (N, 250, 250, 3) uint8, got shape {frames.shape}")
         for s in range(0, len(frames), batch_size):
-            x = preprocess.frames_to_tensor(frames[s : s + batch_size]).to(policy.device)
-            outs.append(fastpath.fast_forward(policy, x))
+            chunk = frames[s : s + batch_size]
+            chunk_states = None if states is None else np.asarray(states)[s : s + batch_size]
+            if fast:
+                x = preprocess.frames_to_tensor(chunk)
+                outs.append(fastpath.fast_forward(policy, x))
+            else:
+                outs.append(policy.act_normalised(chunk, chunk_states))
     if not outs:
         return np.empty((0, 4), np.float32)
     return torch.cat([o.float().cpu() for o in outs]).numpy()
@@ -243,13 +326,14 @@ def mean_loss(
     policy: Policy,
     data: LabelledDataset | np.ndarray,
     controls_physical: np.ndarray | None = None,
+    states: np.ndarray | None = None,
     *,
     batch_size: int = EVAL_BATCH,
 ) -> float:
-    """The policy's mean surrogate loss against labels (DAgger's ε test).
+    """The policy's mean surrogate loss against labels (DAgger's ε test; unweighted).
 
     data: a LabelledDataset (its own labels are used unless controls_physical is given) or
-    (N, 250, 250, 3) uint8 frames with controls_physical (N, 4) labels.
+    (N, 250, 250, 3) uint8 frames with controls_physical (N, 4) labels and their (N, 4) states.
     """
     if isinstance(data, LabelledDataset):
         n = len(data)
@@ -268,5 +352,5 @@ def mean_loss(
                 f"controls must have shape ({n}, 4) for {n} frames, got {controls.shape}"
             )
         labels = normalise_control(controls).astype(np.float32)
-    outputs = predict(policy, data, batch_size=batch_size)
+    outputs = predict(policy, data, states, batch_size=batch_size)
     return float(((outputs.astype(np.float64) - labels) ** 2).sum(1).mean())

@@ -46,6 +46,7 @@ TEST_P_IN_CORRIDOR: float = 0.7
 MAX_TRIES_PER_OBJECT: int = 400
 
 TEST_SET_PATH = Path(__file__).with_name("test_set.json")
+VALIDATION_SET_PATH = Path(__file__).with_name("validation_set.json")
 TEST_SET_SIZE = 20
 
 
@@ -285,13 +286,26 @@ def generate_test_set(seed: int = 20160821) -> tuple[SceneConfig, ...]:
     blocks the corridor, the last 4 until it leaves the way open (the clutter then stands
     beside the corridor or behind the goal), so the set also measures reaching among clutter.
     """
+    return _generate_set(seed, shapes="test", prefix="test")
+
+
+def generate_validation_set(seed: int = 20161202) -> tuple[SceneConfig, ...]:
+    """The 20 validation configurations: the test set's recipe, from training shapes only.
+
+    Settings (architectures, learning rates, DAgger defaults) are chosen on these, never on the
+    test set, whose shapes no training run has seen.
+    """
+    return _generate_set(seed, shapes="train", prefix="val")
+
+
+def _generate_set(seed: int, *, shapes: str, prefix: str) -> tuple[SceneConfig, ...]:
     rng = np.random.default_rng(seed)
     configs = []
     for i in range(TEST_SET_SIZE):
         n = 1 + (i * 3) % 8  # 1, 4, 7, 2, 5, 8, 3, 6, ... covers 1-8 evenly
         want_blocked = i < 16
         while True:
-            c = sample_scene(rng, clutter=(n, n), shapes="test", p_in_corridor=TEST_P_IN_CORRIDOR)
+            c = sample_scene(rng, clutter=(n, n), shapes=shapes, p_in_corridor=TEST_P_IN_CORRIDOR)
             if is_blocked(c) == want_blocked:
                 break
         tag = "blocked" if is_blocked(c) else "open"
@@ -301,7 +315,7 @@ def generate_test_set(seed: int = 20160821) -> tuple[SceneConfig, ...]:
                 goal_y=c.goal_y,
                 goal_radius=c.goal_radius,
                 clutter=c.clutter,
-                name=f"test-{i:02d}-n{n}-{tag}",
+                name=f"{prefix}-{i:02d}-n{n}-{tag}",
             )
         )
     return tuple(configs)
@@ -312,12 +326,18 @@ def write_test_set(path: Path = TEST_SET_PATH) -> None:
     path.write_text(json.dumps(data, indent=1) + "\n")
 
 
+def write_validation_set(path: Path = VALIDATION_SET_PATH) -> None:
+    data = [c.to_dict() for c in generate_validation_set()]
+    path.write_text(json.dumps(data, indent=1) + "\n")
+
+
 def load_test_set(path: Path = TEST_SET_PATH) -> tuple[SceneConfig, ...]:
     return tuple(SceneConfig.from_dict(d) for d in json.loads(path.read_text()))
 
 
-# Frozen as data so the test set cannot drift with numpy's random streams or this file's code.
+# Frozen as data so the sets cannot drift with numpy's random streams or this file's code.
 TEST_SET: tuple[SceneConfig, ...] = load_test_set()
+VALIDATION_SET: tuple[SceneConfig, ...] = load_test_set(VALIDATION_SET_PATH)
 
 
 def get_test_config(i: int) -> SceneConfig:
@@ -328,4 +348,5 @@ def get_test_config(i: int) -> SceneConfig:
 
 if __name__ == "__main__":
     write_test_set()
-    print(f"wrote {TEST_SET_PATH}")
+    write_validation_set()
+    print(f"wrote {TEST_SET_PATH} and {VALIDATION_SET_PATH}")

@@ -1,0 +1,215 @@
+"""The architecture search (like the paper's grid search), ranked on validation configurations.
+
+SIMULATION results: the demonstrations come from the simulated expert (sim_expert), and every
+candidate is scored on the 20 validation configurations (backend.sim.scenes.VALIDATION_SET, built
+from training shapes by the test set's recipe), never on the test set.
+
+    run.py data   [--demos 40] [--jobs 2]     # the fixed dataset: sim_expert demonstrations
+    run.py search [--seeds 2] [--only NAME]   # train + score each candidate, per seed (resumes)
+    run.py report                             # results.md, scores.png / scores.svg
+
+Every (candidate, seed) is saved to results.json as it finishes, and a rerun skips those, so
+the study can be stopped and resumed. Data are regenerated, not committed (data/ is ignored).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from backend.learning.dataset import LabelledDataset  # noqa: E402
+from backend.learning.demos import collect_demos, demo_configs  # noqa: E402
+from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
+from backend.learning.policy import PolicyController, build_policy  # noqa: E402
+from backend.learning.training import TrainingConfig, train  # noqa: E402
+from backend.sim.scenes import VALIDATION_SET  # noqa: E402
+
+DATA = HERE / "data"
+RESULTS = HERE / "results.json"
+DATA_SEED = 1000  # the demonstrations' scenes: training shapes, seed 1000, 1001, ...
+TIER = "sim_expert"
+
+# One change from the base at a time (the paper's grid search varied one axis at a time too).
+BASE_NET: dict[str, Any] = {"network": "keypoint"}
+BASE_TRAIN: dict[str, Any] = {}
+CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
+    "keypoint": ({}, {}),
+    "keypoint, image only": ({"use_state": False}, {}),
+    "keypoint, pool 2": ({"pool": 2}, {}),
+    "keypoint, 16 channels": ({"channels": 16}, {}),
+    "keypoint, 32 keypoints": ({"keypoints": 32}, {}),
+    "keypoint, hidden 64": ({"hidden": 64}, {}),
+    "keypoint, lr 3e-4": ({}, {"lr": 3e-4}),
+    "keypoint, momentum SGD 0.01": ({}, {"optimizer": "sgd", "lr": 0.01}),
+    "keypoint, rotation weight 4": ({}, {"rotation_weight": 4.0}),
+    "keypoint, hold weight 0.3": ({}, {"hold_weight": 0.3}),
+    "keypoint, 10 epochs": ({}, {"epochs": 10.0}),
+    "keypoint, weight decay 1e-4": ({}, {"weight_decay": 1e-4}),
+    "keypoint, default init": ({"small_head": False}, {}),
+    # The paper's net on the portable path: fixed 300 batches (its 37M parameters make epochs
+    # unaffordable on 2 AVX2 cores); its fan-in-scaled Adam rate (experiments/learning).
+    "paper": ({"network": "paper"}, {"iterations": 300, "lr": 6.25e-5}),
+}
+
+
+def _load_results() -> dict[str, Any]:
+    if RESULTS.is_file():
+        return json.loads(RESULTS.read_text())
+    return {"tier": TIER, "validation_set": "VALIDATION_SET", "runs": []}
+
+
+def _save_results(results: dict[str, Any]) -> None:
+    tmp = RESULTS.with_suffix(".tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    tmp.replace(RESULTS)
+
+
+def cmd_data(args: argparse.Namespace) -> None:
+    DATA.mkdir(exist_ok=True)
+    configs = demo_configs(args.demos, DATA_SEED)
+    t0 = time.perf_counter()
+    dataset, outcomes = collect_demos(TIER, configs, seed=DATA_SEED, processes=args.jobs)
+    dataset.save(DATA / f"{TIER}.npz")
+    meta = {"demos": args.demos, "outcomes": outcomes, "seconds": time.perf_counter() - t0}
+    (DATA / f"{TIER}.json").write_text(json.dumps(meta) + "\n")
+    print(f"{args.demos} demos, mean outcome {np.mean(outcomes):.2f}, {meta['seconds']:.0f} s")
+
+
+def cmd_search(args: argparse.Namespace) -> None:
+    dataset = LabelledDataset.load(DATA / f"{TIER}.npz")
+    results = _load_results()
+    done = {(r["name"], r["seed"]) for r in results["runs"]}
+    names = args.only or list(CANDIDATES)
+    torch.set_num_threads(args.threads)
+    for seed in range(args.seeds):
+        for name in names:
+            if (name, seed) in done:
+                continue
+            net, training = CANDIDATES[name]
+            net = {**BASE_NET, **net}
+            config = TrainingConfig(**{**BASE_TRAIN, **training, "seed": seed, "progress": False})
+            torch.manual_seed(seed)
+            policy = build_policy(**net)
+            t0 = time.perf_counter()
+            losses = train(policy, dataset, config)
+            seconds = time.perf_counter() - t0
+            result = evaluate(PolicyController(policy), VALIDATION_SET, processes=args.jobs)
+            run = {
+                "name": name,
+                "seed": seed,
+                "network": net,
+                "training": training,
+                "iterations": len(losses),
+                "final_loss": float(np.mean(losses[-20:])),
+                "train_seconds": seconds,
+                "outcomes": result.outcomes,
+                "score": result.score,
+            }
+            results["runs"].append(run)
+            results["machine"] = _machine()
+            _save_results(results)
+            print(f"{name} seed {seed}: {result.score:.2f} ({len(losses)} it, {seconds:.0f} s)")
+
+
+def _machine() -> str:
+    return f"{platform.processor() or platform.machine()}, torch {torch.__version__}, " + (
+        f"{torch.backends.cpu.get_cpu_capability()}"
+    )
+
+
+def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per candidate: per-seed scores, mean, and a bootstrap 95% CI over all episodes."""
+    rows = []
+    for name in dict.fromkeys(r["name"] for r in runs):
+        mine = [r for r in runs if r["name"] == name]
+        outcomes = [o for r in mine for o in r["outcomes"]]
+        lo, hi = score_confidence_interval(outcomes)
+        rows.append(
+            {
+                "name": name,
+                "seeds": [r["seed"] for r in mine],
+                "scores": [r["score"] for r in mine],
+                "mean": float(np.mean([r["score"] for r in mine])),
+                "ci95": [lo, hi],
+                "train_seconds": float(np.median([r["train_seconds"] for r in mine])),
+                "iterations": mine[0]["iterations"],
+            }
+        )
+    return sorted(rows, key=lambda r: -r["mean"])
+
+
+def cmd_report(args: argparse.Namespace) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = _load_results()
+    rows = summarise(results["runs"])
+    data = json.loads((DATA / f"{TIER}.json").read_text()) if (DATA / f"{TIER}.json").is_file() else {}
+    lines = [
+        "# Architecture search — SIMULATION results",
+        "",
+        f"Dataset: {data.get('demos', '?')} sim_expert demonstrations on cluttered scenes of training "
+        f"shapes (scene seeds {DATA_SEED}+). Score: mean outcome (0–2) on the 20 validation "
+        "configurations (training shapes), never the test set. 95% CI: bootstrap over the "
+        "episodes of all seeds. Machine: " + results.get("machine", "?") + ".",
+        "",
+        "| rank | candidate | scores per seed | mean | 95% CI | iterations | train s (median) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for i, r in enumerate(rows, 1):
+        scores = ", ".join(f"{s:.2f}" for s in r["scores"])
+        lines.append(
+            f"| {i} | {r['name']} | {scores} (seeds {', '.join(map(str, r['seeds']))}) | "
+            f"{r['mean']:.2f} | [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] | {r['iterations']} | "
+            f"{r['train_seconds']:.0f} |"
+        )
+    lines += ["", "Command: `.venv/bin/python experiments/architecture/run.py data && "
+              ".venv/bin/python experiments/architecture/run.py search --seeds 2 && "
+              ".venv/bin/python experiments/architecture/run.py report`", ""]
+    (HERE / "results.md").write_text("\n".join(lines))
+    fig, ax = plt.subplots(figsize=(8, 0.4 * len(rows) + 1.2))
+    ys = np.arange(len(rows))[::-1]
+    means = [r["mean"] for r in rows]
+    err = np.array([[r["mean"] - r["ci95"][0], r["ci95"][1] - r["mean"]] for r in rows]).T
+    ax.barh(ys, means, xerr=err, color="tab:blue", alpha=0.8, capsize=3)
+    ax.set_yticks(ys, [r["name"] for r in rows])
+    ax.set_xlim(0, 2)
+    ax.set_xlabel("validation score (mean outcome of 2), 95% CI — simulation")
+    ax.set_title("Architecture search on sim_expert demonstrations")
+    fig.tight_layout()
+    for ext in ("png", "svg"):
+        fig.savefig(HERE / f"scores.{ext}", dpi=110)
+    print("\n".join(lines))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("data")
+    p.add_argument("--demos", type=int, default=40)
+    p.add_argument("--jobs", type=int, default=2)
+    p = sub.add_parser("search")
+    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--only", nargs="*", choices=list(CANDIDATES))
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2)
+    sub.add_parser("report")
+    args = parser.parse_args()
+    {"data": cmd_data, "search": cmd_search, "report": cmd_report}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""Issue 10's learning targets on the test set — SIMULATION results (simulated tiers only).
+
+Conditions (each a RunSpec run by backend.learning.dagger.run_offline, the same loop the worker
+drives; the network and training settings are RunSpec's defaults unless a condition says):
+
+- `bc_sim_expert_20`: behaviour cloning, 20 sim_expert demonstrations (one round at β = 1).
+- `dagger_sim_expert_20`: DAgger from sim_expert with the same 20 labelled roll-outs: a first
+  round of demonstrations, then rounds of the policy's own roll-outs labelled by sim_expert.
+- `analytical_only`: DAgger from the analytical tier alone (compare: the tier's own test score).
+- `bc_sim_expert_20_paper`: the paper's network on the BC data (portable path, fixed batches).
+
+    run.py [--seeds 3] [--only NAME ...] [--jobs 2]   # resumes: finished seeds are kept
+    run.py --report                                     # results.md from results.json
+
+Each (condition, seed) is saved to results.json when it finishes, with the test-set outcomes,
+the round history and the wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from backend.learning.dagger import run_offline  # noqa: E402
+from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
+from backend.learning.policy import PolicyController  # noqa: E402
+from backend.learning.spec import RunSpec  # noqa: E402
+from backend.sim.scenes import TEST_SET  # noqa: E402
+
+RESULTS = HERE / "results.json"
+SEED_BASE = 3000  # run seeds 3000, 3001, ... (scenes, tiers' noise, initial weights, training)
+
+CONDITIONS: dict[str, dict[str, Any]] = {
+    "bc_sim_expert_20": {
+        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        "rollouts_per_round": 20,
+    },
+    "dagger_sim_expert_20": {
+        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        "rollouts_per_round": 5,
+        "epsilon": 0.0,  # run every round: the comparison is at the same number of labels
+    },
+    "analytical_only": {
+        "tiers": [{"tier": "analytical", "demos": 40}],
+        "rollouts_per_round": 10,
+        "epsilon": 0.0,
+    },
+    "bc_sim_expert_20_paper": {
+        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        "rollouts_per_round": 20,
+        "network": "paper",
+        "min_iterations": 300,
+        "max_iterations": 300,
+        "learning_rate": 6.25e-5,
+    },
+}
+
+
+def _load() -> dict[str, Any]:
+    return json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": []}
+
+
+def _save(results: dict[str, Any]) -> None:
+    tmp = RESULTS.with_suffix(".tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    tmp.replace(RESULTS)
+
+
+def run(names: list[str], seeds: int, jobs: int) -> None:
+    results = _load()
+    done = {(r["name"], r["seed"]) for r in results["runs"]}
+    for i in range(seeds):
+        for name in names:
+            seed = SEED_BASE + i
+            if (name, seed) in done:
+                continue
+            spec = RunSpec(name=name, seed=seed, **CONDITIONS[name])
+            t0 = time.perf_counter()
+            policy, history = run_offline(spec, progress=True)
+            trained = time.perf_counter() - t0
+            result = evaluate(PolicyController(policy), TEST_SET, processes=jobs)
+            results["runs"].append(
+                {
+                    "name": name,
+                    "seed": seed,
+                    "spec": spec.model_dump(mode="json"),
+                    "outcomes": result.outcomes,
+                    "score": result.score,
+                    "labels": sum(r.labels for r in history),
+                    "cost": history[-1].cumulative_cost,
+                    "history": [r.to_dict() for r in history],
+                    "seconds": trained,
+                }
+            )
+            results["machine"] = (
+                f"{platform.processor() or platform.machine()}, "
+                f"torch {torch.__version__} ({torch.backends.cpu.get_cpu_capability()})"
+            )
+            _save(results)
+            print(f"{name} seed {seed}: test score {result.score:.2f} ({trained:.0f} s)")
+
+
+def report() -> str:
+    results = _load()
+    lines = [
+        "# Learning targets on the test set — SIMULATION results",
+        "",
+        "Score: mean outcome (0–2) on the 20 test configurations (held-out shapes). Mean over "
+        "seeds; 95% CI: bootstrap over the episodes of all seeds. Machine: "
+        + results.get("machine", "?") + ".",
+        "",
+        "| condition | network | labelled roll-outs | scores per seed (seed) | mean | 95% CI | "
+        "train+label s (median) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in dict.fromkeys(r["name"] for r in results["runs"]):
+        mine = [r for r in results["runs"] if r["name"] == name]
+        outcomes = [o for r in mine for o in r["outcomes"]]
+        lo, hi = score_confidence_interval(outcomes)
+        per_seed = ", ".join(f"{r['score']:.2f} ({r['seed']})" for r in mine)
+        lines.append(
+            f"| {name} | {mine[0]['spec']['network']} | {mine[0]['labels'] // 100} | {per_seed} | "
+            f"{np.mean([r['score'] for r in mine]):.2f} | [{lo:.2f}, {hi:.2f}] | "
+            f"{np.median([r['seconds'] for r in mine]):.0f} |"
+        )
+    lines += ["", "Command: `.venv/bin/python experiments/targets/run.py --seeds 3`", ""]
+    text = "\n".join(lines)
+    (HERE / "results.md").write_text(text)
+    return text
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--only", nargs="*", choices=list(CONDITIONS))
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--report", action="store_true")
+    args = parser.parse_args()
+    if not args.report:
+        run(args.only or list(CONDITIONS), args.seeds, args.jobs)
+    print(report())
+
+
+if __name__ == "__main__":
+    main()
