@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from backend.learning.policy import Network, build_policy
+from backend.learning.training import OPTIMIZERS, TrainingConfig
 from backend.sim.scenes import TEST_SET
 from backend.sim.seeds import MAX_SEED
 from backend.sim.shapes import SHAPE_SETS
@@ -26,7 +27,6 @@ from backend.supervisors.tiers import COST_PER_DEMO, HUMAN_TIERS, PROGRAMMATIC_T
 
 if TYPE_CHECKING:
     from backend.learning.policy import Policy
-    from backend.learning.training import TrainingConfig
     from backend.supervisors.base import Supervisor
 
 
@@ -52,7 +52,9 @@ class Optimizer(StrEnum):
 
 
 ShapeSet = StrEnum("ShapeSet", {name: name for name in SHAPE_SETS})  # type: ignore[misc]
+# The enums name what the layers below define; they must not drift apart.
 assert [t.value for t in Tier] == list(TIERS)
+assert {o.value for o in Optimizer} == set(OPTIMIZERS)
 
 # Settings a run may change while it goes on (an admin's PATCH of the budget).
 MUTABLE_FIELDS: frozenset[str] = frozenset({"budget"})
@@ -315,8 +317,6 @@ class RunSpec(BaseModel):
 
     def training(self, seed: int) -> TrainingConfig:
         """How a round retrains the policy, seeded for that round."""
-        from backend.learning.training import TrainingConfig
-
         # Iterations follow the dataset's size (TrainingConfig.iterations_for); warm_start is
         # the loop's (HierarchicalDAgger re-initialises the policy before a cold round).
         return TrainingConfig(
