@@ -1,8 +1,9 @@
-"""The three switching strategies build exactly the dataset DESIGN.md §3 specifies.
+"""The three switching strategies build exactly the dataset DESIGN.md §3 specifies; warm start
+or a fresh initialisation before each round's retraining.
 
 The hierarchy here is analytical (2 rounds) -> crowd (2 rounds). The crowd's labels are made so
 that the agreement set is known: on even steps the label's rotation and extension (what people
-correct, and so what is compared for a human tier) equal the policy's own, though its turntable
+correct, and so what is compared for a human tier) equal the policy's own, though its gripper
 does not; on odd steps its rotation is the opposite extreme (a distance of at least 0.5 > ε̃).
 """
 
@@ -135,8 +136,37 @@ def test_transfer_agree_adds_the_policys_controls_where_the_new_tier_agrees():
 
 
 def test_transfer_agree_compares_all_four_components_for_a_programmatic_tier():
-    # The same labels from a simulated tier: its turntable differs on even steps, so no state
+    # The same labels from a simulated tier: its gripper differs on even steps, so no state
     # agrees, and the dataset is the new tier's labels alone.
     loop, rounds = run("transfer_agree", second="sim_crowd")
     assert [r.agreement_labels for r in loop.history] == [0, 0, 0, 0]
     assert_dataset(loop, as_rows(rounds, {"sim_crowd"}))
+
+
+@pytest.mark.parametrize("warm_start", [True, False])
+def test_warm_start_continues_from_the_weights_and_cold_retrains_from_a_fresh_init(warm_start):
+    """Two runs alike but for their initial weights: retrained from a fresh initialisation
+    (warm_start=False) they end a round with the same weights; continued, they do not."""
+    spec = RunSpec(
+        name="warm",
+        tiers=[{"tier": "analytical", "demos": 1}],
+        rollouts_per_round=1,
+        min_iterations=1,
+        max_iterations=1,
+        batch_size=8,
+        clutter=(0, 2),
+        warm_start=warm_start,
+    )
+    trained = []
+    for init in (1, 2):
+        torch.manual_seed(init)
+        loop = HierarchicalDAgger(spec, build_policy(TINY))
+        plan = loop.plan_round()
+        analytical = AnalyticalSupervisor()
+        done = [
+            rollout(analytical, s.config, seed=s.seed, supervisor=analytical) for s in plan.rollouts
+        ]  # the same states and labels for both runs
+        loop.complete_round(plan, done, [r.supervisor_controls for r in done])
+        trained.append([p.detach().clone() for p in loop.policy.parameters()])
+    same = all(torch.equal(a, b) for a, b in zip(*trained, strict=True))
+    assert same is not warm_start
