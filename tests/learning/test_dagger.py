@@ -410,3 +410,43 @@ def test_run_offline_drives_the_same_loop_to_the_end(capsys):
     assert "[analytical round 1]" in capsys.readouterr().err
     with pytest.raises(ValueError, match="no supervisor given for tier 'sim_crowd'"):
         run_offline(config(tiers=[("sim_crowd", 2)]), {"analytical": AnalyticalSupervisor()})
+
+
+# --- the default network's kind -----------------------------------------------------------------
+
+
+def test_a_keypoint_network_runs_the_loop_on_the_robots_states(tmp_path):
+    """The keypoint network reads the arm's state: each round stores the visited states beside
+    the frames, the ε test is taken on them, and a saved run restores the same network."""
+    torch.manual_seed(0)
+    policy = build_policy("keypoint", channels=8, keypoints=4, hidden=16, pool=4)
+    loop = HierarchicalDAgger(config(tiers=[("analytical", 2), ("crowd", 1)]), policy)
+    analytical = AnalyticalSupervisor()
+    plan = loop.plan_round()
+    done = [
+        rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
+        for s in plan.rollouts
+    ]
+    labels = [r.supervisor_controls for r in done]
+    states = np.concatenate([r.states for r in done])
+    from backend.learning.training import mean_loss
+
+    before = mean_loss(loop.policy, np.concatenate([r.frames for r in done]), labels[0], states)
+    record = loop.complete_round(plan, done, labels)
+    assert record.loss == pytest.approx(before)
+    np.testing.assert_array_equal(loop.dataset.states, states.astype(np.float32))
+    assert not np.array_equal(states[0], states[-1])  # the arm moved: the states differ
+
+    loop.policy.save(tmp_path / "policy.pt", version=loop.policy_version)
+    loop.dataset.save(tmp_path / "dataset.npz")
+    restored = HierarchicalDAgger.restore(
+        json.loads(json.dumps(loop.state_dict())),
+        Policy.load(tmp_path / "policy.pt"),
+        LabelledDataset.load(tmp_path / "dataset.npz"),
+    )
+    assert restored.policy.network == "keypoint"
+    np.testing.assert_array_equal(restored.dataset.states, loop.dataset.states)
+    drive(restored)
+    assert [r.tier for r in restored.history] == ["analytical", "analytical", "crowd"]
+    assert len(restored.dataset) == 3 * T
+    assert restored.dataset.states.shape == (3 * T, 4)

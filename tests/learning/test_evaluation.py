@@ -6,11 +6,12 @@ import pytest
 import torch
 
 from backend.learning.evaluation import PolicyFile, evaluate, score_confidence_interval
-from backend.learning.policy import Policy, PolicyArchitecture, PolicyController
+from backend.learning.policy import Policy, PolicyController, build_policy
 from backend.sim.scenes import TEST_SET
 from backend.supervisors.analytical import AnalyticalSupervisor
 
-TINY = PolicyArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)
+# A small keypoint network (the default kind): it acts on the frame and the robot's state.
+TINY = {"channels": 8, "keypoints": 4, "hidden": 16, "pool": 4}
 CONFIGS = list(TEST_SET[:6])
 
 
@@ -18,7 +19,10 @@ CONFIGS = list(TEST_SET[:6])
 def policy_file(tmp_path_factory):
     torch.manual_seed(1)
     path = tmp_path_factory.mktemp("policy") / "policy.pt"
-    Policy(TINY).save(path, version=0)
+    policy = build_policy("keypoint", **TINY)
+    with torch.no_grad():  # a new policy holds still: make it move, so episodes differ
+        policy.head[-1].weight.mul_(100)
+    policy.save(path, version=0)
     return path
 
 

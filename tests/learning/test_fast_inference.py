@@ -1,6 +1,7 @@
 """Fast inference (background subtraction for one frame, batched product for many) computes the
-reference forward() on frames rendered by the simulator: clutter, camera noise, a big arm, a
-weight update."""
+paper's network's float32 forward() on frames rendered by the simulator: clutter, camera noise, a
+big arm, a weight update. The fast path's tests skip where it is unavailable (the `fast_path`
+fixture); where it is, fast_act falls back to forward() for what the fast path does not run."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 import torch
 
 from backend.learning import fastpath, preprocess
-from backend.learning.policy import Policy, PolicyArchitecture
+from backend.learning.policy import PaperArchitecture, PaperPolicy
 from backend.sim import render, scenes
 from backend.sim.limits import JOINT_LIMITS, STEP_BOUNDS, normalise_control
 from backend.sim.world import World
@@ -31,9 +32,9 @@ def _scene_frames(n: int, *, seed: int = 0, noise: float = 0.0) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def policy() -> Policy:
+def policy() -> PaperPolicy:
     torch.manual_seed(0)
-    p = Policy().eval()
+    p = PaperPolicy().eval()
     with torch.no_grad():
         p.fc2.weight *= 20  # outputs spread over (-1, 1), so the tolerance below means something
     return p
@@ -44,7 +45,7 @@ def frames() -> np.ndarray:
     return _scene_frames(12)
 
 
-def _reference(policy: Policy, frames: np.ndarray) -> torch.Tensor:
+def _reference(policy: PaperPolicy, frames: np.ndarray) -> torch.Tensor:
     with torch.no_grad():
         return policy(preprocess.frames_to_tensor(frames))
 
@@ -57,12 +58,13 @@ def _assert_close(fast: torch.Tensor, ref: torch.Tensor) -> None:
     assert err < 0.02 * ref.abs().max().item(), err
 
 
-def _single(policy: Policy, frames: np.ndarray) -> torch.Tensor:
+def _single(policy: PaperPolicy, frames: np.ndarray) -> torch.Tensor:
     return torch.cat([fastpath.fast_act(policy, f) for f in frames])
 
 
+@pytest.mark.usefixtures("fast_path")
 def test_single_frames_and_batches_equal_the_reference_on_scene_frames(
-    policy: Policy, frames: np.ndarray
+    policy: PaperPolicy, frames: np.ndarray
 ) -> None:
     ref = _reference(policy, frames)
     assert ref.std(0).min() > 0.05  # the frames differ and so do the controls
@@ -74,13 +76,19 @@ def test_single_frames_and_batches_equal_the_reference_on_scene_frames(
     )
 
 
-def test_scene_frames_change_a_minority_of_the_features(policy: Policy, frames: np.ndarray) -> None:
+@pytest.mark.usefixtures("fast_path")
+def test_scene_frames_change_a_minority_of_the_features(
+    policy: PaperPolicy, frames: np.ndarray
+) -> None:
     """The premise of the single-frame path: table, wall and base are the static background."""
     delta = fastpath._inference_net(policy).frame_delta()
     shares = [len(delta.changed_features(b)[0]) for b in preprocess.binarise(frames)]
     share = np.median(shares) / policy.architecture.features
     assert 0.02 < share < 0.3, share  # about 0.19 with 8 objects
-    # Turning the table moves the goal (carried along) and the table's mark, nothing else.
+
+
+def test_turning_the_table_moves_only_the_goal_and_the_tables_mark() -> None:
+    """The background a single frame is compared with stays put when the table turns."""
     world = World(scenes.sample_scene(np.random.default_rng(1), clutter=(0, 0)))
     before = preprocess.binarise(render.render(world))
     world.step(np.array([0.0, 0.0, 0.0, STEP_BOUNDS[3]]))
@@ -93,7 +101,8 @@ def test_scene_frames_change_a_minority_of_the_features(policy: Policy, frames: 
     assert not moved.any()
 
 
-def test_camera_noise_and_a_big_arm_stay_exact(policy: Policy) -> None:
+@pytest.mark.usefixtures("fast_path")
+def test_camera_noise_and_a_big_arm_stay_exact(policy: PaperPolicy) -> None:
     noisy = _scene_frames(6, seed=2, noise=0.05)
     _assert_close(_single(policy, noisy), _reference(policy, noisy))
     # the arm fully extended and wide open, at both rotation limits, then a frame mostly arm
@@ -109,13 +118,15 @@ def test_camera_noise_and_a_big_arm_stay_exact(policy: Policy) -> None:
     _assert_close(_single(policy, big), _reference(policy, big))
 
 
-def test_background_alone_gives_the_background_term(policy: Policy) -> None:
+@pytest.mark.usefixtures("fast_path")
+def test_background_alone_gives_the_background_term(policy: PaperPolicy) -> None:
     bg = fastpath.background_frame()[None]
     _assert_close(fastpath.fast_act(policy, bg), _reference(policy, bg))
 
 
-def test_single_frame_path_follows_weight_updates(policy: Policy, frames: np.ndarray) -> None:
-    p = Policy()
+@pytest.mark.usefixtures("fast_path")
+def test_single_frame_path_follows_weight_updates(policy: PaperPolicy, frames: np.ndarray) -> None:
+    p = PaperPolicy()
     p.load_state_dict(policy.state_dict())
     before = _single(p, frames[:3])
     # a fused optimizer changes fc1 and the conv in place without bumping version counters
@@ -128,11 +139,12 @@ def test_single_frame_path_follows_weight_updates(policy: Policy, frames: np.nda
     _assert_close(after, ref)
 
 
+@pytest.mark.usefixtures("fast_path")
 def test_bf16_rows_where_the_int8_kernel_is_missing(
-    policy: Policy, frames: np.ndarray, monkeypatch: pytest.MonkeyPatch
+    policy: PaperPolicy, frames: np.ndarray, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr(fastpath, "_has_int8_embedding_bag", lambda: False)
-    p = Policy()
+    p = PaperPolicy()
     p.load_state_dict(policy.state_dict())
     _assert_close(_single(p, frames[:4]), _reference(p, frames[:4]))
     assert fastpath._inference_net(p).frame_delta()._rows.dtype == torch.bfloat16
@@ -141,16 +153,17 @@ def test_bf16_rows_where_the_int8_kernel_is_missing(
 @pytest.mark.parametrize(
     "architecture",
     [
-        PolicyArchitecture(kernel=8, conv_channels=3, hidden=16),  # folded by 3, padded input
-        PolicyArchitecture(kernel=10, hidden=16),  # 241 outputs a side: no folding
-        PolicyArchitecture(kernel=5, stride=2, hidden=16),  # no fast path: the reference
+        PaperArchitecture(kernel=8, conv_channels=3, hidden=16),  # folded by 3, padded input
+        PaperArchitecture(kernel=10, hidden=16),  # 241 outputs a side: no folding
+        PaperArchitecture(kernel=5, stride=2, hidden=16),  # no fast path: forward() itself
     ],
 )
 def test_other_architectures_act_as_their_reference(
-    architecture: PolicyArchitecture, frames: np.ndarray
+    architecture: PaperArchitecture, frames: np.ndarray
 ) -> None:
     torch.manual_seed(1)
-    p = Policy(architecture).eval()
+    p = PaperPolicy(architecture).eval()
+    assert fastpath.supports(p) == (fastpath.available() and architecture.stride == 1)
     with torch.no_grad():
         p.fc2.weight *= 20
     _assert_close(_single(p, frames[:4]), _reference(p, frames[:4]))

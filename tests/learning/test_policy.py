@@ -1,15 +1,36 @@
-"""The policy network: shape of its function, acting in physical units, save/load, fast forward."""
+"""The policy networks: the paper's and the keypoint network, acting in physical units with the
+robot's state, save/load of either (and of format-1 files), the paper's fast forward."""
 
 from __future__ import annotations
+
+import copy
+import pickle
 
 import numpy as np
 import pytest
 import torch
 
 from backend.learning import fastpath, preprocess
-from backend.learning.policy import Policy, PolicyArchitecture, PolicyController, device
-from backend.sim.limits import STEP_BOUNDS
+from backend.learning.policy import (
+    DEFAULT_NETWORK,
+    FORMAT,
+    KeypointArchitecture,
+    KeypointPolicy,
+    Network,
+    PaperArchitecture,
+    PaperPolicy,
+    Policy,
+    PolicyController,
+    architecture_from_dict,
+    architecture_to_dict,
+    build_policy,
+    device,
+    spatial_softmax,
+)
+from backend.sim.limits import JOINT_LIMITS, STEP_BOUNDS
 from backend.supervisors.base import Observation
+
+SMALL_KEYPOINT = {"channels": 8, "keypoints": 4, "hidden": 16}
 
 
 def _frames(n: int, seed: int = 0) -> np.ndarray:
@@ -25,40 +46,99 @@ def _frames(n: int, seed: int = 0) -> np.ndarray:
     return frames
 
 
+def _states(n: int, seed: int = 0) -> np.ndarray:
+    """Robot states within the joint limits, the turntable anywhere in (-pi, pi)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = JOINT_LIMITS[:3, 0], JOINT_LIMITS[:3, 1]
+    return np.column_stack([rng.uniform(lo, hi, (n, 3)), rng.uniform(-np.pi, np.pi, n)])
+
+
+def keypoint_policy(seed: int = 0, **settings) -> KeypointPolicy:
+    torch.manual_seed(seed)
+    p = build_policy("keypoint", **{**SMALL_KEYPOINT, **settings})
+    with torch.no_grad():  # a new policy holds still; spread its outputs so comparisons mean much
+        p.trunk[-1].weight.mul_(20)  # peaked feature maps: keypoints that move with the frame
+        p.head[-1].weight.mul_(100)
+    return p.eval()
+
+
 @pytest.fixture(scope="module")
-def policy() -> Policy:
+def policy() -> PaperPolicy:
     torch.manual_seed(0)
-    return Policy().eval()
+    return PaperPolicy().eval()
 
 
-def test_default_architecture_is_the_papers() -> None:
-    a = PolicyArchitecture()
+# -- networks and their shapes -------------------------------------------------------------
+
+
+def test_the_papers_network_is_the_paper_preset() -> None:
+    a = PaperArchitecture()
     assert (a.conv_channels, a.kernel, a.hidden, a.stride) == (5, 11, 128, 1)
     assert a.conv_out == 240 and a.features == 5 * 240 * 240
-    p = Policy(a)
+    p = build_policy("paper")
+    assert isinstance(p, PaperPolicy) and p.network == Network.PAPER == "paper"
+    assert not p.uses_state
     assert p.conv.weight.shape == (5, 3, 11, 11)
     assert p.fc1.weight.shape == (128, 288_000)
     assert p.fc2.weight.shape == (4, 128)
 
 
+def test_the_default_network_is_the_keypoint_network_and_reads_the_state() -> None:
+    assert DEFAULT_NETWORK == Network.KEYPOINT
+    p = build_policy()
+    assert isinstance(p, KeypointPolicy) and p.network == "keypoint"
+    assert p.architecture == KeypointArchitecture()
+    assert p.uses_state
+    small = build_policy("keypoint", **SMALL_KEYPOINT, use_state=False)
+    assert small.architecture == KeypointArchitecture(**SMALL_KEYPOINT, use_state=False)
+    assert not small.uses_state
+    # an architecture object builds its own network
+    assert isinstance(build_policy(PaperArchitecture(stride=4, hidden=16)), PaperPolicy)
+
+
+def test_architectures_round_trip_through_their_saved_form() -> None:
+    for a in (PaperArchitecture(stride=4, hidden=16), KeypointArchitecture(**SMALL_KEYPOINT)):
+        d = architecture_to_dict(a)
+        assert d["network"] == a.network.value
+        assert architecture_from_dict(d) == a
+    # the saved form of a format-1 file names no network: it is the paper's
+    assert architecture_from_dict({"hidden": 16, "stride": 4}) == PaperArchitecture(
+        hidden=16, stride=4
+    )
+
+
 @pytest.mark.parametrize(
-    ("kwargs", "message"),
+    ("network", "kwargs", "message"),
     [
-        ({"conv_channels": 0}, "conv_channels"),
-        ({"kernel": 251}, "larger than the image"),
-        ({"hidden": 2.5}, "hidden"),
-        ({"stride": -1}, "stride"),
-        ({"in_channels": 1}, "in_channels"),
+        ("paper", {"conv_channels": 0}, "conv_channels"),
+        ("paper", {"kernel": 251}, "larger than the image"),
+        ("paper", {"hidden": 2.5}, "hidden"),
+        ("paper", {"stride": -1}, "stride"),
+        ("paper", {"in_channels": 1}, "in_channels"),
+        ("keypoint", {"channels": 0}, "channels"),
+        ("keypoint", {"keypoints": True}, "keypoints"),
+        ("keypoint", {"pool": 9}, "pool must be at most 8"),
+        ("keypoint", {"use_state": 1}, "use_state must be true or false"),
     ],
 )
-def test_bad_architecture_is_refused(kwargs: dict, message: str) -> None:
+def test_bad_architecture_is_refused(network: str, kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        PolicyArchitecture(**kwargs)
-    with pytest.raises(ValueError, match="unknown architecture settings: depth"):
-        PolicyArchitecture.from_dict({"depth": 3})
+        build_policy(network, **kwargs)
 
 
-def test_forward_gives_normalised_controls(policy: Policy) -> None:
+def test_unknown_networks_and_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="unknown network 'resnet'; this code knows"):
+        build_policy("resnet")
+    with pytest.raises(ValueError, match="unknown paper architecture settings: depth"):
+        architecture_from_dict({"network": "paper", "depth": 3})
+    with pytest.raises(ValueError, match="unknown keypoint architecture settings: kernel"):
+        build_policy("keypoint", kernel=11)
+
+
+# -- the paper's network -------------------------------------------------------------------
+
+
+def test_forward_gives_normalised_controls(policy: PaperPolicy) -> None:
     x = preprocess.frames_to_tensor(_frames(3))
     with torch.no_grad():
         out = policy(x)
@@ -66,24 +146,28 @@ def test_forward_gives_normalised_controls(policy: Policy) -> None:
     assert (out.abs() <= 1).all()
 
 
-def test_act_returns_a_physical_control_within_the_step_bounds(policy: Policy) -> None:
+def test_act_returns_a_physical_control_within_the_step_bounds(policy: PaperPolicy) -> None:
     frames = _frames(4)
     one = policy.act(frames[0])
     batch = policy.act_batch(frames)
     assert one.shape == (4,) and one.dtype == np.float64
     assert batch.shape == (4, 4)
     assert (np.abs(batch) <= STEP_BOUNDS + 1e-12).all()
-    # one frame goes by background subtraction, a batch by one product: same function
+    # one frame goes by background subtraction (fast path), a batch by one product: same function
     np.testing.assert_allclose(one, batch[0], atol=0.02 * STEP_BOUNDS.max())
     with torch.no_grad():
         reference = policy(preprocess.frames_to_tensor(frames)).double().numpy() * STEP_BOUNDS
-    # the fast (bfloat16) forward computes the same function to bf16 precision
+    # the fast (bfloat16) forward, where it runs, computes the same function to bf16 precision
     np.testing.assert_allclose(batch, reference, atol=0.02 * STEP_BOUNDS.max())
+    # the paper's network ignores the state
+    np.testing.assert_array_equal(policy.act(frames[0], _states(1)[0]), one)
     with pytest.raises(ValueError, match="frame must be"):
         policy.act(frames)
 
 
-def test_fast_forward_matches_the_reference_forward(policy: Policy) -> None:
+@pytest.mark.usefixtures("fast_path")
+def test_fast_forward_matches_the_reference_forward(policy: PaperPolicy) -> None:
+    assert fastpath.supports(policy)
     x = preprocess.frames_to_tensor(_frames(6, seed=3))
     with torch.no_grad():
         ref = policy(x)
@@ -91,14 +175,16 @@ def test_fast_forward_matches_the_reference_forward(policy: Policy) -> None:
     packed = preprocess.pack_frames(preprocess.binarise(_frames(6, seed=3)))
     fast_packed = fastpath.fast_forward_packed(policy, packed)
     assert fast.dtype == torch.float32
+    assert not torch.equal(fast, ref)  # it is the bf16 path, not the module
     # tolerance of bfloat16 products (8-bit mantissa) accumulated in float32
     assert (fast - ref).abs().max() < 0.01 + 0.02 * ref.abs().max()
     assert torch.equal(fast, fast_packed)
 
 
-def test_fast_inference_cache_follows_weight_changes(policy: Policy) -> None:
+@pytest.mark.usefixtures("fast_path")
+def test_fast_inference_cache_follows_weight_changes(policy: PaperPolicy) -> None:
     x = preprocess.frames_to_tensor(_frames(2, seed=5))
-    p = Policy()
+    p = PaperPolicy()
     p.load_state_dict(policy.state_dict())
     before = fastpath.fast_forward(p, x)
     with torch.no_grad():
@@ -118,13 +204,34 @@ def test_fast_inference_cache_follows_weight_changes(policy: Policy) -> None:
     assert (moved - ref).abs().max() < 0.02 + 0.02 * ref.abs().max()
 
 
-def test_save_load_round_trip_keeps_outputs_and_metadata(policy: Policy, tmp_path) -> None:
+def test_the_fast_path_runs_only_the_papers_stride_1_network_where_available(
+    policy: PaperPolicy, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    assert fastpath.supports(policy) == fastpath.available()
+    assert not fastpath.supports(build_policy(PaperArchitecture(stride=4, hidden=16)))
+    assert not fastpath.supports(keypoint_policy())
+    monkeypatch.setenv(fastpath.PORTABLE_ENV, "1")
+    assert fastpath.portable_forced() and not fastpath.available()
+    assert not fastpath.supports(policy)
+    # forced portable, acting is the module's own float32 forward, exactly
+    frames = _frames(2, seed=4)
+    with torch.no_grad():
+        ref = policy(preprocess.frames_to_tensor(frames)).double().numpy() * STEP_BOUNDS
+    np.testing.assert_allclose(policy.act_batch(frames), ref, rtol=1e-6, atol=1e-9)
+    monkeypatch.setenv(fastpath.PORTABLE_ENV, "0")
+    assert not fastpath.portable_forced()
+
+
+def test_save_load_round_trip_keeps_outputs_and_metadata(policy: PaperPolicy, tmp_path) -> None:
     path = policy.save(tmp_path / "run" / "policy.pt", version=4, extra={"tier": "sim_crowd"})
     back = Policy.load(path)
+    assert isinstance(back, PaperPolicy)
     assert back.device == torch.device("cpu")
     assert back.version == 4
     assert back.metadata["extra"] == {"tier": "sim_crowd"}
+    assert back.metadata["architecture"]["network"] == "paper"
     assert back.metadata["architecture"]["kernel"] == 11
+    assert back.metadata["format_version"] == 2
     np.testing.assert_allclose(back.metadata["step_bounds"], STEP_BOUNDS)
     for name, tensor in policy.state_dict().items():
         assert torch.equal(tensor, back.state_dict()[name])
@@ -133,15 +240,51 @@ def test_save_load_round_trip_keeps_outputs_and_metadata(policy: Policy, tmp_pat
 
 
 def test_non_default_architecture_round_trips(tmp_path) -> None:
-    a = PolicyArchitecture(conv_channels=3, kernel=7, hidden=16, stride=2)
-    p = Policy(a)
+    a = PaperArchitecture(conv_channels=3, kernel=7, hidden=16, stride=2)
+    p = build_policy(a)
     back = Policy.load(p.save(tmp_path / "small.pt", version=0))
     assert back.architecture == a
     frames = _frames(2)
     np.testing.assert_allclose(back.act_batch(frames), p.act_batch(frames))
 
 
-def test_load_refuses_missing_foreign_and_newer_files(tmp_path) -> None:
+def _format_1_file(policy: PaperPolicy, path) -> None:
+    """What the code before the keypoint network wrote: no network name, format version 1."""
+    a = policy.architecture
+    payload = {
+        "format": FORMAT,
+        "format_version": 1,
+        "architecture": {
+            "conv_channels": a.conv_channels,
+            "kernel": a.kernel,
+            "hidden": a.hidden,
+            "stride": a.stride,
+            "image_size": a.image_size,
+            "in_channels": a.in_channels,
+        },
+        "step_bounds": [float(b) for b in STEP_BOUNDS],
+        "version": 3,
+        "extra": {},
+        "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+    }
+    torch.save(payload, path)
+
+
+def test_a_format_1_file_still_loads_as_the_papers_network(tmp_path) -> None:
+    torch.manual_seed(2)
+    old = build_policy(PaperArchitecture(conv_channels=2, hidden=16, stride=4))
+    _format_1_file(old, tmp_path / "old.pt")
+    back = Policy.load(tmp_path / "old.pt")
+    assert isinstance(back, PaperPolicy)
+    assert back.architecture == old.architecture
+    assert back.version == 3 and back.metadata["format_version"] == 1
+    for name, tensor in old.state_dict().items():
+        assert torch.equal(tensor, back.state_dict()[name])
+    frames = _frames(2, seed=6)
+    np.testing.assert_array_equal(back.act_batch(frames), old.act_batch(frames))
+
+
+def test_load_refuses_missing_foreign_newer_and_unknown_network_files(tmp_path) -> None:
     with pytest.raises(ValueError, match="no policy file"):
         Policy.load(tmp_path / "nothing.pt")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
@@ -150,18 +293,23 @@ def test_load_refuses_missing_foreign_and_newer_files(tmp_path) -> None:
     (tmp_path / "garbage.pt").write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match="not a readable policy file"):
         Policy.load(tmp_path / "garbage.pt")
-    small = Policy(PolicyArchitecture(kernel=5, stride=5, hidden=4))
+    small = build_policy(PaperArchitecture(kernel=5, stride=5, hidden=4))
     path = small.save(tmp_path / "p.pt", version=1)
     payload = torch.load(path, weights_only=True)
     payload["format_version"] = 99
-    torch.save(payload, path)
-    with pytest.raises(ValueError, match="format version 99"):
-        Policy.load(path)
+    torch.save(payload, tmp_path / "newer.pt")
+    with pytest.raises(ValueError, match=r"format version 99, this code reads versions 1 and 2"):
+        Policy.load(tmp_path / "newer.pt")
+    payload["format_version"] = 2
+    payload["architecture"]["network"] = "transformer"
+    torch.save(payload, tmp_path / "unknown.pt")
+    with pytest.raises(ValueError, match=r"unknown\.pt: unknown network 'transformer'"):
+        Policy.load(tmp_path / "unknown.pt")
     with pytest.raises(ValueError, match="version"):
         small.save(tmp_path / "q.pt", version=-1)
 
 
-def test_policy_controller_acts_where_a_supervisor_is_expected(policy: Policy) -> None:
+def test_policy_controller_acts_where_a_supervisor_is_expected(policy: PaperPolicy) -> None:
     frame = _frames(1, seed=2)[0]
     controller = PolicyController(policy)
     obs = Observation(state=np.zeros(4), frame=frame)
@@ -172,12 +320,84 @@ def test_device_is_cuda_only_when_present() -> None:
     assert device().type == ("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def test_policy_pickles_after_fast_inference(policy: Policy) -> None:
-    import copy
-    import pickle
-
+def test_policy_pickles_after_fast_inference(policy: PaperPolicy) -> None:
     frame = _frames(1, seed=7)[0]
-    control = policy.act(frame)  # builds the fast path's cache
+    control = policy.act(frame)  # builds the fast path's cache where it runs
     clone = pickle.loads(pickle.dumps(policy))
     np.testing.assert_array_equal(clone.act(frame), control)
     np.testing.assert_array_equal(copy.deepcopy(policy).act(frame), control)
+
+
+# -- the keypoint network ------------------------------------------------------------------
+
+
+def test_keypoint_policy_acts_on_the_frame_and_the_robots_state() -> None:
+    p = keypoint_policy()
+    frames, states = _frames(3, seed=8), _states(3, seed=8)
+    batch = p.act_batch(frames, states)
+    assert batch.shape == (3, 4) and batch.dtype == np.float64
+    assert (np.abs(batch) <= STEP_BOUNDS + 1e-12).all()
+    one = p.act(frames[0], states[0])
+    assert one.shape == (4,)
+    np.testing.assert_allclose(one, batch[0], rtol=1e-5, atol=1e-7 * STEP_BOUNDS.max())
+    # the state is an input: another state, another control, from the same frame
+    other = states[0] + np.array([0.3, 0.02, 0.01, 1.5])
+    assert np.abs(p.act(frames[0], other) - one).max() > 1e-3 * STEP_BOUNDS.max()
+    # ... and so is the frame (an untrained network's keypoints sit near the image's centre, so
+    # it moves the control only a little; float32 rounding is far smaller still)
+    assert np.abs(p.act(frames[1], states[0]) - one).max() > 1e-5 * STEP_BOUNDS.max()
+    # the turntable goes in as its sine and cosine: -pi and pi are the same pose
+    at_pi, at_minus_pi = states[0].copy(), states[0].copy()
+    at_pi[3], at_minus_pi[3] = np.pi, -np.pi
+    np.testing.assert_allclose(p.act(frames[0], at_pi), p.act(frames[0], at_minus_pi), atol=1e-6)
+    with pytest.raises(ValueError, match="reads the robot's state"):
+        p.act(frames[0])
+    with pytest.raises(ValueError, match="3 frames need 3 states, got 2"):
+        p.act_batch(frames, states[:2])
+    # a keypoint network that does not read the state acts on the frame alone
+    blind = keypoint_policy(use_state=False)
+    np.testing.assert_array_equal(blind.act(frames[0]), blind.act(frames[0], states[0]))
+
+
+@pytest.mark.parametrize("pool", [1, 2, 3])
+def test_keypoint_acting_on_pooled_counts_equals_its_forward(pool: int) -> None:
+    """act pools the binarised frame by block counts; forward() by avg_pool2d: one function."""
+    p = keypoint_policy(pool=pool)
+    frames, states = _frames(2, seed=9), _states(2, seed=9)
+    with torch.no_grad():
+        ref = p(preprocess.frames_to_tensor(frames), preprocess.state_features(states))
+        acted = p.act_normalised(frames, states)
+    torch.testing.assert_close(acted, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_keypoint_policy_save_load_round_trip(tmp_path) -> None:
+    p = keypoint_policy(seed=3, pool=3)
+    path = p.save(tmp_path / "kp" / "policy.pt", version=2, extra={"tier": "sim_expert"})
+    back = Policy.load(path)
+    assert isinstance(back, KeypointPolicy)
+    assert back.architecture == p.architecture
+    assert back.metadata["architecture"] == {"network": "keypoint", **vars(p.architecture)}
+    assert back.version == 2 and back.metadata["extra"] == {"tier": "sim_expert"}
+    for name, tensor in p.state_dict().items():
+        assert torch.equal(tensor, back.state_dict()[name]), name
+    frames, states = _frames(2, seed=10), _states(2, seed=10)
+    np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
+    obs = Observation(state=states[0], frame=frames[0])
+    np.testing.assert_array_equal(PolicyController(back).control(obs), p.act(frames[0], states[0]))
+    clone = pickle.loads(pickle.dumps(back))
+    np.testing.assert_array_equal(clone.act(frames[0], states[0]), back.act(frames[0], states[0]))
+
+
+def test_a_new_keypoint_policy_holds_still() -> None:
+    torch.manual_seed(0)
+    p = build_policy("keypoint", **SMALL_KEYPOINT).eval()
+    controls = p.act_batch(_frames(2, seed=11), _states(2, seed=11))
+    assert (np.abs(controls) < 0.05 * STEP_BOUNDS).all()
+
+
+def test_spatial_softmax_finds_a_peak() -> None:
+    maps = torch.zeros(1, 2, 5, 7)
+    maps[0, 0, 0, 6] = 50.0  # top right
+    maps[0, 1, 4, 0] = 50.0  # bottom left
+    points = spatial_softmax(maps, torch.tensor(1.0))
+    torch.testing.assert_close(points, torch.tensor([[1.0, -1.0, -1.0, 1.0]]), atol=1e-4, rtol=0)
