@@ -43,6 +43,8 @@ Driving it from jobs (what run_offline does in one process):
 from __future__ import annotations
 
 import math
+import multiprocessing
+import pickle
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -302,8 +304,8 @@ class HierarchicalDAgger:
             # Where the new tier agrees with the policy (which carries the tiers below), the
             # policy's own control is added as a label too. The dataset knows only real tiers,
             # so these rows carry the new tier's name; they follow the round's own labels.
-            # People correct only rotation and extension (their gripper and turntable default
-            # to the policy's own), so only those two are compared for a human tier.
+            # People (and the simulated people) correct rotation, extension and the turntable;
+            # their gripper is the policy's own, so only those three are compared for them.
             compared = HUMAN_COMPONENTS if tier in HUMAN_TIERS else ALL_COMPONENTS
             same = agrees(labels, own, cfg.eps_agree, compared)
             agreed = int(same.sum())
@@ -479,6 +481,7 @@ def run_offline(
     policy: Policy | None = None,
     dataset: LabelledDataset | None = None,
     progress: bool = True,
+    processes: int = 1,
     on_round: Callable[[HierarchicalDAgger, RoundRecord], None] | None = None,
 ) -> tuple[Policy, list[RoundRecord]]:
     """Run hierarchical DAgger in-process with programmatic supervisors, start to finish.
@@ -487,7 +490,8 @@ def run_offline(
     everything else is plan_round/complete_round, as the worker runs it. `on_round(loop, record)`
     is called after every round (to save the history as it grows, say). Without
     `supervisors_by_tier`, each tier is the run's own (RunSpec.supervisor); `policy` None is the
-    run's untrained policy.
+    run's untrained policy. processes > 1 runs a round's roll-outs in that many spawned processes
+    (the same roll-outs: each resets the policy's controller and the supervisor from its seed).
     """
     if supervisors_by_tier is None:
         supervisors_by_tier = {t.tier.value: config.supervisor(t.tier.value) for t in config.tiers}
@@ -497,19 +501,30 @@ def run_offline(
     loop = HierarchicalDAgger(config, policy, dataset)
     while (plan := loop.plan_round()) is not None:
         supervisor = supervisors_by_tier[plan.tier]
-        controller = PolicyController(loop.policy)
-        specs = tqdm(
-            plan.rollouts,
+        bar = tqdm(
+            total=plan.demos,
             desc=f"{plan.tier} round {plan.round}",
             unit="roll-out",
             file=sys.stderr,
             disable=not progress,
             leave=False,
         )
-        rollouts = [
-            rollout(controller, spec.config, seed=spec.seed, beta=plan.beta, supervisor=supervisor)
-            for spec in specs
-        ]
+        jobs = [(spec, plan.beta) for spec in plan.rollouts]
+        rollouts: list[Rollout] = []
+        if processes > 1 and len(jobs) > 1:
+            payload = pickle.dumps((loop.policy, supervisor))
+            context = multiprocessing.get_context("spawn")
+            n = min(processes, len(jobs))
+            with context.Pool(n, initializer=_init_rollouts, initargs=(payload,)) as pool:
+                for done in pool.imap(_pooled_rollout, jobs):
+                    rollouts.append(done)
+                    bar.update(1)
+        else:
+            controller = PolicyController(loop.policy)
+            for job in jobs:
+                rollouts.append(_rollout_with(controller, supervisor, job))
+                bar.update(1)
+        bar.close()
         labels = [r.supervisor_controls for r in rollouts]
         record = loop.complete_round(plan, rollouts, labels)
         if progress:
@@ -517,6 +532,29 @@ def run_offline(
         if on_round is not None:
             on_round(loop, record)
     return loop.policy, loop.history
+
+
+def _rollout_with(
+    controller: Controller, supervisor: Controller, job: tuple[RolloutSpec, float]
+) -> Rollout:
+    spec, beta = job
+    return rollout(controller, spec.config, seed=spec.seed, beta=beta, supervisor=supervisor)
+
+
+_ROLLOUT_PROCESS: dict[str, Any] = {}
+
+
+def _init_rollouts(payload: bytes) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one process per core
+    policy, supervisor = pickle.loads(payload)
+    _ROLLOUT_PROCESS["controller"] = PolicyController(policy)
+    _ROLLOUT_PROCESS["supervisor"] = supervisor
+
+
+def _pooled_rollout(job: tuple[RolloutSpec, float]) -> Rollout:
+    return _rollout_with(_ROLLOUT_PROCESS["controller"], _ROLLOUT_PROCESS["supervisor"], job)
 
 
 def _progress_line(r: RoundRecord) -> str:

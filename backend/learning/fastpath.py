@@ -427,8 +427,8 @@ def _widen(lo: int, hi: int, n: int) -> tuple[int, int]:
 def background_frame() -> np.ndarray:
     """The camera's view of the static scene: floor, table disc, wall ring and the arm's base.
 
-    The turntable's rotation does not change its drawing (a plain disc) and the base never
-    moves, so every frame equals this one except where objects, the goal and the arm are.
+    The base never moves, so every frame equals this one except where objects, the goal, the
+    arm and the turntable's mark (which turns with the table) are: FrameDelta reads only those.
     """
     return render.background()
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from backend.learning.policy import Network, build_policy
+from backend.learning.policy import DEFAULT_NETWORK, Network, build_policy
 from backend.learning.training import OPTIMIZERS, TrainingConfig
 from backend.sim.scenes import TEST_SET
 from backend.sim.seeds import MAX_SEED
@@ -59,6 +59,8 @@ assert {o.value for o in Optimizer} == set(OPTIMIZERS)
 # Settings a run may change while it goes on (an admin's PATCH of the budget).
 MUTABLE_FIELDS: frozenset[str] = frozenset({"budget"})
 MAX_CLUTTER = 16
+# The training defaults are TrainingConfig's (one definition); the spec names them as fields.
+_TRAINING = TrainingConfig()
 
 
 class InvalidRunSpec(ValueError):
@@ -158,42 +160,58 @@ class RunSpec(BaseModel):
     )
 
     # -- the policy and its training ---------------------------------------------------------------
-    network: Network = Field(default=Network.KEYPOINT, description="the policy's network")
+    network: Network = Field(default=DEFAULT_NETWORK, description="the policy's network")
     epochs: float = Field(
-        default=30.0,
+        default=_TRAINING.epochs,
         gt=0,
         le=1e6,
         allow_inf_nan=False,
         description="passes over the dataset a round's training makes, within min/max_iterations",
     )
     min_iterations: int = Field(
-        default=200, ge=1, le=10_000_000, description="training iterations a round, at least"
+        default=_TRAINING.min_iterations,
+        ge=1,
+        le=10_000_000,
+        description="training iterations a round, at least",
     )
     max_iterations: int = Field(
-        default=1500, ge=1, le=10_000_000, description="training iterations a round, at most"
+        default=_TRAINING.max_iterations,
+        ge=1,
+        le=10_000_000,
+        description="training iterations a round, at most",
     )
-    batch_size: int = Field(default=64, ge=1, le=100_000, description="training batch")
-    optimizer: Optimizer = Field(default=Optimizer.adam, description="the training optimizer")
+    batch_size: int = Field(
+        default=_TRAINING.batch_size, ge=1, le=100_000, description="training batch"
+    )
+    optimizer: Optimizer = Field(
+        default=Optimizer(_TRAINING.optimizer), description="the training optimizer"
+    )
     learning_rate: float | None = Field(
-        default=1e-3,
+        default=_TRAINING.lr,
         gt=0,
         le=10,
         allow_inf_nan=False,
         description="learning rate (none: the optimizer's default)",
     )
-    momentum: float = Field(default=0.9, ge=0, lt=1, description="momentum (sgd only)")
+    momentum: float = Field(
+        default=_TRAINING.momentum, ge=0, lt=1, description="momentum (sgd only)"
+    )
     weight_decay: float = Field(
-        default=0.0, ge=0, le=1e3, allow_inf_nan=False, description="L2 weight decay"
+        default=_TRAINING.weight_decay,
+        ge=0,
+        le=1e3,
+        allow_inf_nan=False,
+        description="L2 weight decay",
     )
     rotation_weight: float = Field(
-        default=1.0,
+        default=_TRAINING.rotation_weight,
         ge=0,
         le=1e6,
         allow_inf_nan=False,
         description="weight of the rotation component in the loss",
     )
     hold_weight: float = Field(
-        default=1.0,
+        default=_TRAINING.hold_weight,
         ge=0,
         le=1e6,
         allow_inf_nan=False,

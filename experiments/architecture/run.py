@@ -5,11 +5,13 @@ candidate is scored on the 20 validation configurations (backend.sim.scenes.VALI
 from training shapes by the test set's recipe), never on the test set.
 
     run.py data   [--demos 40] [--jobs 2]     # the fixed dataset: sim_expert demonstrations
-    run.py search [--seeds 2] [--only NAME]   # train + score each candidate, per seed (resumes)
+    run.py search [--seeds 2] [--only NAME] [--part I/N]   # train + score each candidate (resumes)
     run.py report                             # results.md, scores.png / scores.svg
 
-Every (candidate, seed) is saved to results.json as it finishes, and a rerun skips those, so
-the study can be stopped and resumed. Data are regenerated, not committed (data/ is ignored).
+The search trains on the first SEARCH_DEMOS demonstrations (the size of the behaviour-cloning
+target). Every (candidate, seed) is saved to results-I.json as it finishes, and a rerun skips
+those, so the study can be stopped and resumed; `--part I/N` runs every N-th candidate from the
+I-th, so N processes share the search. Data are regenerated, not committed (data/ is ignored).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from backend.learning.training import TrainingConfig, train  # noqa: E402
 from backend.sim.scenes import VALIDATION_SET  # noqa: E402
 
 DATA = HERE / "data"
-RESULTS = HERE / "results.json"
+SEARCH_DEMOS = 20
 DATA_SEED = 1000  # the demonstrations' scenes: training shapes, seed 1000, 1001, ...
 TIER = "sim_expert"
 
@@ -48,31 +50,49 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "keypoint, image only": ({"use_state": False}, {}),
     "keypoint, pool 2": ({"pool": 2}, {}),
     "keypoint, 16 channels": ({"channels": 16}, {}),
-    "keypoint, 32 keypoints": ({"keypoints": 32}, {}),
-    "keypoint, hidden 64": ({"hidden": 64}, {}),
     "keypoint, lr 3e-4": ({}, {"lr": 3e-4}),
     "keypoint, momentum SGD 0.01": ({}, {"optimizer": "sgd", "lr": 0.01}),
     "keypoint, rotation weight 4": ({}, {"rotation_weight": 4.0}),
     "keypoint, hold weight 0.3": ({}, {"hold_weight": 0.3}),
     "keypoint, 10 epochs": ({}, {"epochs": 10.0}),
-    "keypoint, weight decay 1e-4": ({}, {"weight_decay": 1e-4}),
     "keypoint, default init": ({"small_head": False}, {}),
+    # The best single changes of the first pass (seed 0), together.
+    "keypoint, 16 channels, hold weight 0.3": ({"channels": 16}, {"hold_weight": 0.3}),
+    "keypoint, image only, 16 channels, hold weight 0.3": (
+        {"use_state": False, "channels": 16},
+        {"hold_weight": 0.3},
+    ),
     # The paper's net on the portable path: fixed 300 batches (its 37M parameters make epochs
     # unaffordable on 2 AVX2 cores); its fan-in-scaled Adam rate (experiments/learning).
     "paper": ({"network": "paper"}, {"iterations": 300, "lr": 6.25e-5}),
 }
 
 
-def _load_results() -> dict[str, Any]:
-    if RESULTS.is_file():
-        return json.loads(RESULTS.read_text())
+def _results_path(part: int) -> Path:
+    return HERE / f"results-{part}.json"
+
+
+def _load_results(part: int) -> dict[str, Any]:
+    path = _results_path(part)
+    if path.is_file():
+        return json.loads(path.read_text())
     return {"tier": TIER, "validation_set": "VALIDATION_SET", "runs": []}
 
 
-def _save_results(results: dict[str, Any]) -> None:
-    tmp = RESULTS.with_suffix(".tmp")
+def _all_runs() -> tuple[list[dict[str, Any]], str]:
+    runs, machine = [], "?"
+    for path in sorted(HERE.glob("results-*.json")):
+        data = json.loads(path.read_text())
+        runs += data["runs"]
+        machine = data.get("machine", machine)
+    return runs, machine
+
+
+def _save_results(results: dict[str, Any], part: int) -> None:
+    path = _results_path(part)
+    tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")
-    tmp.replace(RESULTS)
+    tmp.replace(path)
 
 
 def cmd_data(args: argparse.Namespace) -> None:
@@ -87,10 +107,12 @@ def cmd_data(args: argparse.Namespace) -> None:
 
 
 def cmd_search(args: argparse.Namespace) -> None:
-    dataset = LabelledDataset.load(DATA / f"{TIER}.npz")
-    results = _load_results()
+    full = LabelledDataset.load(DATA / f"{TIER}.npz")
+    dataset = full.subset(full.rollout_ids < SEARCH_DEMOS)
+    part, parts = (int(x) for x in args.part.split("/"))
+    results = _load_results(part)
     done = {(r["name"], r["seed"]) for r in results["runs"]}
-    names = args.only or list(CANDIDATES)
+    names = (args.only or list(CANDIDATES))[part::parts]
     torch.set_num_threads(args.threads)
     for seed in range(args.seeds):
         for name in names:
@@ -118,7 +140,8 @@ def cmd_search(args: argparse.Namespace) -> None:
             }
             results["runs"].append(run)
             results["machine"] = _machine()
-            _save_results(results)
+            _save_results(results, part)
+            policy.save(DATA / "policies" / f"{name}-{seed}.pt", version=0)
             print(f"{name} seed {seed}: {result.score:.2f} ({len(losses)} it, {seconds:.0f} s)")
 
 
@@ -155,16 +178,19 @@ def cmd_report(args: argparse.Namespace) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    results = _load_results()
-    rows = summarise(results["runs"])
-    data = json.loads((DATA / f"{TIER}.json").read_text()) if (DATA / f"{TIER}.json").is_file() else {}
+    runs, machine = _all_runs()
+    rows = summarise(runs)
+    data = (
+        json.loads((DATA / f"{TIER}.json").read_text()) if (DATA / f"{TIER}.json").is_file() else {}
+    )
     lines = [
         "# Architecture search — SIMULATION results",
         "",
-        f"Dataset: {data.get('demos', '?')} sim_expert demonstrations on cluttered scenes of training "
+        f"Dataset: the first {SEARCH_DEMOS} of {data.get('demos', '?')} sim_expert "
+        "demonstrations on cluttered scenes of training "
         f"shapes (scene seeds {DATA_SEED}+). Score: mean outcome (0–2) on the 20 validation "
         "configurations (training shapes), never the test set. 95% CI: bootstrap over the "
-        "episodes of all seeds. Machine: " + results.get("machine", "?") + ".",
+        "episodes of all seeds. Machine: " + machine + ".",
         "",
         "| rank | candidate | scores per seed | mean | 95% CI | iterations | train s (median) |",
         "|---|---|---|---|---|---|---|",
@@ -176,9 +202,13 @@ def cmd_report(args: argparse.Namespace) -> None:
             f"{r['mean']:.2f} | [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] | {r['iterations']} | "
             f"{r['train_seconds']:.0f} |"
         )
-    lines += ["", "Command: `.venv/bin/python experiments/architecture/run.py data && "
-              ".venv/bin/python experiments/architecture/run.py search --seeds 2 && "
-              ".venv/bin/python experiments/architecture/run.py report`", ""]
+    lines += [
+        "",
+        "Command: `.venv/bin/python experiments/architecture/run.py data && "
+        ".venv/bin/python experiments/architecture/run.py search --seeds 2 && "
+        ".venv/bin/python experiments/architecture/run.py report`",
+        "",
+    ]
     (HERE / "results.md").write_text("\n".join(lines))
     fig, ax = plt.subplots(figsize=(8, 0.4 * len(rows) + 1.2))
     ys = np.arange(len(rows))[::-1]
@@ -196,7 +226,9 @@ def cmd_report(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("data")
     p.add_argument("--demos", type=int, default=40)
@@ -205,7 +237,8 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--only", nargs="*", choices=list(CANDIDATES))
     p.add_argument("--jobs", type=int, default=2)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--part", default="0/1", help="I/N: every N-th candidate from the I-th")
+    p.add_argument("--threads", type=int, default=1)  # 2 oversubscribe a shared 2-core box
     sub.add_parser("report")
     args = parser.parse_args()
     {"data": cmd_data, "search": cmd_search, "report": cmd_report}[args.cmd](args)

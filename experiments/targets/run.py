@@ -11,6 +11,11 @@ drives; the network and training settings are RunSpec's defaults unless a condit
 
     run.py [--seeds 3] [--only NAME ...] [--jobs 2]   # resumes: finished seeds are kept
     run.py --report                                     # results.md from results.json
+    run.py --study dagger-defaults [--seeds 2]          # DAgger settings, on the validation set
+
+The DAgger-defaults study compares, at the same 20 sim_expert roll-outs, roll-outs per round,
+β after the first round, and warm start against retraining each round, scored on the validation
+configurations (training shapes) so that the choice never sees the test set.
 
 Each (condition, seed) is saved to results.json when it finishes, with the test-set outcomes,
 the round history and the wall time.
@@ -36,9 +41,8 @@ from backend.learning.dagger import run_offline  # noqa: E402
 from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
 from backend.learning.policy import PolicyController  # noqa: E402
 from backend.learning.spec import RunSpec  # noqa: E402
-from backend.sim.scenes import TEST_SET  # noqa: E402
+from backend.sim.scenes import TEST_SET, VALIDATION_SET  # noqa: E402
 
-RESULTS = HERE / "results.json"
 SEED_BASE = 3000  # run seeds 3000, 3001, ... (scenes, tiers' noise, initial weights, training)
 
 CONDITIONS: dict[str, dict[str, Any]] = {
@@ -67,29 +71,44 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 }
 
 
-def _load() -> dict[str, Any]:
-    return json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"runs": []}
+_DAGGER_20 = {"tiers": [{"tier": "sim_expert", "demos": 20}], "epsilon": 0.0}
+DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
+    "5 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 5},
+    "10 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 10},
+    "5 a round, β 0.5, warm start": {**_DAGGER_20, "rollouts_per_round": 5, "beta": 0.5},
+    "5 a round, β 0, retrain": {**_DAGGER_20, "rollouts_per_round": 5, "warm_start": False},
+}
+STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
+    "targets": (CONDITIONS, TEST_SET, "results"),
+    "dagger-defaults": (DAGGER_DEFAULTS, VALIDATION_SET, "dagger_defaults"),
+}
 
 
-def _save(results: dict[str, Any]) -> None:
-    tmp = RESULTS.with_suffix(".tmp")
+def _load(path: Path) -> dict[str, Any]:
+    return json.loads(path.read_text()) if path.is_file() else {"runs": []}
+
+
+def _save(results: dict[str, Any], path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")
-    tmp.replace(RESULTS)
+    tmp.replace(path)
 
 
-def run(names: list[str], seeds: int, jobs: int) -> None:
-    results = _load()
+def run(study: str, names: list[str], seeds: int, jobs: int) -> None:
+    conditions, configs, stem = STUDIES[study]
+    path = HERE / f"{stem}.json"
+    results = _load(path)
     done = {(r["name"], r["seed"]) for r in results["runs"]}
     for i in range(seeds):
         for name in names:
             seed = SEED_BASE + i
             if (name, seed) in done:
                 continue
-            spec = RunSpec(name=name, seed=seed, **CONDITIONS[name])
+            spec = RunSpec(name=name, seed=seed, **conditions[name])
             t0 = time.perf_counter()
-            policy, history = run_offline(spec, progress=True)
+            policy, history = run_offline(spec, progress=True, processes=jobs)
             trained = time.perf_counter() - t0
-            result = evaluate(PolicyController(policy), TEST_SET, processes=jobs)
+            result = evaluate(PolicyController(policy), configs, processes=jobs)
             results["runs"].append(
                 {
                     "name": name,
@@ -107,18 +126,31 @@ def run(names: list[str], seeds: int, jobs: int) -> None:
                 f"{platform.processor() or platform.machine()}, "
                 f"torch {torch.__version__} ({torch.backends.cpu.get_cpu_capability()})"
             )
-            _save(results)
-            print(f"{name} seed {seed}: test score {result.score:.2f} ({trained:.0f} s)")
+            _save(results, path)
+            print(f"{name} seed {seed}: {study} score {result.score:.2f} ({trained:.0f} s)")
 
 
-def report() -> str:
-    results = _load()
+def report(study: str) -> str:
+    _, configs, stem = STUDIES[study]
+    results = _load(HERE / f"{stem}.json")
+    where = (
+        "the 20 test configurations (held-out shapes)"
+        if configs is TEST_SET
+        else "the 20 validation configurations (training shapes)"
+    )
     lines = [
-        "# Learning targets on the test set — SIMULATION results",
+        f"# {study}: "
+        + (
+            "learning targets on the test set"
+            if configs is TEST_SET
+            else "DAgger settings on the validation set"
+        )
+        + " — SIMULATION results",
         "",
-        "Score: mean outcome (0–2) on the 20 test configurations (held-out shapes). Mean over "
+        f"Score: mean outcome (0–2) on {where}. Mean over "
         "seeds; 95% CI: bootstrap over the episodes of all seeds. Machine: "
-        + results.get("machine", "?") + ".",
+        + results.get("machine", "?")
+        + ".",
         "",
         "| condition | network | labelled roll-outs | scores per seed (seed) | mean | 95% CI | "
         "train+label s (median) |",
@@ -134,9 +166,10 @@ def report() -> str:
             f"{np.mean([r['score'] for r in mine]):.2f} | [{lo:.2f}, {hi:.2f}] | "
             f"{np.median([r['seconds'] for r in mine]):.0f} |"
         )
-    lines += ["", "Command: `.venv/bin/python experiments/targets/run.py --seeds 3`", ""]
+    flag = "" if study == "targets" else f" --study {study}"
+    lines += ["", f"Command: `.venv/bin/python experiments/targets/run.py{flag} --seeds 3`", ""]
     text = "\n".join(lines)
-    (HERE / "results.md").write_text(text)
+    (HERE / f"{stem}.md").write_text(text)
     return text
 
 
@@ -145,13 +178,20 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--only", nargs="*", choices=list(CONDITIONS))
+    parser.add_argument("--study", choices=list(STUDIES), default="targets")
+    parser.add_argument("--only", nargs="*")
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (2 oversubscribe)")
     parser.add_argument("--report", action="store_true")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    conditions = STUDIES[args.study][0]
+    unknown = set(args.only or ()) - set(conditions)
+    if unknown:
+        parser.error(f"unknown conditions for {args.study}: {', '.join(sorted(unknown))}")
     if not args.report:
-        run(args.only or list(CONDITIONS), args.seeds, args.jobs)
-    print(report())
+        run(args.study, args.only or list(conditions), args.seeds, args.jobs)
+    print(report(args.study))
 
 
 if __name__ == "__main__":
