@@ -259,11 +259,10 @@ class LabelledDataset:
         A network that average-pools its input first reads these instead of unpacking 187,500
         bits a frame every batch; rows are only ever appended, so the cache grows with them.
         """
-        have = self._pooled.get(k)
-        done = 0 if have is None else len(have)
-        if done < self._n:
-            new = preprocess.pool_packed(self.packed[done:], k)
-            have = new if have is None else np.concatenate([have, new])
+        side = preprocess.IMAGE_SIZE // k
+        have = self._pooled.get(k, np.empty((0, 3, side, side), np.uint8))
+        if len(have) < self._n:
+            have = np.concatenate([have, preprocess.pool_packed(self.packed[len(have) :], k)])
             self._pooled[k] = have
         return have[: self._n]
 

@@ -100,7 +100,7 @@ class PaperArchitecture:
 class KeypointArchitecture:
     """The keypoint network's shape: trunk width, keypoints, head width, whether it reads state."""
 
-    channels: int = 32  # the trunk's last two conv layers; the first has half
+    channels: int = 16  # the trunk's last two conv layers; the first has half
     keypoints: int = 16
     hidden: int = 128
     pool: int = 2  # the binarised frame is average-pooled by this factor first

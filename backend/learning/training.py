@@ -59,7 +59,7 @@ class TrainingConfig:
     momentum: float = 0.9  # sgd only
     weight_decay: float = 0.0
     rotation_weight: float = 1.0
-    hold_weight: float = 1.0
+    hold_weight: float = 0.3  # experiments/architecture: 0.3 ranked above 1 on validation
     seed: int = 0
     progress: bool = True
     path: str = "fast"  # "fast" or "portable" (see module doc)

@@ -9,9 +9,10 @@ from training shapes by the test set's recipe), never on the test set.
     run.py report                             # results.md, scores.png / scores.svg
 
 The search trains on the first SEARCH_DEMOS demonstrations (the size of the behaviour-cloning
-target). Every (candidate, seed) is saved to results-I.json as it finishes, and a rerun skips
-those, so the study can be stopped and resumed; `--part I/N` runs every N-th candidate from the
-I-th, so N processes share the search. Data are regenerated, not committed (data/ is ignored).
+target). Every (candidate, seed) is saved to results-IofN.json as it finishes, and a rerun
+skips those (whichever file holds them), so the study can be stopped and resumed; `--part I/N`
+runs every N-th candidate from the I-th, so N processes share the search. Data are regenerated,
+not committed (data/ is ignored).
 """
 
 from __future__ import annotations
@@ -43,8 +44,8 @@ DATA_SEED = 1000  # the demonstrations' scenes: training shapes, seed 1000, 1001
 TIER = "sim_expert"
 
 # One change from the base at a time (the paper's grid search varied one axis at a time too).
-BASE_NET: dict[str, Any] = {"network": "keypoint"}
-BASE_TRAIN: dict[str, Any] = {}
+BASE_NET: dict[str, Any] = {"network": "keypoint", "channels": 32}  # the first pass's base
+BASE_TRAIN: dict[str, Any] = {"hold_weight": 1.0}
 CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "keypoint": ({}, {}),
     "keypoint, image only": ({"use_state": False}, {}),
@@ -68,12 +69,11 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
 }
 
 
-def _results_path(part: int) -> Path:
-    return HERE / f"results-{part}.json"
+def _results_path(part: int, parts: int) -> Path:
+    return HERE / f"results-{part}of{parts}.json"
 
 
-def _load_results(part: int) -> dict[str, Any]:
-    path = _results_path(part)
+def _load_results(path: Path) -> dict[str, Any]:
     if path.is_file():
         return json.loads(path.read_text())
     return {"tier": TIER, "validation_set": "VALIDATION_SET", "runs": []}
@@ -88,8 +88,7 @@ def _all_runs() -> tuple[list[dict[str, Any]], str]:
     return runs, machine
 
 
-def _save_results(results: dict[str, Any], part: int) -> None:
-    path = _results_path(part)
+def _save_results(results: dict[str, Any], path: Path) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(results, indent=1) + "\n")
     tmp.replace(path)
@@ -110,8 +109,9 @@ def cmd_search(args: argparse.Namespace) -> None:
     full = LabelledDataset.load(DATA / f"{TIER}.npz")
     dataset = full.subset(full.rollout_ids < SEARCH_DEMOS)
     part, parts = (int(x) for x in args.part.split("/"))
-    results = _load_results(part)
-    done = {(r["name"], r["seed"]) for r in results["runs"]}
+    path = _results_path(part, parts)
+    results = _load_results(path)
+    done = {(r["name"], r["seed"]) for r in _all_runs()[0]}  # by any part, in any file
     names = (args.only or list(CANDIDATES))[part::parts]
     torch.set_num_threads(args.threads)
     for seed in range(args.seeds):
@@ -140,7 +140,7 @@ def cmd_search(args: argparse.Namespace) -> None:
             }
             results["runs"].append(run)
             results["machine"] = _machine()
-            _save_results(results, part)
+            _save_results(results, path)
             policy.save(DATA / "policies" / f"{name}-{seed}.pt", version=0)
             print(f"{name} seed {seed}: {result.score:.2f} ({len(losses)} it, {seconds:.0f} s)")
 
@@ -155,7 +155,7 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per candidate: per-seed scores, mean, and a bootstrap 95% CI over all episodes."""
     rows = []
     for name in dict.fromkeys(r["name"] for r in runs):
-        mine = [r for r in runs if r["name"] == name]
+        mine = sorted((r for r in runs if r["name"] == name), key=lambda r: r["seed"])
         outcomes = [o for r in mine for o in r["outcomes"]]
         lo, hi = score_confidence_interval(outcomes)
         rows.append(
@@ -204,9 +204,9 @@ def cmd_report(args: argparse.Namespace) -> None:
         )
     lines += [
         "",
-        "Command: `.venv/bin/python experiments/architecture/run.py data && "
-        ".venv/bin/python experiments/architecture/run.py search --seeds 2 && "
-        ".venv/bin/python experiments/architecture/run.py report`",
+        "Commands: `run.py data`, then a first pass over every candidate with one seed "
+        "(`run.py search --seeds 1 --part 0/2` and `--part 1/2` side by side), then a second seed "
+        "for the leaders (`run.py search --seeds 2 --only NAME ...`), then `run.py report`.",
         "",
     ]
     (HERE / "results.md").write_text("\n".join(lines))

@@ -26,7 +26,7 @@ import torch
 
 from backend.learning import preprocess
 from backend.learning.dataset import LabelledDataset
-from backend.learning.policy import Policy
+from backend.learning.policy import PaperPolicy
 from backend.learning.rollouts import rollout
 from backend.learning.training import TrainingConfig, surrogate_loss, train
 from backend.sim import limits
@@ -72,7 +72,7 @@ def synthetic_dataset(n: int, seed: int) -> LabelledDataset:
     u = (pos - 105) / 105 * 0.9
     controls = np.stack([u[:, 1], u[:, 0], np.ones(n), np.zeros(n)], axis=1) * limits.STEP_BOUNDS
     ds = LabelledDataset(capacity=n)
-    ds.add(frames, controls, tier="analytical")
+    ds.add(frames, controls, states=np.zeros((n, 4)), tier="analytical")  # the net ignores them
     return ds
 
 
@@ -83,12 +83,12 @@ def build_dataset(n_rollouts: int, first_seed: int) -> LabelledDataset:
         seed = first_seed + i
         config = sample_scene(np.random.default_rng(seed), clutter=(2, 6), shapes="train")
         r = rollout(driver, config, seed=seed, supervisor=labeller)
-        ds.add(r.frames, r.supervisor_controls, tier="analytical", rollout_id=seed)
+        ds.add(r.frames, r.supervisor_controls, states=r.states, tier="analytical", rollout_id=seed)
     return ds
 
 
 @torch.no_grad()
-def reference_loss(policy: Policy, ds: LabelledDataset) -> float:
+def reference_loss(policy: PaperPolicy, ds: LabelledDataset) -> float:
     """Mean surrogate loss with the float32 nn.Module forward (the definition of the net)."""
     total = 0.0
     for s in range(0, len(ds), 100):
@@ -134,10 +134,10 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     torch.manual_seed(0)
-    init = Policy().state_dict()
+    init = PaperPolicy().state_dict()
     results: dict[str, dict] = {}
-    for path in ("fast", "reference"):
-        policy = Policy()
+    for path in ("fast", "portable"):
+        policy = PaperPolicy()
         policy.load_state_dict(init)
         config = TrainingConfig(
             iterations=args.iterations, batch_size=args.batch, lr=args.lr, path=path
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"curves_{path}.json").write_text(json.dumps(results[path]))
-    init_policy = Policy()
+    init_policy = PaperPolicy()
     init_policy.load_state_dict(init)
     summary = {
         "what": "training loss per iteration, same init and batches; held-out loss by fp32 forward",
@@ -190,7 +190,7 @@ def plot(summary: dict, path: Path) -> None:
         2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
     )
     k = 10
-    styles = {"reference": ("tab:blue", "-", 4.0), "fast": ("tab:orange", "--", 1.8)}
+    styles = {"portable": ("tab:blue", "-", 4.0), "fast": ("tab:orange", "--", 1.8)}
     for name, (colour, ls, lw) in styles.items():
         r = summary["paths"][name]
         losses = np.asarray(r["train_losses"])
@@ -219,7 +219,7 @@ def plot(summary: dict, path: Path) -> None:
     )
     ax.legend(fontsize=8)
     fast = np.asarray(summary["paths"]["fast"]["train_losses"])
-    ref = np.asarray(summary["paths"]["reference"]["train_losses"])
+    ref = np.asarray(summary["paths"]["portable"]["train_losses"])
     ax2.plot(100 * (fast - ref) / ref, color="tab:purple", lw=1)
     ax2.axhline(0, color="grey", lw=0.8)
     ax2.set_ylabel("fast - reference\n(% of reference)")

@@ -215,13 +215,6 @@ def test_pooled_frames_are_cached_block_counts_that_grow_with_the_rows() -> None
     assert np.array_equal(ds.pooled(4), preprocess.pool_packed(ds.packed, 4))  # not stale
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="bug in backend/learning/dataset.py: pooled(k) of a dataset with no rows (new or "
-    "cleared) indexes None; so training.predict(keypoint policy, empty dataset) raises "
-    "TypeError where the paper's network gets a (0, 4) array",
-)
 def test_pooled_frames_of_an_empty_dataset_are_empty() -> None:
     assert LabelledDataset().pooled(4).shape == (0, 3, 62, 62)
 
