@@ -44,15 +44,6 @@ from backend.sim.world import World
 PAPER_ITERATIONS, PAPER_BATCH = 400, 200
 TARGET_MINUTES, K40_MINUTES = 3.3, 10.0
 RETRAIN_FRAMES, RETRAIN_TARGET_S = 8000, 60.0
-_KERNEL_FLAGS = ("avx2", "avx512bw", "avx512vl", "avx512dq", "avx_ne_convert", "amx_bf16")
-
-
-def cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return {w for line in f if line.startswith("flags") for w in line.split()[2:]}
-    except OSError:
-        return set()
 
 
 def cpu_model() -> str:
@@ -67,20 +58,7 @@ def cpu_model() -> str:
 
 
 def capability() -> str:
-    have = [f for f in _KERNEL_FLAGS if f in cpu_flags()]
-    return f"{cpu_model()}, {', '.join(have) or 'none of ' + ', '.join(_KERNEL_FLAGS)}"
-
-
-def fast_path_status() -> str | None:
-    """None where the fast path runs here, else why it does not."""
-    if fastpath.available():
-        return None
-    if fastpath.portable_forced():
-        return f"fast path forced off by {fastpath.PORTABLE_ENV}=1"
-    return (
-        f"fast path unavailable on this CPU: {capability()} (oneDNN's bf16 kernels need "
-        "AVX-512 BW/VL/DQ or AVX-NE-CONVERT)"
-    )
+    return f"{cpu_model()}, torch CPU capability {torch.backends.cpu.get_cpu_capability()}"
 
 
 class portable_forced:
@@ -144,7 +122,7 @@ def training_figures(args: argparse.Namespace) -> None:
     torch.manual_seed(0)
     paper_init = PaperPolicy().state_dict()
     keypoint_init = build_policy().state_dict()
-    fast = fast_path_status() is None
+    fast = fastpath.unavailable_reason() is None
     ds = make_dataset(2 * PAPER_BATCH)
     ds.pooled(build_policy().architecture.pool)  # the keypoint network's cached input
 
@@ -228,7 +206,7 @@ def training_figures(args: argparse.Namespace) -> None:
             f"{name:22s} {batch:5d} {batch / wall:10.1f} {wall * 1000:8.0f} {cpu:10.2f} "
             f"{projected:>18s} {idle:>14s}"
         )
-    status = fast_path_status()
+    status = fastpath.unavailable_reason()
     if status:
         print(f"paper, fast bf16: {status}")
         print(
@@ -333,7 +311,7 @@ def act_figures(args: argparse.Namespace) -> None:
             out["paper act_batch(32), portable"] = _medians(
                 lambda s: paper.act_batch(frames[s]), batches
             )
-        if fast_path_status() is None:
+        if fastpath.unavailable_reason() is None:
             out["paper act, fast"] = _medians(lambda i: paper.act(frames[i]), singles)
             out["paper act_batch(32), fast"] = _medians(
                 lambda s: paper.act_batch(frames[s]), batches
@@ -361,7 +339,7 @@ def act_figures(args: argparse.Namespace) -> None:
     for key in results[1]:
         cells = [f"{results[t][key][0]:7.2f} / {results[t][key][1]:6.2f}" for t in (1, 2)]
         print(f"{key:30s} {cells[0]:>16s} {cells[1]:>16s}")
-    status = fast_path_status()
+    status = fastpath.unavailable_reason()
     if status:
         print(f"paper act, fast: {status}")
 
@@ -371,7 +349,7 @@ def paper_full(args: argparse.Namespace) -> None:
     torch.manual_seed(0)
     init = PaperPolicy().state_dict()
     big = make_dataset(4 * PAPER_BATCH, seed=2)
-    paths = ["portable"] + (["fast"] if fast_path_status() is None else [])
+    paths = ["portable"] + (["fast"] if fastpath.unavailable_reason() is None else [])
     for path in paths:
         cfg = TrainingConfig(
             iterations=PAPER_ITERATIONS, batch_size=PAPER_BATCH, optimizer="sgd", path=path
@@ -381,7 +359,7 @@ def paper_full(args: argparse.Namespace) -> None:
         full = time.perf_counter() - t0
         target = (
             f"target <= {TARGET_MINUTES} min: {'met' if full / 60 <= TARGET_MINUTES else 'NOT met'}"
-            if fast_path_status() is None
+            if fastpath.unavailable_reason() is None
             else f"the <= {TARGET_MINUTES} min target applies where the fast path exists"
         )
         print(
@@ -435,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU {capability()}")
-    print(f"fast path: {fast_path_status() or 'available (bf16 oneDNN kernels)'}")
+    print(f"fast path: {fastpath.unavailable_reason() or 'available (bf16 oneDNN kernels)'}")
     print(f"load average at start: {os.getloadavg()[0]:.1f} (2 cores shared: expect noise)")
     training_figures(args)
     retrain_figures(args)

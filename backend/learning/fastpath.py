@@ -476,6 +476,18 @@ def available() -> bool:
     return not portable_forced() and _cpu_runs_bf16_kernels()
 
 
+def unavailable_reason() -> str | None:
+    """Why the fast path is not used here, in words (tests' skips, benchmarks); None if it is."""
+    if portable_forced():
+        return f"fast path forced off by {PORTABLE_ENV}=1"
+    if _cpu_runs_bf16_kernels():
+        return None
+    return (
+        "fast path unavailable on this CPU/torch: oneDNN's bf16 kernels need AVX-512 BW/VL/DQ "
+        f"or AVX-NE-CONVERT (torch reports {torch.backends.cpu.get_cpu_capability()})"
+    )
+
+
 def supports(policy: Policy) -> bool:
     """Whether the fast path runs this policy: the paper's stride-1 net, on a capable CPU."""
     return (

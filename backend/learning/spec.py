@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from backend.learning.policy import DEFAULT_NETWORK, Network, build_policy
-from backend.learning.training import OPTIMIZERS, TrainingConfig
+from backend.learning.training import DEFAULT_LR, OPTIMIZERS, TrainingConfig
 from backend.sim.scenes import TEST_SET
 from backend.sim.seeds import MAX_SEED
 from backend.sim.shapes import SHAPE_SETS
@@ -191,7 +191,9 @@ class RunSpec(BaseModel):
         gt=0,
         le=10,
         allow_inf_nan=False,
-        description="learning rate (none: the optimizer's default)",
+        description="learning rate (none: the optimizer's default, "
+        + ", ".join(f"{name} {lr:g}" for name, lr in DEFAULT_LR.items())
+        + ")",
     )
     momentum: float = Field(
         default=_TRAINING.momentum, ge=0, lt=1, description="momentum (sgd only)"

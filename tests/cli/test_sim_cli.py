@@ -88,7 +88,10 @@ def test_evaluate_on_the_test_set_runs_its_configurations():
     "args, message",
     [
         (["--supervisor", "oracle", "--set", "test"], "unknown supervisor 'oracle'"),
-        (["--supervisor", "analytical", "--set", "train"], "--set must be one of test, validation, random"),
+        (
+            ["--supervisor", "analytical", "--set", "train"],
+            "--set must be one of test, validation, random",
+        ),
         (["--supervisor", "analytical", "--set", "random", "--clutter", "5-2"], "HI < LO"),
         (["--supervisor", "analytical", "--set", "random", "--clutter", "x"], "--clutter must be"),
         (["--supervisor", "analytical", "--set", "random", "--shapes", "all"], "--shapes"),

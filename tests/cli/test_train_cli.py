@@ -81,7 +81,7 @@ def test_every_run_setting_is_a_flag_with_the_specs_default_in_its_help(capsys):
         if name != "eval_configs":  # the worker's evaluation only
             assert "--" + name.replace("_", "-") in shown, name
     assert "--optimizer {adam,sgd}" in shown and "--network {keypoint,paper}" in shown
-    assert "(default: adam)" in shown and "(default: 0.001)" in shown
+    assert "(default: adam)" in shown and "adam 0.001" in shown  # none: the optimizer's rate
 
 
 def test_ladder_sim_evaluate_scores_a_trained_policy(tmp_path, capsys):

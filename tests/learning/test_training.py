@@ -124,7 +124,7 @@ def test_defaults_are_adam_and_the_epochs_rule() -> None:
     cfg = TrainingConfig()
     assert cfg.iterations is None
     assert (cfg.optimizer, cfg.learning_rate, cfg.batch_size) == ("adam", 1e-3, 64)
-    assert (cfg.rotation_weight, cfg.hold_weight, cfg.path) == (1.0, 1.0, "fast")
+    assert (cfg.rotation_weight, cfg.hold_weight, cfg.path) == (1.0, 0.3, "fast")  # the search's
     assert TrainingConfig(optimizer="sgd").learning_rate == 0.003
     assert TrainingConfig(lr=0.5).learning_rate == 0.5
 
@@ -256,7 +256,7 @@ def test_the_weighted_loss_is_as_documented(network: str, request) -> None:
         a = np.array([rotation_weight, 1.0, 1.0, 1.0])
         expected = float((w * (sq * a).sum(1)).sum() / w.sum())
         assert loss == pytest.approx(expected, rel=tolerance), (rotation_weight, hold_weight)
-    unweighted = TrainingConfig(iterations=1, batch_size=len(ds), progress=False)
+    unweighted = TrainingConfig(iterations=1, batch_size=len(ds), hold_weight=1.0, progress=False)
     (loss,) = train(make(), ds, unweighted)
     assert loss == pytest.approx(mean_loss(make(), ds), rel=tolerance)
 
