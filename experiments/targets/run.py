@@ -17,8 +17,8 @@ The DAgger-defaults study compares, at the same 20 sim_expert roll-outs, roll-ou
 β after the first round, and warm start against retraining each round, scored on the validation
 configurations (training shapes) so that the choice never sees the test set.
 
-Each (condition, seed) is saved to results.json when it finishes, with the test-set outcomes,
-the round history and the wall time.
+Each (condition, seed) is saved to results-TAG.json (one file per process) when it
+finishes, with the test-set outcomes, the round history and the wall time.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "epsilon": 0.0,  # run every round: the comparison is at the same number of labels
     },
     "analytical_only": {
-        "tiers": [{"tier": "analytical", "demos": 40}],
+        "tiers": [{"tier": "analytical", "demos": 30}],
         "rollouts_per_round": 10,
         "epsilon": 0.0,
     },
@@ -94,12 +94,22 @@ def _save(results: dict[str, Any], path: Path) -> None:
     tmp.replace(path)
 
 
-def run(study: str, names: list[str], seeds: int, jobs: int) -> None:
+def _merged(stem: str) -> dict[str, Any]:
+    """Every file of a study (one per process that ran part of it) as one list of runs."""
+    merged: dict[str, Any] = {"runs": []}
+    for path in sorted(HERE.glob(f"{stem}-*.json")):
+        data = _load(path)
+        merged["runs"] += data["runs"]
+        merged["machine"] = data.get("machine", "?")
+    return merged
+
+
+def run(study: str, names: list[str], seeds: list[int], jobs: int, tag: str) -> None:
     conditions, configs, stem = STUDIES[study]
-    path = HERE / f"{stem}.json"
+    path = HERE / f"{stem}-{tag}.json"
     results = _load(path)
-    done = {(r["name"], r["seed"]) for r in results["runs"]}
-    for i in range(seeds):
+    done = {(r["name"], r["seed"]) for r in _merged(stem)["runs"]}
+    for i in seeds:
         for name in names:
             seed = SEED_BASE + i
             if (name, seed) in done:
@@ -132,7 +142,7 @@ def run(study: str, names: list[str], seeds: int, jobs: int) -> None:
 
 def report(study: str) -> str:
     _, configs, stem = STUDIES[study]
-    results = _load(HERE / f"{stem}.json")
+    results = _merged(stem)
     where = (
         "the 20 test configurations (held-out shapes)"
         if configs is TEST_SET
@@ -177,7 +187,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (run seed 3000 + i)")
+    parser.add_argument("--first-seed", type=int, default=0, help="start at seed i instead of 0")
+    parser.add_argument("--tag", default="0", help="this process's results file: STUDY-TAG.json")
     parser.add_argument("--study", choices=list(STUDIES), default="targets")
     parser.add_argument("--only", nargs="*")
     parser.add_argument("--jobs", type=int, default=2)
@@ -190,7 +202,8 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown conditions for {args.study}: {', '.join(sorted(unknown))}")
     if not args.report:
-        run(args.study, args.only or list(conditions), args.seeds, args.jobs)
+        seeds = list(range(args.first_seed, args.seeds))
+        run(args.study, args.only or list(conditions), seeds, args.jobs, args.tag)
     print(report(args.study))
 
 
