@@ -254,6 +254,7 @@ class HierarchicalDAgger:
                 config=sample_scene(
                     np.random.default_rng([self.config.seed, global_round, i]),
                     clutter=self.config.clutter,
+                    p_in_corridor=self.config.p_in_corridor,
                     shapes=self.config.shapes.value,
                     name=f"round-{global_round}-{i}",
                 ),

@@ -19,12 +19,12 @@ from backend.learning import preprocess
 from backend.learning.dataset import LabelledDataset
 from backend.learning.rollouts import rollout
 from backend.sim.config import SceneConfig
-from backend.sim.scenes import TEST_P_IN_CORRIDOR, sample_scene
+from backend.sim.scenes import TEST_P_IN_CORRIDOR, TRAINING_CLUTTER, sample_scene
 from backend.supervisors.registry import make_supervisor
 
 
 def demo_configs(
-    n: int, seed: int, *, shapes: str = "train", clutter: tuple[int, int] = (1, 8)
+    n: int, seed: int, *, shapes: str = "train", clutter: tuple[int, int] = TRAINING_CLUTTER
 ) -> list[SceneConfig]:
     """n cluttered scenes drawn like the test set's (clutter often in the way), from `shapes`."""
     return [

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from backend.learning.policy import DEFAULT_NETWORK, Network, build_policy
 from backend.learning.training import DEFAULT_LR, OPTIMIZERS, TrainingConfig
-from backend.sim.scenes import TEST_SET
+from backend.sim.scenes import TEST_P_IN_CORRIDOR, TEST_SET, TRAINING_CLUTTER
 from backend.sim.seeds import MAX_SEED
 from backend.sim.shapes import SHAPE_SETS
 from backend.supervisors.agreement import EPSILON_TILDE
@@ -155,8 +155,17 @@ class RunSpec(BaseModel):
         default=ShapeSet("train"),
         description="roll-out configurations are built from this shape set",
     )
+    # Like the test set's scenes (every one cluttered, the lane to the goal often blocked), but
+    # from training shapes: a policy trained on easier scenes meets the test set unprepared.
     clutter: tuple[int, int] = Field(
-        default=(0, 8), description="clutter objects per roll-out configuration: lo-hi"
+        default=TRAINING_CLUTTER, description="clutter objects per roll-out configuration: lo-hi"
+    )
+    p_in_corridor: float = Field(
+        default=TEST_P_IN_CORRIDOR,
+        ge=0,
+        le=1,
+        allow_inf_nan=False,
+        description="share of the clutter placed in the lane between the arm and the goal",
     )
 
     # -- the policy and its training ---------------------------------------------------------------

@@ -43,6 +43,7 @@ CORRIDOR_HALF_WIDTH: float = 0.5 * float(limits.INITIAL_STATE[2]) + camera.FINGE
 # (training scenes; the test set puts more in the way).
 P_IN_CORRIDOR: float = 0.45
 TEST_P_IN_CORRIDOR: float = 0.7
+TRAINING_CLUTTER: tuple[int, int] = (1, 8)  # training scenes like the test set's: all cluttered
 MAX_TRIES_PER_OBJECT: int = 400
 
 TEST_SET_PATH = Path(__file__).with_name("test_set.json")
