@@ -21,23 +21,24 @@ from typing import Any
 
 ADMIN_USERNAME = "admin"
 DEMO_RUN_NAME = "demo"
-# Small enough that a laptop finishes it in minutes: short training,
-# a few demonstrations per tier. Tiers and costs are the paper's.
+# Small enough that 2 cores finish it in minutes with the simulated labellers, and big enough to
+# show learning on the score-against-cost plot: the run's own network and training settings
+# (RunSpec's defaults), a few demonstrations per tier, tiers and costs the paper's. `aggregate`
+# keeps the analytical tier's data when the crowd's few on-policy roll-outs arrive (with
+# transfer_agree, 2 crowd roll-outs would be the whole dataset), and half the test set scores
+# each policy version.
 DEMO_RUN: dict[str, Any] = {
     "name": DEMO_RUN_NAME,
     "tiers": [
-        {"tier": "analytical", "demos": 6},
+        {"tier": "analytical", "demos": 10},
         {"tier": "crowd", "demos": 4},
         {"tier": "expert", "demos": 2},
     ],
-    "strategy": "transfer_agree",
+    "strategy": "aggregate",
     "epsilon": 0.05,
-    "rollouts_per_round": 2,
+    "rollouts_per_round": 5,
     "max_rounds_per_tier": 3,
     "seed": 0,
-    # Short training (the default network) and half the test set per evaluation.
-    "min_iterations": 40,
-    "max_iterations": 200,
     "eval_configs": 10,
 }
 BOTS: tuple[tuple[str, int], ...] = (("crowd", 2), ("expert", 1))
