@@ -286,8 +286,8 @@ def test_a_turntable_correction_goes_into_the_labels_turntable_component(page, s
         control = rows[frames[i]["frame_id"]]["control"]
         assert control == pytest.approx(expected.control(i), abs=1e-9), f"frame {i + 1}"
         assert control[2] == frames[i]["policy_control"][2]
-    turns = [rows[frames[i]["frame_id"]]["control"][3] for i in real]
-    assert turns[0] == pytest.approx(7.5 * DEG) and bound in [pytest.approx(t) for t in turns]
+    # The loop compared each whole control, turn included. Which frames are the roll-out's own
+    # and which are mixed-in known answers varies, so no frame index is assumed here.
 
 
 def test_an_experts_labels_land_in_the_expert_tier_and_submit_charges_once(page, server, data):

@@ -9,8 +9,18 @@ or LADDER_PORTABLE=1, with which ./test reruns tests/learning where the fast pat
 from __future__ import annotations
 
 import pytest
+import torch
 
 from backend.learning import fastpath
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tiny networks run faster on one thread, and far faster on a busy machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture

@@ -33,15 +33,6 @@ TINY = PaperArchitecture(conv_channels=2, kernel=11, hidden=16, stride=8)
 HISTORY_KEYS = {"tier", "round", "demos", "labels", "loss", "cumulative_cost", "policy_version"}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    # Tiny networks run faster on one thread, and far faster on a busy machine.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny_policy(seed: int = 0) -> Policy:
     torch.manual_seed(seed)
     return build_policy(TINY)

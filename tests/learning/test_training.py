@@ -33,14 +33,6 @@ STRIDED = PaperArchitecture(conv_channels=2, hidden=16, stride=4)  # cheap on th
 KEYPOINT = {"channels": 8, "keypoints": 4, "hidden": 16, "pool": 4}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def square_problem(
     n: int, seed: int, *, state_term: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
