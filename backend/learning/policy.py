@@ -154,7 +154,12 @@ def build_policy(
 
 
 class Policy(nn.Module):
-    """Frames (and states) in, normalised controls in [-1, 1] out. Build one by build_policy."""
+    """Frames (and states) in, normalised controls in [-1, 1] out. Build one by build_policy.
+
+    Each network defines forward(x, state): (N, 3, 250, 250) binarised 0/1 input and (N, 5)
+    state features (preprocess.state_features; None for a network that does not read them)
+    -> (N, 4) normalised controls.
+    """
 
     architecture: Architecture
 
@@ -170,10 +175,6 @@ class Policy(nn.Module):
     @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
-
-    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
-        """(N, 3, 250, 250) binarised 0/1 input and (N, 5) state features -> (N, 4) controls."""
-        raise NotImplementedError
 
     def _state_input(self, states: np.ndarray | None, n: int) -> torch.Tensor | None:
         if not self.uses_state:

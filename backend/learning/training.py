@@ -156,17 +156,17 @@ class LossWeights:
         moving = labels[:, (0, 1, 3)].abs().amax(dim=1) >= HOLD_TOLERANCE
         self.frame = torch.where(moving, 1.0, float(config.hold_weight))
 
-    def loss_and_grad(
-        self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The batch's weighted loss and its gradient with respect to the outputs."""
-        w = self.frame[idx]
-        total = w.sum().clamp_min(1e-12)
+    def loss(self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
+        """The batch's weighted loss (differentiable: the portable path backpropagates it)."""
+        w = self.frame[idx].to(outputs.device)
         diff = outputs - labels
-        per_frame = (diff * diff * self.component).sum(1)
-        loss = (per_frame * w).sum() / total
-        grad = diff * self.component * (2.0 * w / total)[:, None]
-        return loss, grad
+        per_frame = (diff * diff * self.component.to(outputs.device)).sum(1)
+        return (per_frame * w).sum() / w.sum().clamp_min(1e-12)
+
+    def grad(self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
+        """d loss / d outputs, for the fast path, which has no autograd."""
+        w = self.frame[idx]
+        return (outputs - labels) * self.component * (2.0 * w / w.sum().clamp_min(1e-12))[:, None]
 
 
 def train(
@@ -238,19 +238,16 @@ def _train_portable(
     dev = policy.device
     opt = _optimizer(list(policy.parameters()), config)
     states = preprocess.state_features(dataset.states) if policy.uses_state else None
-    component = weights.component.to(dev)
     pooled = isinstance(policy, KeypointPolicy)
     frames = dataset.pooled(policy.architecture.pool) if pooled else dataset.packed
     for i in range(iterations):
         idx = sampler.next()
         s = states[idx].to(dev) if states is not None else None
-        w = weights.frame[idx].to(dev)
         if pooled:
             out = policy.forward_pooled(policy.pooled_input(frames[idx]), s)
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
-        diff = out - labels[idx].to(dev)
-        loss = ((diff * diff * component).sum(1) * w).sum() / w.sum().clamp_min(1e-12)
+        loss = weights.loss(out, labels[idx].to(dev), idx)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -267,8 +264,9 @@ def _train_fast(policy, dataset, labels, weights, sampler, config, iterations, s
             idx = sampler.next()
             with torch.no_grad():
                 out = net.forward_packed(dataset.packed[idx], keep=True)
-                loss, grad = weights.loss_and_grad(out, labels[idx], idx)
-                net.backward(grad)
+                y = labels[idx]
+                loss = weights.loss(out, y, idx)
+                net.backward(weights.grad(out, y, idx))
             opt.step()
             net.refresh()
             step_done(i, float(loss))

@@ -157,16 +157,26 @@ export class ArmOverlay {
   // The turntable: the mark where it is (outlined) and where the correction turns it (the ghost),
   // and the arc of the rim the mark may sweep this step.
   drawTable() {
-    const { ctx, geom, state } = this;
+    const { geom, state } = this;
     const k = this.canvas.width / geom.size;
     const ghost = this.ghostState();
     const r = geom.g.table_mark.outer + 0.006;
     const [lo, hi] = geom.range(TURN, state.turntable);
+    this.boundsArc(state.turntable + lo, state.turntable + hi, 24, (a) => [
+      r * Math.cos(a),
+      r * Math.sin(a),
+    ]);
+    this.polygon(geom.tableMark(state.turntable), COLOURS.current, null, 1 / k);
+    this.polygon(geom.tableMark(ghost.turntable), COLOURS.ghost, COLOURS.ghostFill, 2 / k);
+  }
+
+  // A step's reach as a dashed arc: `at(angle)` is the world point of each angle in [from, to].
+  boundsArc(from, to, n, at) {
+    const { ctx, geom } = this;
+    const k = this.canvas.width / geom.size;
     ctx.beginPath();
-    const n = 24;
     for (let i = 0; i <= n; i += 1) {
-      const a = state.turntable + lo + ((hi - lo) * i) / n;
-      const [u, v] = geom.toPixel([r * Math.cos(a), r * Math.sin(a)]);
+      const [u, v] = geom.toPixel(at(from + ((to - from) * i) / n));
       if (i === 0) ctx.moveTo(u, v);
       else ctx.lineTo(u, v);
     }
@@ -175,8 +185,6 @@ export class ArmOverlay {
     ctx.lineWidth = 2 / k;
     ctx.stroke();
     ctx.setLineDash([]);
-    this.polygon(geom.tableMark(state.turntable), COLOURS.current, null, 1 / k);
-    this.polygon(geom.tableMark(ghost.turntable), COLOURS.ghost, COLOURS.ghostFill, 2 / k);
   }
 
   drawBounds() {
@@ -186,20 +194,10 @@ export class ArmOverlay {
     const base = geom.g.arm_base;
     // Rotation: the arc the palm may sweep this step, at the ghost's extension.
     const [rLo, rHi] = geom.range(ROT, state.rotation);
-    ctx.beginPath();
-    const n = 32;
-    for (let i = 0; i <= n; i += 1) {
-      const th = state.rotation + rLo + ((rHi - rLo) * i) / n;
+    this.boundsArc(state.rotation + rLo, state.rotation + rHi, 32, (th) => {
       const d = Geometry.direction(th);
-      const [u, v] = geom.toPixel([base[0] + ghost.extension * d[0], base[1] + ghost.extension * d[1]]);
-      if (i === 0) ctx.moveTo(u, v);
-      else ctx.lineTo(u, v);
-    }
-    ctx.setLineDash([4 / k, 3 / k]);
-    ctx.strokeStyle = COLOURS.bounds;
-    ctx.lineWidth = 2 / k;
-    ctx.stroke();
-    ctx.setLineDash([]);
+      return [base[0] + ghost.extension * d[0], base[1] + ghost.extension * d[1]];
+    });
     // Rays at the rotation limits, from a little inside to a little outside the arc.
     for (const th of [state.rotation + rLo, state.rotation + rHi]) {
       const d = Geometry.direction(th);
