@@ -45,6 +45,11 @@ class Settings(BaseSettings):
 
     sqlite_busy_timeout_ms: int = Field(default=5000, ge=0)
     server_threads: int = Field(default=40, ge=1, le=1000, description="request thread pool")
+    storage_min_free_bytes: int = Field(
+        default=16 * 1024 * 1024,
+        ge=0,
+        description="/health reports storage full below this much free space in the data folder",
+    )
     cookie_secure: bool = Field(
         default=False, description="set the Secure flag on the session cookie"
     )

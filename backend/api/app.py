@@ -12,11 +12,13 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import pkgutil
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 import anyio.to_thread
 from fastapi import FastAPI
+from fastapi.responses import JSONResponse
 
 from backend.api import routers
 from backend.api.deps import PeopleCache
@@ -29,13 +31,15 @@ from backend.db.migrate import check_schema_current
 from backend.db.policies import policy_store
 from backend.db.session import Database
 from backend.settings import Settings, get_settings
+from backend.storage import check_data_dir_writable, free_bytes
 
 BUILT_IN = (auth, runs, labelling, exports)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
-    settings.ensure_data_dir()
+    # One line naming the folder, not the driver's traceback from deep inside the first write.
+    check_data_dir_writable(settings)
     db = Database(
         settings.sqlalchemy_url,
         sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms,
@@ -80,12 +84,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.login_throttle = LoginThrottle.from_settings(settings)
     app.state.people_cache = PeopleCache()
     app.state.frame_keys = FrameKeyCache()
+    app.state.storage_full_until = 0.0  # set by errors.storage_full_response
 
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
 
-    @app.get(f"{API_PREFIX}/health", tags=["meta"], summary="Liveness: no database, no auth")
-    async def health() -> dict[str, str]:
+    @app.get(
+        f"{API_PREFIX}/health",
+        tags=["meta"],
+        summary='Liveness: no database, no auth; 503 with status "storage full" when it is',
+        response_model=dict[str, str],
+        responses={503: {"description": '{"status": "storage full", "detail": "..."}'}},
+    )
+    async def health() -> dict[str, str] | JSONResponse:
+        free = free_bytes(settings.data_dir)
+        low = free is not None and free < settings.storage_min_free_bytes
+        if low or app.state.storage_full_until > time.monotonic():
+            where = f"{free} bytes free in {settings.data_dir}" if low else "a write failed"
+            return JSONResponse(
+                {"status": "storage full", "detail": f"storage full: {where}"}, status_code=503
+            )
         return {"status": "ok"}
 
     for module in BUILT_IN:

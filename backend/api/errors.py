@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -20,8 +21,21 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.db.errors import Conflict, InvalidInput, NotFound
+from backend.storage import is_storage_full
 
 log = logging.getLogger("ladder.api")
+
+STORAGE_FULL = "storage full: the server cannot store anything until space is freed"
+# After a write failed for want of space, /health reports storage full for this long (a full
+# PostgreSQL disk, or SQLite's size limit, is not visible in the data folder's free space).
+STORAGE_FULL_MEMORY_S = 60.0
+
+
+def storage_full_response(request: Request, exc: BaseException) -> JSONResponse:
+    """507 "storage full", remembered for /health."""
+    log.error("storage full on %s %s: %s", request.method, request.url.path, exc)
+    request.app.state.storage_full_until = time.monotonic() + STORAGE_FULL_MEMORY_S
+    return _error(507, STORAGE_FULL)
 
 
 def _error(status_code: int, detail: Any, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -75,12 +89,17 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(OperationalError)
     async def _busy(request: Request, exc: OperationalError) -> JSONResponse:
         # SQLite "database is locked" after the busy timeout, a dropped PostgreSQL connection:
-        # transient, so tell the client to retry rather than report a server bug.
+        # transient, so tell the client to retry rather than report a server bug. A full disk
+        # is not transient, and says so.
+        if is_storage_full(exc):
+            return storage_full_response(request, exc)
         log.warning("database unavailable: %s", exc)
         return _error(503, "database busy; retry shortly", {"Retry-After": "1"})
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        if is_storage_full(exc):  # ENOSPC from a file write (frames, policies)
+            return storage_full_response(request, exc)
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return _error(500, "internal server error")
 
@@ -167,5 +186,6 @@ def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
         422: "invalid input; detail names the offending field or component",
         429: "too many failed logins; retry after Retry-After seconds",
         503: "database busy; retry",
+        507: "storage full: nothing was stored",
     }
     return {c: {"model": ErrorOut, "description": described[c]} for c in codes}

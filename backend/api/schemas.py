@@ -7,7 +7,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
 from backend.db.models import ROLES
 from backend.db.people import MAX_PASSWORD_LENGTH, MIN_PASSWORD_LENGTH, USERNAME_PATTERN
@@ -19,6 +19,9 @@ RoleName = Literal["crowd", "expert", "admin"]
 assert set(RoleName.__args__) == set(ROLES)  # type: ignore[attr-defined]
 
 Id = Annotated[int, Field(ge=1, le=MAX_ID)]
+# A control component is a JSON number: strict, so "0.1" and false are refused rather than
+# coerced (a JSON integer is still a number). Bounds and NaN are the service's check.
+ControlNumber = StrictFloat
 
 __all__ = ["RunCreate", "TierSetting"]
 
@@ -131,7 +134,7 @@ class LabelIn(BaseModel):
     answering 422 with loc [body, labels, i, control] and the component named."""
 
     frame_id: Id
-    control: list[float] = Field(
+    control: list[ControlNumber] = Field(
         description=f"4 floats {list(CONTROL_NAMES)}, physical units, within the step bounds "
         "(|rotation|, |turntable| <= 0.2618 rad, |extension| <= 0.01 m, |gripper| <= 0.005 m)",
         min_length=4,

@@ -25,6 +25,7 @@ from datetime import timedelta
 import jwt
 from fastapi import HTTPException, Request, Response, status
 
+from backend.api.schemas import MAX_ID
 from backend.db.base import utcnow
 from backend.db.models import ROLE_TIER
 from backend.db.people import MAX_PASSWORD_LENGTH, USERNAME_PATTERN, authenticate
@@ -84,6 +85,8 @@ def decode_access_token(settings: Settings, token: str) -> int:
             token, settings.secret, algorithms=[ALGORITHM], options={"require": ["exp", "sub"]}
         )
         person_id = int(claims["sub"])
+        if not 1 <= person_id <= MAX_ID:  # ids are 32-bit: a bigger one cannot name anyone
+            raise ValueError("subject out of range")
         if len(_verified) >= _VERIFIED_MAX:
             _verified.clear()
         _verified[key] = (person_id, float(claims["exp"]))

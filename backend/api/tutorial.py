@@ -16,7 +16,7 @@ from fastapi import APIRouter, Depends, HTTPException, Path, Request, status
 from pydantic import BaseModel, Field
 
 from backend.api.deps import CurrentUser, DatabaseDep, FrameStoreDep
-from backend.api.schemas import ErrorOut
+from backend.api.schemas import ControlNumber, ErrorOut
 from backend.api.virtual_robot import VirtualRobots
 from backend.db import known_answers as ka
 from backend.db.schemas import check_control
@@ -61,7 +61,7 @@ class SimResetIn(BaseModel):
 
 
 class SimStepIn(BaseModel):
-    control: list[float] = Field(
+    control: list[ControlNumber] = Field(
         description="[d_rotation_rad, d_extension_m, d_gripper_m, d_turntable_rad]"
     )
 
@@ -147,7 +147,7 @@ class PracticeOut(BaseModel):
 
 
 class AnswerIn(BaseModel):
-    control: list[float]
+    control: list[ControlNumber]
 
 
 class AnswerOut(BaseModel):

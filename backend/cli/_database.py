@@ -15,9 +15,10 @@ def open_database() -> tuple[Settings, Database]:
     from backend.db.migrate import SchemaOutOfDate, check_schema_current
     from backend.db.session import Database
     from backend.settings import get_settings
+    from backend.storage import check_data_dir_writable
 
     settings = get_settings()
-    settings.ensure_data_dir()
+    check_data_dir_writable(settings)  # one line naming a read-only folder, not a traceback
     db = Database(settings.sqlalchemy_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     try:
         check_schema_current(db.engine)
