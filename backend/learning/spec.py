@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from backend.learning.policy import DEFAULT_NETWORK, Network, build_policy
-from backend.learning.training import DEFAULT_LR, OPTIMIZERS, TrainingConfig
+from backend.learning.training import DEFAULT_LR, LOSSES, OPTIMIZERS, TrainingConfig
 from backend.sim.scenes import TEST_P_IN_CORRIDOR, TEST_SET, TRAINING_CLUTTER
 from backend.sim.seeds import MAX_SEED
 from backend.sim.shapes import SHAPE_SETS
@@ -51,10 +51,16 @@ class Optimizer(StrEnum):
     sgd = "sgd"  # momentum SGD, the paper's
 
 
+class Loss(StrEnum):
+    l2 = "l2"  # squared error, the paper's surrogate
+    l1 = "l1"  # absolute error
+
+
 ShapeSet = StrEnum("ShapeSet", {name: name for name in SHAPE_SETS})  # type: ignore[misc]
 # The enums name what the layers below define; they must not drift apart.
 assert [t.value for t in Tier] == list(TIERS)
 assert {o.value for o in Optimizer} == set(OPTIMIZERS)
+assert {x.value for x in Loss} == set(LOSSES)
 
 # Settings a run may change while it goes on (an admin's PATCH of the budget).
 MUTABLE_FIELDS: frozenset[str] = frozenset({"budget"})
@@ -228,6 +234,10 @@ class RunSpec(BaseModel):
         allow_inf_nan=False,
         description="weight of frames labelled all-zero (hold) in the loss",
     )
+    loss: Loss = Field(
+        default=Loss(_TRAINING.loss),
+        description="the training loss per control: l2 (squared error) or l1 (absolute error)",
+    )
     warm_start: bool = Field(
         default=True,
         description="each round continues from the current weights (else from a fresh init)",
@@ -359,6 +369,7 @@ class RunSpec(BaseModel):
             weight_decay=self.weight_decay,
             rotation_weight=self.rotation_weight,
             hold_weight=self.hold_weight,
+            loss=self.loss.value,
             seed=seed,
             progress=False,
         )

@@ -39,6 +39,9 @@ from backend.learning.policy import KeypointPolicy, Policy
 from backend.sim.limits import normalise_control
 
 OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
+# "l2": the paper's squared error (the labels' mean where they disagree); "l1": absolute error
+# (their median: a saturated label that most frames agree on is followed, not averaged away).
+LOSSES: tuple[str, ...] = ("l2", "l1")
 PATHS: tuple[str, ...] = ("fast", "portable")
 DEFAULT_LR: dict[str, float] = {"sgd": 0.003, "adam": 1e-3}
 EVAL_BATCH = 200
@@ -60,6 +63,7 @@ class TrainingConfig:
     weight_decay: float = 0.0
     rotation_weight: float = 1.0
     hold_weight: float = 0.3  # experiments/architecture: 0.3 ranked above 1 on validation
+    loss: str = "l2"  # one of LOSSES
     seed: int = 0
     progress: bool = True
     path: str = "fast"  # "fast" or "portable" (see module doc)
@@ -92,6 +96,8 @@ class TrainingConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"unknown loss {self.loss!r}; expected one of {', '.join(LOSSES)}")
         if not _is_int(self.seed):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if self.path not in PATHS:
@@ -155,18 +161,22 @@ class LossWeights:
         self.component[0] = float(config.rotation_weight)
         moving = labels[:, (0, 1, 3)].abs().amax(dim=1) >= HOLD_TOLERANCE
         self.frame = torch.where(moving, 1.0, float(config.hold_weight))
+        self.absolute = config.loss == "l1"
 
     def loss(self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
         """The batch's weighted loss (differentiable: the portable path backpropagates it)."""
         w = self.frame[idx].to(outputs.device)
         diff = outputs - labels
-        per_frame = (diff * diff * self.component.to(outputs.device)).sum(1)
+        error = diff.abs() if self.absolute else diff * diff
+        per_frame = (error * self.component.to(outputs.device)).sum(1)
         return (per_frame * w).sum() / w.sum().clamp_min(1e-12)
 
     def grad(self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
         """d loss / d outputs, for the fast path, which has no autograd."""
         w = self.frame[idx]
-        return (outputs - labels) * self.component * (2.0 * w / w.sum().clamp_min(1e-12))[:, None]
+        diff = outputs - labels
+        d_error = diff.sign() if self.absolute else 2.0 * diff
+        return d_error * self.component * (w / w.sum().clamp_min(1e-12))[:, None]
 
 
 def train(

@@ -46,7 +46,7 @@ import numpy as np
 
 from backend.sim import camera, limits
 from backend.sim.config import SceneConfig
-from backend.sim.outcome import is_enclosed
+from backend.sim.outcome import ENCLOSED, is_enclosed
 from backend.sim.shapes import get_shape
 from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
@@ -262,6 +262,10 @@ def approach_control(world: World, state: np.ndarray, plan: Approach) -> np.ndar
     rotation, extension, _, turntable = (float(v) for v in state)
     # control[2] stays 0: the gripper is not a simulated person's to correct (module doc).
     control = np.zeros(4)
+    # A clean grasp is held whatever table angle the plan meant to turn to: on a policy's
+    # roll-out the policy may have reached it another way, and undoing it would teach letting go.
+    if is_enclosed(goal, world.goal_radius, state) and world.outcome() == ENCLOSED:
+        return control
     d_turn = plan.turntable - turntable
     if abs(d_turn) > TURN_TOLERANCE:
         # Turn the table with the arm pulled back, so the turn does not drag clutter into the goal.

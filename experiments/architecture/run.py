@@ -63,6 +63,13 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"use_state": False, "channels": 16},
         {"hold_weight": 0.3},
     ),
+    # Third pass, from the winner of the first two: the loss (the simulated expert's moving
+    # labels are mostly saturated at a step bound; the squared error averages disagreeing ones).
+    "keypoint, 16 channels, hold weight 0.3, l1 loss": (
+        {"channels": 16},
+        {"hold_weight": 0.3, "loss": "l1"},
+    ),
+    "keypoint, 16 channels, l1 loss": ({"channels": 16}, {"loss": "l1"}),
     # The paper's net on the portable path: fixed 300 batches (its 37M parameters make epochs
     # unaffordable on 2 AVX2 cores); its fan-in-scaled Adam rate (experiments/learning).
     "paper": ({"network": "paper"}, {"iterations": 300, "lr": 6.25e-5}),

@@ -20,6 +20,7 @@ from backend.learning.dataset import LabelledDataset
 from backend.learning.policy import KeypointPolicy, PaperArchitecture, Policy, build_policy
 from backend.learning.training import (
     HOLD_TOLERANCE,
+    LossWeights,
     TrainingConfig,
     mean_loss,
     predict,
@@ -104,6 +105,7 @@ def _same_weights(a: Policy, b: Policy) -> bool:
         ({"rotation_weight": -1}, "rotation_weight"),
         ({"hold_weight": float("nan")}, "hold_weight"),
         ({"path": "gpu"}, "unknown training path 'gpu'"),
+        ({"loss": "huber"}, "unknown loss 'huber'; expected one of l2, l1"),
         ({"path": "reference"}, "expected one of fast, portable"),
     ],
 )
@@ -234,23 +236,37 @@ def test_the_weighted_loss_is_as_documented(network: str, request) -> None:
     make = keypoint_policy if network == "keypoint" else paper_policy
     tolerance = 1e-5 if network == "keypoint" else 0.03  # bf16 products on the fast path
     out = predict(make(), ds).astype(np.float64)
-    sq = (out - ds.controls) ** 2
-    for rotation_weight, hold_weight in ((1.0, 1.0), (3.0, 0.25), (0.0, 0.0), (1.0, 5.0)):
+    errors = {"l2": (out - ds.controls) ** 2, "l1": np.abs(out - ds.controls)}
+    settings = ((1.0, 1.0, "l2"), (3.0, 0.25, "l2"), (0.0, 0.0, "l2"), (1.0, 5.0, "l2"))
+    for rotation_weight, hold_weight, kind in (*settings, (3.0, 0.25, "l1")):
         cfg = TrainingConfig(
             iterations=1,
             batch_size=len(ds),  # one batch of every row: the first loss is the whole set's
             rotation_weight=rotation_weight,
             hold_weight=hold_weight,
+            loss=kind,
             progress=False,
         )
         (loss,) = train(make(), ds, cfg)  # the loss of a step is taken before its update
         w = np.where(hold, hold_weight, 1.0)
         a = np.array([rotation_weight, 1.0, 1.0, 1.0])
-        expected = float((w * (sq * a).sum(1)).sum() / w.sum())
-        assert loss == pytest.approx(expected, rel=tolerance), (rotation_weight, hold_weight)
+        expected = float((w * (errors[kind] * a).sum(1)).sum() / w.sum())
+        assert loss == pytest.approx(expected, rel=tolerance), (rotation_weight, hold_weight, kind)
     unweighted = TrainingConfig(iterations=1, batch_size=len(ds), hold_weight=1.0, progress=False)
     (loss,) = train(make(), ds, unweighted)
     assert loss == pytest.approx(mean_loss(make(), ds), rel=tolerance)
+
+
+@pytest.mark.parametrize("kind", ["l2", "l1"])
+def test_the_fast_paths_loss_gradient_is_the_losss_derivative(kind: str) -> None:
+    ds = _dataset_of(*_moving_and_hold())
+    labels = torch.from_numpy(ds.controls)
+    weights = LossWeights(labels, TrainingConfig(rotation_weight=3.0, loss=kind))
+    idx = np.arange(len(ds))
+    out = labels + 0.3 * torch.randn(labels.shape, generator=torch.Generator().manual_seed(0))
+    out.requires_grad_(True)
+    weights.loss(out, labels, idx).backward()
+    assert torch.allclose(weights.grad(out.detach(), labels, idx), out.grad, atol=1e-6)
 
 
 def _train_full_batch(ds: LabelledDataset, **weights) -> KeypointPolicy:

@@ -12,7 +12,13 @@ from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
 from backend.supervisors.base import Observation, Supervisor
 from backend.supervisors.registry import make_supervisor
-from backend.supervisors.sim_crowd import SimCrowdSupervisor, clutter_between_fingers
+from backend.supervisors.sim_crowd import (
+    Approach,
+    SimCrowdSupervisor,
+    approach_control,
+    clutter_between_fingers,
+    scene_key,
+)
 from backend.supervisors.sim_expert import SimExpertSupervisor
 from backend.supervisors.tiers import COST_PER_DEMO
 
@@ -118,3 +124,18 @@ def test_tiers_are_ordered_on_a_few_test_configurations(drive):
     )
     assert analytical < crowd < expert
     assert expert == ENCLOSED
+
+
+def test_holds_a_clean_grasp_whatever_table_angle_it_had_planned(drive, easy_scene):
+    # On a policy's roll-out the policy may reach a clean grasp at another table angle than the
+    # expert's plan; the label there is "hold", not "let go and turn" (which would teach the
+    # policy to undo its grasps under DAgger).
+    world, _ = drive(SimExpertSupervisor(seed=0, **QUICK), easy_scene, 60)
+    assert world.outcome() == ENCLOSED
+    elsewhere = Approach(turntable=float(world.state[3]) + 1.0, opening=float(world.state[2]))
+    assert np.all(approach_control(world, world.state, elsewhere) == 0.0)
+
+    expert = SimExpertSupervisor(seed=0, **QUICK)
+    expert._incumbent, expert._scene, expert._last_t = elsewhere, scene_key(world), world.t - 1
+    label = expert.control(Observation(world.state, render(world), world))
+    assert np.all(label == 0.0)
