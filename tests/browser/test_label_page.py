@@ -153,10 +153,10 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
     expected.labels[0] = page_label(page, 0)
     assert abs(expected.labels[0][0] - r0) > 2 * DEG
     shown = page.locator("#label-rot-value").inner_text()
-    assert (
-        shown
-        == f"{'+' if expected.labels[0][0] >= 0 else '−'}{abs(expected.labels[0][0]) / DEG:.1f}°"
-    )
+    r = expected.labels[0][0]
+    assert shown.startswith(f"{'+' if r >= 0 else '−'}{abs(r) / DEG:.1f}°")
+    # In words too: which way this turns the arm on screen.
+    assert shown.endswith("right" if r * rightward_sign(s0) > 0 else "left")
     screenshot(page, "label-dragged")
 
     # Keyboard for the rest: Enter moves on (carrying the correction over), arrows and WASD
@@ -200,7 +200,9 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
 
     page.get_by_role("button", name="Submit all labels").click()
     page.wait_for_selector("#done:not([hidden])")
-    assert f"Submitted {limits.T} labels for roll-out {rollout_id}" in page.inner_text("#done-text")
+    # Every frame shown is counted (mixed-in known-answer frames are not told apart).
+    done_text = page.inner_text("#done-text")
+    assert f"Submitted your labels for all {n} frames of roll-out {rollout_id}" in done_text
     screenshot(page, "label-submitted")
     assert page.evaluate("Object.keys(localStorage).filter(k => k.includes('label-draft'))") == []
 
@@ -229,7 +231,7 @@ def test_a_turntable_correction_goes_into_the_labels_turntable_component(page, s
     bound = float(limits.STEP_BOUNDS[3])
     slider = page.locator("#label-turn")
     assert float(slider.get_attribute("max")) == pytest.approx(math.degrees(bound))
-    assert page.get_by_label("Turntable correction").count() == 1
+    assert page.get_by_label("Table turn this step").count() == 1
 
     def ghost_mark_pixel(angle: float) -> list[int]:
         """The canvas pixel at the middle of the table mark turned to `angle` (rad)."""
@@ -267,8 +269,13 @@ def test_a_turntable_correction_goes_into_the_labels_turntable_component(page, s
         for key, times in plan.get(i, []):
             for _ in range(times):
                 page.keyboard.press(key)
-            if key == "0":
-                expected.labels[i] = [0.0, 0.0, 0.0]
+            if key == "0":  # the policy's own action again
+                pc, s = frames[i]["policy_control"], state_of(frames[i])
+                expected.labels[i] = [
+                    clamp(0, s[0], pc[0]),
+                    clamp(1, s[1], pc[1]),
+                    clamp(3, s[3], pc[3]),
+                ]
             else:
                 expected.key(i, key, times)
         assert page_label(page, i) == pytest.approx(expected.labels[i], abs=1e-9), f"frame {i + 1}"

@@ -40,7 +40,7 @@ def test_the_page_draws_the_arm_where_the_simulator_puts_it(page, server, data):
     # The pink ghost is painted where the corrected arm's fingers are (turned well away from the
     # arm as it is, so the two do not overlap).
     page.locator("#overlay").focus()
-    page.keyboard.press("0")
+    page.evaluate("window.ladder.overlay.setCorrection([0, 0, 0])")  # from the arm as it is
     for _ in range(3):
         page.keyboard.press("Shift+d")
     frame = page.evaluate("window.ladder.work.assignment.frames[0]")

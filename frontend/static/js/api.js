@@ -27,7 +27,9 @@ export function detailText(detail) {
   return JSON.stringify(detail);
 }
 
-// One JSON request. Returns {status, data}; data is null for 204. Throws ApiError for 4xx/5xx
+// One JSON request. Returns {status, data, serverTime}; data is null for 204; serverTime is the
+// server's clock when it answered (its Date header, ms since the epoch; NaN without one), so a
+// page can reckon time left without trusting this computer's clock. Throws ApiError for 4xx/5xx
 // unless the status is listed in `expect`.
 export async function api(method, path, body, { expect = [] } = {}) {
   const headers = { Accept: "application/json" };
@@ -45,13 +47,15 @@ export async function api(method, path, body, { expect = [] } = {}) {
   }
   if (response.status === 401) {
     // The session ended (signed out elsewhere, or expired): go to the sign-in page, then back here.
-    window.location.assign(`/login?next=${encodeURIComponent(location.pathname + location.search)}`);
+    window.location.assign(
+      `/login?notice=session-ended&next=${encodeURIComponent(location.pathname + location.search)}`,
+    );
     throw new ApiError(401, data && data.detail ? data.detail : "signed out");
   }
   if (!response.ok && !expect.includes(response.status)) {
     throw new ApiError(response.status, data && data.detail !== undefined ? data.detail : data);
   }
-  return { status: response.status, data };
+  return { status: response.status, data, serverTime: Date.parse(response.headers.get("date") || "") };
 }
 
 export function setMessage(element, text, kind = "") {

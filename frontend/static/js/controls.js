@@ -1,7 +1,9 @@
-// The correction controls beside the overlay: one labelled slider per degree of freedom (base
+// The action controls beside the overlay: one labelled slider per degree of freedom (base
 // rotation and turntable in degrees, arm extension in millimetres) kept in step with the overlay,
-// and the keyboard: arrows or WASD nudge the arm, Q/E turn the table, Shift for larger steps.
-// A correction is [rotation, extension, turntable]; the gripper stays the policy's own.
+// and the keyboard: arrows or WASD nudge the arm, Q/E turn the table, Shift for larger steps, 0
+// back to the policy's own action. What they hold is the whole action of this step (the label),
+// [rotation, extension, turntable], not a difference from the policy's; the gripper stays the
+// policy's own.
 
 const DEG = Math.PI / 180;
 export const KEY_STEP = { rotation: 1 * DEG, extension: 0.001, turntable: 1 * DEG }; // one key press
@@ -20,6 +22,13 @@ export function formatExtension(m) {
 // The turntable's angle is counter-clockwise positive, and so it turns on screen.
 export function formatTurntable(rad) {
   return formatRotation(rad);
+}
+
+// Which way a rotation moves the palm on screen, in words (sign: +1 if a larger rotation moves
+// it right, as ArmOverlay.rightwardRotationSign).
+export function rotationDirection(rad, sign) {
+  if (Math.abs(rad) < 0.05 * DEG) return "";
+  return rad * sign > 0 ? " right" : " left";
 }
 
 export class CorrectionControls {
@@ -61,15 +70,21 @@ export class CorrectionControls {
 
   // Show a correction (already clamped by the overlay) on the sliders and their outputs.
   update([dr, de, dt]) {
+    // The rotation slider's thumb goes the way the arm goes on screen: where a larger rotation
+    // turns the arm left (counter-clockwise, as the arm enters from below), the slider runs
+    // right to left, so its right end is the arm's rightmost reach.
+    const sign = this.overlay.state ? this.overlay.rightwardRotationSign() : 1;
+    this.rot.style.direction = sign > 0 ? "ltr" : "rtl";
+    const rotText = `${formatRotation(dr)}${rotationDirection(dr, sign)}`;
     this.rot.value = String(dr / DEG);
     this.ext.value = String(de * 1000);
     this.turn.value = String(dt / DEG);
-    this.rotOut.textContent = formatRotation(dr);
+    this.rotOut.textContent = rotText;
     this.extOut.textContent = formatExtension(de);
     this.turnOut.textContent = formatTurntable(dt);
-    this.rot.setAttribute("aria-valuetext", `base rotation correction ${formatRotation(dr)}`);
-    this.ext.setAttribute("aria-valuetext", `arm extension correction ${formatExtension(de)}`);
-    this.turn.setAttribute("aria-valuetext", `turntable correction ${formatTurntable(dt)}`);
+    this.rot.setAttribute("aria-valuetext", `base rotation this step ${rotText}`);
+    this.ext.setAttribute("aria-valuetext", `arm extension this step ${formatExtension(de)}`);
+    this.turn.setAttribute("aria-valuetext", `table turn this step ${formatTurntable(dt)}`);
   }
 
   setEnabled(on) {
@@ -93,7 +108,8 @@ export class CorrectionControls {
     // Q turns the table counter-clockwise, E clockwise (as they sit left and right of W).
     else if (key === "q") next = [dr, de, dt + KEY_STEP.turntable * f];
     else if (key === "e") next = [dr, de, dt - KEY_STEP.turntable * f];
-    else if (key === "0") next = [0, 0, 0];
+    // 0: the policy's own action again (not [0, 0, 0], which would stop the arm).
+    else if (key === "0") next = o.policyAction();
     if (!next) return false;
     this.update(o.setCorrection(next, "key"));
     return true;

@@ -1,8 +1,10 @@
 // The labelling page: lease a roll-out, correct every frame, submit once. The draft (the
 // assignment and every correction so far) lives in localStorage, so a reload or a closed tab loses
-// nothing; the lease is renewed while the page is open.
+// nothing; tabs of one browser share it (each write carries a revision, and a tab never writes over
+// a newer one); the lease is renewed while the page is open, and its time left is reckoned from
+// the server's clock, never this computer's.
 
-import { api, ApiError, detailText, formatTime, setMessage } from "./api.js";
+import { api, ApiError, detailText, setMessage } from "./api.js";
 import { CorrectionControls, keyBelongsToFocus } from "./controls.js";
 import { ArmOverlay } from "./overlay.js";
 
@@ -12,6 +14,8 @@ const POLL_MS = Number(app.dataset.pollMs) || 10000;
 const RENEW_MS = Number(app.dataset.renewMs) || 60000;
 const USER = document.body.dataset.username || "anonymous";
 const DRAFT_KEY = `ladder.label-draft.v1.${USER}`;
+// Why the last draft was closed (submitted, expired), for the other tabs that still show it.
+const CLOSED_KEY = `ladder.label-closed.v1.${USER}`;
 
 const ui = {
   status: $("status"),
@@ -32,9 +36,15 @@ const ui = {
 let world = null;
 let overlay = null;
 let controls = null;
-// The work in hand: {assignment, labels: [[dRot, dExt, dTurn] | null], done: [bool], index}.
+// The work in hand: {assignment, labels: [[dRot, dExt, dTurn] | null], done: [bool], index, rev}.
 // (A draft saved before the turntable correction has [dRot, dExt]: the turn is the policy's.)
+// rev counts the draft's writes, so a tab can tell that another tab wrote after it last read.
 let work = null;
+// When the reservation ends, on performance.now()'s monotonic clock: learnt from the server's
+// answers (expires_at against the server's own Date), null until the server has said.
+let leaseDeadline = null;
+let renewalsOver = false;
+let lastExpiryCheck = -Infinity;
 let images = [];
 let pollTimer = null;
 let renewTimer = null;
@@ -47,32 +57,115 @@ function show(section) {
 
 // --- draft ------------------------------------------------------------------------------------
 
-function saveDraft() {
-  if (!work) return;
+function validDraft(draft) {
+  return Boolean(
+    draft && draft.assignment && Array.isArray(draft.labels) && Array.isArray(draft.done) &&
+      draft.labels.length === draft.assignment.frames.length,
+  );
+}
+
+function readJson(key) {
   try {
-    localStorage.setItem(DRAFT_KEY, JSON.stringify({ ...work, savedAt: new Date().toISOString() }));
+    const raw = localStorage.getItem(key);
+    return raw ? JSON.parse(raw) : null;
+  } catch (err) {
+    return null;
+  }
+}
+
+// Write the draft, unless another tab has written a newer one since this tab read it: then take
+// that one instead (its labels were given later than this tab's view of them). Returns whether
+// this tab's draft was written.
+function saveDraft() {
+  if (!work) return false;
+  const stored = readJson(DRAFT_KEY);
+  if (validDraft(stored)) {
+    if (stored.assignment.assignment_id !== work.assignment.assignment_id || (stored.rev || 0) !== (work.rev || 0)) {
+      adoptDraft(stored);
+      return false;
+    }
+  } else if (work.rev) {
+    const closed = readJson(CLOSED_KEY);
+    if (closed && closed.assignment_id === work.assignment.assignment_id) {
+      closedElsewhere(closed);
+      return false;
+    }
+  }
+  const rev = (work.rev || 0) + 1;
+  try {
+    localStorage.setItem(DRAFT_KEY, JSON.stringify({ ...work, rev, savedAt: new Date().toISOString() }));
+    work.rev = rev; // only once written: a failed write must not look newer than what is stored
     ui.draftNote.textContent = `Draft saved in this browser at ${new Date().toLocaleTimeString()}.`;
   } catch (err) {
     ui.draftNote.textContent = `Could not save a draft in this browser (${err.message}).`;
   }
+  return true;
 }
 
 function loadDraft() {
-  try {
-    const raw = localStorage.getItem(DRAFT_KEY);
-    const draft = raw ? JSON.parse(raw) : null;
-    if (draft && draft.assignment && Array.isArray(draft.labels) && draft.labels.length === draft.assignment.frames.length) {
-      return draft;
-    }
-  } catch (err) {
-    console.warn("discarding an unreadable draft", err);
+  const draft = readJson(DRAFT_KEY);
+  if (validDraft(draft)) return draft;
+  if (localStorage.getItem(DRAFT_KEY) !== null) {
+    console.warn("discarding an unreadable draft");
+    localStorage.removeItem(DRAFT_KEY);
   }
-  localStorage.removeItem(DRAFT_KEY);
   return null;
 }
 
-function dropDraft() {
+// The draft is finished with (submitted, or the server said it expired): tell the other tabs why,
+// then remove it.
+function dropDraft(reason, text) {
+  try {
+    localStorage.setItem(CLOSED_KEY, JSON.stringify({ assignment_id: work && work.assignment.assignment_id, reason, text }));
+  } catch (err) {
+    // Nothing to tell other tabs with; they find the draft gone.
+  }
   localStorage.removeItem(DRAFT_KEY);
+}
+
+// --- other tabs -----------------------------------------------------------------------------------
+
+// Another tab of this browser wrote the draft: show its labels here (this tab's own frame stays
+// on screen), and say so, rather than let a later key press here write over them.
+function adoptDraft(stored) {
+  const same = work && stored.assignment.assignment_id === work.assignment.assignment_id;
+  if (!same) {
+    start(stored, true, { save: false });
+    setMessage(ui.status, `Another tab of this browser took roll-out ${stored.assignment.rollout_id}; this tab shows it too.`, "warn");
+    return;
+  }
+  const index = Math.min(work.index || 0, stored.labels.length - 1);
+  work = { ...stored, index };
+  showFrame(index, { save: false });
+  setMessage(ui.status, "Labels were changed in another tab of this browser; this tab now shows them.", "warn");
+}
+
+function closedElsewhere(closed) {
+  if (!work || closed.assignment_id !== work.assignment.assignment_id) return;
+  const a = work.assignment;
+  stopLeaseTimers();
+  work = null;
+  if (closed.reason === "expired") {
+    $("expired-text").textContent = closed.text;
+    show(ui.expired);
+  } else {
+    $("done-text").textContent = `Another tab of this browser submitted roll-out ${a.rollout_id}. ${closed.text || ""}`.trim();
+    show(ui.done);
+  }
+  setMessage(ui.status, "");
+}
+
+function onStorage(e) {
+  if (e.key !== DRAFT_KEY) return;
+  const stored = readJson(DRAFT_KEY);
+  if (validDraft(stored)) {
+    if (!work || stored.assignment.assignment_id !== work.assignment.assignment_id || (stored.rev || 0) !== (work.rev || 0)) {
+      adoptDraft(stored);
+    }
+  } else if (work && e.newValue === null) {
+    const closed = readJson(CLOSED_KEY);
+    if (closed) closedElsewhere(closed);
+  }
 }
 
 // --- getting work -------------------------------------------------------------------------------
@@ -80,7 +173,7 @@ function dropDraft() {
 async function requestWork() {
   clearTimeout(pollTimer);
   try {
-    const { status, data } = await api("POST", "/assignments", undefined, { expect: [204] });
+    const { status, data, serverTime } = await api("POST", "/assignments", undefined, { expect: [204] });
     if (status === 204) {
       show(ui.noWork);
       setMessage(ui.status, "");
@@ -88,7 +181,8 @@ async function requestWork() {
       pollTimer = setTimeout(requestWork, POLL_MS);
       return;
     }
-    start({ assignment: data, labels: data.frames.map(() => null), done: data.frames.map(() => false), index: 0 }, false);
+    learnDeadline(data.expires_at, serverTime);
+    start({ assignment: data, labels: data.frames.map(() => null), done: data.frames.map(() => false), index: 0, rev: 0 }, false);
   } catch (err) {
     // A network hiccup or a server error: say so, and keep trying.
     setMessage(ui.status, `Could not get work: ${err.message}. Trying again shortly.`, "error");
@@ -96,8 +190,10 @@ async function requestWork() {
   }
 }
 
-function start(state, resumed) {
+function start(state, resumed, { save = true } = {}) {
+  const sameLease = work && work.assignment.assignment_id === state.assignment.assignment_id;
   work = state;
+  if (!sameLease && resumed) leaseDeadline = null; // until the server says again
   const frames = work.assignment.frames;
   images = frames.map((f) => {
     const img = new Image();
@@ -117,8 +213,7 @@ function start(state, resumed) {
       : `Roll-out ${work.assignment.rollout_id} of run ${work.assignment.run_id}: ${frames.length} frames.`,
     resumed ? "ok" : "",
   );
-  showFrame(Math.min(work.index || 0, frames.length - 1));
-  saveDraft();
+  showFrame(Math.min(work.index || 0, frames.length - 1), { save });
   startLeaseTimers();
   ui.canvas.focus();
 }
@@ -138,7 +233,7 @@ function startingCorrection(i) {
   return policyCorrection(work.assignment.frames[i]);
 }
 
-function showFrame(i) {
+function showFrame(i, { save = true } = {}) {
   const frames = work.assignment.frames;
   work.index = i;
   const frame = frames[i];
@@ -156,7 +251,13 @@ function showFrame(i) {
   ui.scrub.setAttribute("aria-valuetext", `frame ${i + 1} of ${frames.length}`);
   $("prev").disabled = i === 0;
   updateProgress();
-  saveDraft();
+  if (save) saveDraft();
+}
+
+// What the status line said about the roll-out as it was (resumed with k labelled, an earlier
+// warning) is stale once the person moves on: the counter and the progress bar say what is true.
+function clearNotice() {
+  setMessage(ui.status, "");
 }
 
 function updateProgress() {
@@ -172,6 +273,7 @@ function updateProgress() {
 function next() {
   if (!work) return;
   const n = work.assignment.frames.length;
+  clearNotice();
   work.labels[work.index] = [...overlay.correction];
   work.done[work.index] = true;
   if (work.index < n - 1) {
@@ -190,64 +292,108 @@ function next() {
 }
 
 function previous() {
-  if (work && work.index > 0) showFrame(work.index - 1);
+  if (!work || work.index === 0) return;
+  clearNotice();
+  showFrame(work.index - 1);
 }
 
 // --- lease --------------------------------------------------------------------------------------
 
-function startLeaseTimers() {
+// The server's answer carried expires_at and the server's own time: the time left is their
+// difference, counted down on the monotonic clock (this computer's clock may be hours off).
+function learnDeadline(expiresAt, serverTime) {
+  const end = Date.parse(expiresAt);
+  if (Number.isFinite(end) && Number.isFinite(serverTime)) leaseDeadline = performance.now() + (end - serverTime);
+}
+
+function leaseLeftMs() {
+  return leaseDeadline === null ? null : leaseDeadline - performance.now();
+}
+
+function formatLeft(ms) {
+  const s = Math.max(0, Math.round(ms / 1000));
+  return s >= 120 ? `${Math.round(s / 60)} min` : `${s} s`;
+}
+
+function stopLeaseTimers() {
   clearInterval(renewTimer);
   clearInterval(expiryTimer);
+}
+
+function startLeaseTimers() {
+  stopLeaseTimers();
+  renewalsOver = false;
   showLease();
   renewLease();
   renewTimer = setInterval(renewLease, RENEW_MS);
-  expiryTimer = setInterval(() => {
-    if (work && Date.now() > new Date(work.assignment.expires_at).getTime()) leaseExpired();
-  }, 1000);
+  expiryTimer = setInterval(expiryTick, 1000);
+}
+
+// Once a second: the time left, and at its end a question to the server, which alone decides
+// whether the reservation has expired (the draft is never dropped on this page's own reckoning).
+function expiryTick() {
+  if (!work) return;
+  showLease();
+  const left = leaseLeftMs();
+  if (left !== null && left <= 0 && performance.now() - lastExpiryCheck > 5000) {
+    lastExpiryCheck = performance.now();
+    renewLease();
+  }
 }
 
 function showLease() {
-  ui.lease.textContent = `Reserved for you until ${formatTime(work.assignment.expires_at)}; renewed while this page is open.`;
+  const left = leaseLeftMs();
+  ui.lease.className = "lease";
+  if (left === null) {
+    ui.lease.textContent = "Checking your reservation with the server…";
+  } else if (renewalsOver) {
+    ui.lease.textContent = `This roll-out cannot be reserved any longer: submit within ${formatLeft(left)}.`;
+    ui.lease.className = "lease message warn";
+  } else if (left > 0) {
+    ui.lease.textContent = `Reserved for you for another ${formatLeft(left)}; renewed while this page is open.`;
+  } else {
+    ui.lease.textContent = "Your reservation's time is up by the server's clock; checking with the server. Your draft is kept.";
+  }
 }
 
 async function renewLease() {
   if (!work) return;
+  const id = work.assignment.assignment_id;
   try {
-    const { status, data } = await api("POST", `/assignments/${encodeURIComponent(work.assignment.assignment_id)}/renew`, undefined, {
+    const { status, data, serverTime } = await api("POST", `/assignments/${encodeURIComponent(id)}/renew`, undefined, {
       expect: [404, 409],
     });
+    if (!work || work.assignment.assignment_id !== id) return;
     if (status === 200) {
       work.assignment.expires_at = data.expires_at;
+      learnDeadline(data.expires_at, serverTime);
       showLease();
-      saveDraft();
     } else if (status === 409 && /longest a lease is renewed/.test(detailText(data && data.detail))) {
       // Held as long as a roll-out may be: no more renewals, but the time left is still usable.
       clearInterval(renewTimer);
-      ui.lease.textContent = `This roll-out cannot be reserved any longer: submit before ${formatTime(work.assignment.expires_at)}.`;
-      ui.lease.className = "lease message warn";
+      renewalsOver = true;
+      showLease();
     } else {
-      leaseExpired(true);
+      leaseExpired();
     }
   } catch (err) {
     // Offline for a moment: the draft is safe; the next renewal tries again.
-    ui.lease.textContent = `Could not renew the reservation (${err.message}); retrying.`;
+    ui.lease.textContent = `Could not reach the server to renew the reservation (${err.message}); retrying. Your draft is kept.`;
   }
 }
 
-function leaseExpired(fromServer = false) {
+// The server said this reservation is over (a refused renewal or submit).
+function leaseExpired() {
   if (!work) return;
   const a = work.assignment;
-  clearInterval(renewTimer);
-  clearInterval(expiryTimer);
+  stopLeaseTimers();
   overlay.enabled = false;
   controls.setEnabled(false);
-  // `fromServer`: the server refused a renewal or the submit (its clock decides); otherwise the
-  // page's own timer saw the reservation's end pass.
-  const when = fromServer ? "" : ` at ${formatTime(a.expires_at)}`;
-  $("expired-text").textContent =
-    `Your reservation of roll-out ${a.rollout_id} expired${when}, so its labels can no longer be submitted. ` +
+  const text =
+    `Your reservation of roll-out ${a.rollout_id} expired, so its labels can no longer be submitted. ` +
     "The roll-out has gone back to the queue; take a new one to go on labelling.";
-  dropDraft();
+  $("expired-text").textContent = text;
+  dropDraft("expired", text);
   work = null;
   setMessage(ui.status, "");
   show(ui.expired);
@@ -278,7 +424,7 @@ async function submit() {
       const detail = detailText(data && data.detail);
       // Expired: say so plainly. Anything else (another tab submitted different labels first)
       // is the server's own words.
-      if (/expired/.test(detail)) leaseExpired(true);
+      if (/expired/.test(detail)) leaseExpired();
       else setMessage(ui.status, `The server refused these labels: ${detail}`, "error");
       return;
     }
@@ -286,12 +432,14 @@ async function submit() {
       setMessage(ui.status, `The server refused these labels: ${detailText(data && data.detail)}`, "error");
       return;
     }
-    clearInterval(renewTimer);
-    clearInterval(expiryTimer);
-    dropDraft();
+    stopLeaseTimers();
     const a = work.assignment;
+    // Every frame shown was labelled; data.labels counts only those stored as labels (frames
+    // mixed in to measure quality are not), so the person is told the frames they labelled.
+    const text = `Submitted your labels for all ${frames.length} frames of roll-out ${a.rollout_id} (cost ${Number(data.cost).toFixed(3)}).`;
+    dropDraft("submitted", text);
     work = null;
-    $("done-text").textContent = `Submitted ${data.labels} labels for roll-out ${a.rollout_id} (cost ${Number(data.cost).toFixed(3)}).`;
+    $("done-text").textContent = text;
     setMessage(ui.status, "Labels submitted.", "ok");
     show(ui.done);
     $("next-rollout").focus();
@@ -334,21 +482,23 @@ async function main() {
   controls = new CorrectionControls($("controls"), overlay, world);
   $("next").addEventListener("click", next);
   $("prev").addEventListener("click", previous);
-  ui.scrub.addEventListener("input", () => work && showFrame(Number(ui.scrub.value)));
+  ui.scrub.addEventListener("input", () => {
+    if (!work) return;
+    clearNotice();
+    showFrame(Number(ui.scrub.value));
+  });
   ui.submit.addEventListener("click", submit);
   $("new-work").addEventListener("click", requestWork);
   $("next-rollout").addEventListener("click", requestWork);
   document.addEventListener("keydown", onKey);
+  window.addEventListener("storage", onStorage);
   window.ladder = { overlay, world, get work() { return work; } };
 
+  // A draft is resumed whatever this computer's clock says: the first renewal asks the server
+  // whether its reservation still holds.
   const draft = loadDraft();
   if (draft) {
-    if (Date.now() < new Date(draft.assignment.expires_at).getTime()) {
-      start(draft, true);
-      return;
-    }
-    work = draft;
-    leaseExpired();
+    start(draft, true);
     return;
   }
   await requestWork();

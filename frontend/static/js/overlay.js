@@ -53,7 +53,7 @@ export class ArmOverlay {
     this.state = state;
     this.policyControl = policyControl || [0, 0, 0, 0];
     this.expert = expert;
-    this.correction = this.clamped(correction || [0, 0, this.policyControl[TURN]]);
+    this.correction = this.clamped(correction || this.policyAction());
     if (image && !image.complete) image.addEventListener("load", () => this.draw(), { once: true });
     this.draw();
   }
@@ -68,6 +68,12 @@ export class ArmOverlay {
       this.geom.clamp(EXT, this.state.extension, de),
       this.geom.clamp(TURN, this.state.turntable, dt),
     ];
+  }
+
+  // The policy's own action for this frame as a correction: [rotation, extension, turntable].
+  policyAction() {
+    const pc = this.policyControl;
+    return [pc[ROT], pc[EXT], pc[TURN]];
   }
 
   setCorrection(correction, source = "api") {
