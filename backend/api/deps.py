@@ -9,8 +9,6 @@
 from __future__ import annotations
 
 import functools
-import threading
-import time
 from collections.abc import Callable
 from typing import Annotated
 
@@ -24,6 +22,7 @@ from backend.api.security import (
     SAFE_METHODS,
     SESSION_COOKIE,
     Principal,
+    TokenSubject,
     check_csrf,
     decode_access_token,
     unauthorized,
@@ -60,52 +59,65 @@ SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 FrameStoreDep = Annotated[FrameStore, Depends(get_frame_store)]
 
 
-class PeopleCache:
-    """id -> Principal for a few seconds, so a burst of requests (frames) costs one lookup.
+# One indexed lookup per request: the account, and whether this token was signed out. Not
+# cached, so a sign-out, a disable or a password change acts from the next request on, in every
+# server process.
+_TOKEN_SQL = (
+    "SELECT p.id, p.username, p.role, p.disabled, p.tokens_valid_after,"
+    " EXISTS (SELECT 1 FROM revoked_tokens r WHERE r.token_hash = ?)"
+    " FROM people p WHERE p.id = ?"
+)
 
-    Accounts are never deleted and roles never change through the API, so the only staleness
-    is bounded by the TTL.
+
+def token_principal(connection: Connection, subject: TokenSubject) -> Principal:
+    """The signed-in person of a verified token, if the token still counts: HTTP 401 for an
+    account that is gone or disabled, a signed-out token, or one issued before the account's
+    password changed."""
+    row = run_sql(connection, _TOKEN_SQL, (subject.token_hash, int(subject))).fetchone()
+    if row is None:
+        raise unauthorized("this account no longer exists")
+    person_id, username, role, disabled, valid_after, revoked = row
+    if disabled:
+        raise unauthorized("this account is disabled")
+    if revoked:
+        raise unauthorized("signed out; sign in again")
+    if subject.issued_at < valid_after:
+        raise unauthorized("token revoked (password changed or account disabled); sign in again")
+    return Principal(person_id, username, role)
+
+
+class PeopleCache:
+    """person id -> Principal for the pages (backend.api.pages.page_user).
+
+    Named for the cache it was; it caches nothing now, so that revoking acts at once. Given a
+    TokenSubject (what security.decode_access_token returns) it checks the token as API
+    requests do; None for anything that does not sign in.
     """
 
-    def __init__(self, ttl_s: float = 10.0, max_size: int = 10_000):
-        self.ttl_s = ttl_s
-        self.max_size = max_size
-        self._entries: dict[int, tuple[float, Principal]] = {}
-        self._lock = threading.Lock()
-
     def peek(self, person_id: int) -> Principal | None:
-        """The cached principal if fresh, without touching the database."""
-        hit = self._entries.get(person_id)
-        return hit[1] if hit is not None and hit[0] > time.monotonic() else None
+        return None
 
     def get(self, db: Database, person_id: int) -> Principal | None:
-        """The principal (None: no such account), from the cache or the database."""
-        hit = self.peek(person_id)
-        if hit is not None:
-            return hit
         with db.connection(write=False) as connection:
             return self.load(connection, person_id)
 
     def load(self, connection: Connection, person_id: int) -> Principal | None:
-        """Read the account and cache it."""
-        now = time.monotonic()
-        row = run_sql(
-            connection, "SELECT id, username, role FROM people WHERE id = ?", (person_id,)
-        ).fetchone()
-        if row is None:
+        subject = (
+            person_id
+            if isinstance(person_id, TokenSubject)
+            else TokenSubject(person_id, float("inf"), 0.0, "")
+        )
+        try:
+            return token_principal(connection, subject)
+        except HTTPException:
             return None
-        principal = Principal(*row)
-        with self._lock:
-            if len(self._entries) >= self.max_size:
-                self._entries.clear()
-            self._entries[person_id] = (now + self.ttl_s, principal)
-        return principal
 
 
 async def get_current_user(
     request: Request, token: Annotated[str | None, Depends(oauth2_scheme)]
 ) -> Principal:
-    """The signed-in person: by bearer token, else by session cookie (+ CSRF check). 401 if none."""
+    """The signed-in person: by bearer token, else by session cookie (+ CSRF check). 401 if
+    none, or if the token was revoked (token_principal)."""
     # The app's state read directly rather than as dependencies: every request solves this one.
     db: Database = request.app.state.db
     settings: Settings = request.app.state.settings
@@ -115,15 +127,11 @@ async def get_current_user(
         if not token:
             raise unauthorized()
         via_cookie = True
-    person_id = decode_access_token(settings, token)
+    subject = decode_access_token(settings, token)
     if via_cookie and request.method not in SAFE_METHODS:
         check_csrf(settings, request, request.headers.get(CSRF_HEADER))
-    cache: PeopleCache = request.app.state.people_cache
-    principal = cache.peek(person_id)
-    if principal is None:
-        principal = await read_transaction(db, functools.partial(cache.load, person_id=person_id))
-    if principal is None:
-        raise unauthorized("this account no longer exists")
+    principal = await read_transaction(db, functools.partial(token_principal, subject=subject))
+    request.state.token_subject = subject  # for POST /auth/logout
     if via_cookie:
         principal = Principal(principal.id, principal.username, principal.role, via_cookie=True)
     return principal

@@ -7,7 +7,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, model_validator
 
 from backend.db.models import ROLES
 from backend.db.people import MAX_PASSWORD_LENGTH, MIN_PASSWORD_LENGTH, USERNAME_PATTERN
@@ -44,12 +44,38 @@ class UserOut(BaseModel):
     )
 
 
+class AccountOut(UserOut):
+    """An account as admins see it (GET/PATCH /users)."""
+
+    disabled: bool = Field(description="a disabled account cannot sign in; its tokens are refused")
+
+
 class UserCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     username: str = Field(pattern=USERNAME_PATTERN, max_length=64)
     password: str = Field(min_length=MIN_PASSWORD_LENGTH, max_length=MAX_PASSWORD_LENGTH)
     role: RoleName
+
+
+class UserPatch(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    disabled: bool | None = Field(
+        default=None, strict=True, description="true: tokens refused, no sign-in"
+    )
+    password: str | None = Field(
+        default=None,
+        min_length=MIN_PASSWORD_LENGTH,
+        max_length=MAX_PASSWORD_LENGTH,
+        description="a new password; the account's existing tokens stop working",
+    )
+
+    @model_validator(mode="after")
+    def _something(self) -> UserPatch:
+        if self.disabled is None and self.password is None:
+            raise ValueError("give disabled and/or password")
+        return self
 
 
 class TierSettingOut(BaseModel):

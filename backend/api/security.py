@@ -60,25 +60,51 @@ def create_access_token(settings: Settings, person_id: int, username: str, role:
         "sub": str(person_id),
         "name": username,
         "role": role,
-        "iat": int(now.timestamp()),
+        # To the microsecond: a token issued just after a password change must outlive it
+        # (people.tokens_valid_after), one from just before must not.
+        "iat": now.timestamp(),
         "exp": int((now + timedelta(minutes=settings.access_token_minutes)).timestamp()),
     }
     return jwt.encode(claims, settings.secret, algorithm=ALGORITHM)
 
 
-# Tokens already verified: token -> (person id, expiry). A token string is its own signature, so
-# a hit needs only the expiry check; this saves an HMAC and a JSON parse on every request.
-_verified: dict[tuple[str, str], tuple[int, float]] = {}
+class TokenSubject(int):
+    """The person id of a verified token (an int), with what revocation checks need: when it
+    was issued, when it expires, and its digest (the key of a signed-out token)."""
+
+    issued_at: float
+    expires_at: float
+    token_hash: str
+
+    def __new__(cls, person_id: int, issued_at: float, expires_at: float, token_hash: str):
+        subject = super().__new__(cls, person_id)
+        subject.issued_at = issued_at
+        subject.expires_at = expires_at
+        subject.token_hash = token_hash
+        return subject
+
+
+def token_digest(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+# Tokens already verified: token -> subject. A token string is its own signature, so a hit
+# needs only the expiry check; this saves an HMAC and a JSON parse on every request. (Whether
+# the token was revoked since is asked of the database on every request: deps.)
+_verified: dict[tuple[str, str], TokenSubject] = {}
 _VERIFIED_MAX = 10_000
 
 
-def decode_access_token(settings: Settings, token: str) -> int:
-    """The person id in a valid, unexpired token; HTTP 401 otherwise."""
+def decode_access_token(settings: Settings, token: str) -> TokenSubject:
+    """The person id in a valid, unexpired token (a TokenSubject); HTTP 401 otherwise.
+
+    Signature and expiry only: revocation (sign-out, password change, disabled account) is
+    deps.check_token_current's, on every request."""
     key = (settings.secret, token)  # per secret: two apps in one process never share verdicts
     hit = _verified.get(key)
     if hit is not None:
-        if hit[1] > time.time():
-            return hit[0]
+        if hit.expires_at > time.time():
+            return hit
         _verified.pop(key, None)
     try:
         claims = jwt.decode(
@@ -87,13 +113,19 @@ def decode_access_token(settings: Settings, token: str) -> int:
         person_id = int(claims["sub"])
         if not 1 <= person_id <= MAX_ID:  # ids are 32-bit: a bigger one cannot name anyone
             raise ValueError("subject out of range")
+        issued_at = claims.get("iat", 0.0)
+        if isinstance(issued_at, bool) or not isinstance(issued_at, int | float):
+            raise ValueError("iat is not a number")
+        subject = TokenSubject(
+            person_id, float(issued_at), float(claims["exp"]), token_digest(token)
+        )
         if len(_verified) >= _VERIFIED_MAX:
             _verified.clear()
-        _verified[key] = (person_id, float(claims["exp"]))
-        return person_id
+        _verified[key] = subject
+        return subject
     except jwt.ExpiredSignatureError:
         raise unauthorized("token expired; sign in again") from None
-    except (jwt.InvalidTokenError, ValueError, TypeError):
+    except (jwt.InvalidTokenError, ValueError, TypeError, OverflowError):
         raise unauthorized("invalid token") from None
 
 

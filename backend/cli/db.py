@@ -1,4 +1,5 @@
-"""Operator commands: `ladder migrate`, `ladder users create|list`, `ladder serve`.
+"""Operator commands: `ladder migrate`, `ladder users create|list|disable|enable|passwd`,
+`ladder serve`.
 
 All read the settings from the environment (LADDER_DATA_DIR, DATABASE_URL, ...).
 """
@@ -26,6 +27,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     create.set_defaults(func=cmd_users_create)
     listing = users_sub.add_parser("list", help="list the accounts")
     listing.set_defaults(func=cmd_users_list)
+    for action, help_text in (
+        ("disable", "disable an account: its tokens are refused at once, it cannot sign in"),
+        ("enable", "enable a disabled account again (it signs in anew)"),
+    ):
+        parser = users_sub.add_parser(action, help=help_text)
+        parser.add_argument("username", help="the account's name, in any case")
+        parser.set_defaults(func=cmd_users_set_disabled, disabled=action == "disable")
+    passwd = users_sub.add_parser(
+        "passwd", help="set an account's password; its existing tokens stop working"
+    )
+    passwd.add_argument("username", help="the account's name, in any case")
+    passwd.add_argument(
+        "--password", help="the new password (default: asked for, or read from a pipe)"
+    )
+    passwd.set_defaults(func=cmd_users_passwd)
 
     serve = subparsers.add_parser("serve", help="run the web server (API and pages)")
     serve.add_argument("--host", default="127.0.0.1")
@@ -76,9 +92,62 @@ def cmd_users_list(args: argparse.Namespace) -> int:
     try:
         with db.session(write=False) as session:
             for person in list_people(session):
-                print(f"{person.username}\t{person.role}\t{person.created_at:%Y-%m-%d %H:%M}")
+                state = "disabled" if person.disabled else "enabled"
+                print(
+                    f"{person.username}\t{person.role}\t{state}\t{person.created_at:%Y-%m-%d %H:%M}"
+                )
     finally:
         db.dispose()
+    return 0
+
+
+def _change_person(username: str, change) -> str:
+    """Apply `change(session, person, settings)` to one account; one line saying what happened.
+    ValueError (one line, status 2) for an unknown name or a refused change."""
+    from backend.db.errors import Conflict, NotFound
+    from backend.db.people import require_person
+
+    settings, db = open_database()
+    try:
+        with db.session() as session:
+            person = require_person(session, username)
+            change(session, person, settings)
+            return person.username
+    except (Conflict, NotFound) as exc:
+        raise ValueError(str(exc)) from None
+    finally:
+        db.dispose()
+
+
+def cmd_users_set_disabled(args: argparse.Namespace) -> int:
+    from backend.db.people import set_disabled
+
+    name = _change_person(
+        args.username, lambda session, person, _s: set_disabled(session, person, args.disabled)
+    )
+    print(f"{'disabled' if args.disabled else 'enabled'} {name!r}")
+    return 0
+
+
+def cmd_users_passwd(args: argparse.Namespace) -> int:
+    import getpass
+    import sys
+
+    from backend.db.people import set_password
+
+    password = args.password
+    if password is None:
+        if sys.stdin.isatty():
+            password = getpass.getpass(f"new password for {args.username}: ")
+            if getpass.getpass("again: ") != password:
+                raise ValueError("the two passwords differ")
+        else:
+            password = sys.stdin.readline().rstrip("\n")
+    name = _change_person(
+        args.username,
+        lambda session, person, settings: set_password(session, person, password, settings),
+    )
+    print(f"password of {name!r} set; its existing tokens are refused")
     return 0
 
 

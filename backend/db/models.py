@@ -17,6 +17,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     CheckConstraint,
     Float,
     ForeignKey,
@@ -25,6 +26,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    func,
     text,
 )
 from sqlalchemy.orm import Mapped, mapped_column, relationship
@@ -61,12 +63,31 @@ def _in(column: str, values: tuple[str, ...]) -> str:
 
 class Person(Base):
     __tablename__ = "people"
-    __table_args__ = (CheckConstraint(_in("role", ROLES), name="role"),)
+    __table_args__ = (
+        CheckConstraint(_in("role", ROLES), name="role"),
+        # Names are unique without regard to case ("CROWD1" is "crowd1").
+        Index("uq_people_username_lower", func.lower(text("username")), unique=True),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     username: Mapped[str] = mapped_column(String(64), unique=True)
     role: Mapped[str] = mapped_column(String(16))
     password_hash: Mapped[str] = mapped_column(String(255))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    disabled: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
+    # Tokens issued (iat, Unix seconds) before this are refused: set by a password change or
+    # by disabling the account, read on every request, so it acts at once in every process.
+    tokens_valid_after: Mapped[float] = mapped_column(Float, default=0.0, server_default=text("0"))
+
+
+class RevokedToken(Base):
+    """A signed-out token (by its sha256), refused until it would have expired anyway."""
+
+    __tablename__ = "revoked_tokens"
+
+    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
+    expires_at: Mapped[float] = mapped_column(Float)  # the token's exp (Unix seconds)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 

@@ -1,16 +1,21 @@
-"""Accounts: people with a role and an argon2id password hash."""
+"""Accounts: people with a role and an argon2id password hash.
+
+Usernames are unique without regard to case (a unique index on lower(username)), and any case
+of a name finds its account. A disabled account cannot sign in, and its tokens are refused.
+"""
 
 from __future__ import annotations
 
 import re
+import time
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from backend.db.errors import Conflict
+from backend.db.errors import Conflict, NotFound
 from backend.db.models import ROLES, Person
 from backend.settings import Settings, get_settings
 
@@ -71,7 +76,55 @@ def create_person(
 
 
 def get_person_by_username(session: Session, username: str) -> Person | None:
-    return session.scalars(select(Person).where(Person.username == username)).first()
+    """The account named `username`, in any case."""
+    return session.scalars(
+        select(Person).where(func.lower(Person.username) == username.lower())
+    ).first()
+
+
+def require_person(session: Session, username: str) -> Person:
+    """The account named `username` (any case); NotFound otherwise."""
+    person = get_person_by_username(session, username)
+    if person is None:
+        raise NotFound(f"no account {username[:64]!r}")
+    return person
+
+
+def revoke_tokens(person: Person) -> None:
+    """Refuse every token issued to `person` until now (every process: read per request)."""
+    person.tokens_valid_after = time.time()
+
+
+def set_password(
+    session: Session, person: Person, password: str, settings: Settings | None = None
+) -> Person:
+    """A new password; the person's existing tokens stop working. ValueError for a bad one."""
+    if not MIN_PASSWORD_LENGTH <= len(password) <= MAX_PASSWORD_LENGTH:
+        raise ValueError(
+            f"password must be {MIN_PASSWORD_LENGTH}-{MAX_PASSWORD_LENGTH} characters long"
+        )
+    person.password_hash = hash_password(password, settings)
+    revoke_tokens(person)
+    session.flush()
+    return person
+
+
+def set_disabled(session: Session, person: Person, disabled: bool) -> Person:
+    """Disable (tokens refused, no sign-in) or enable an account. Tokens from before a disable
+    stay refused after enabling again. Conflict for disabling the last enabled admin."""
+    if disabled and not person.disabled and person.role == "admin":
+        others = session.scalar(
+            select(func.count())
+            .select_from(Person)
+            .where(Person.role == "admin", Person.disabled.is_(False), Person.id != person.id)
+        )
+        if not others:
+            raise Conflict(f"{person.username!r} is the last enabled admin")
+    if disabled:
+        revoke_tokens(person)
+    person.disabled = disabled
+    session.flush()
+    return person
 
 
 def list_people(session: Session) -> list[Person]:
@@ -84,9 +137,9 @@ _dummy_hashes: dict[int, str] = {}
 def authenticate(
     session: Session, username: str, password: str, settings: Settings | None = None
 ) -> Person | None:
-    """The person if the password is right, else None."""
+    """The person if the password is right and the account enabled, else None."""
     person = get_person_by_username(session, username)
-    if person is None:
+    if person is None or person.disabled:
         # Verify against a dummy hash of the same cost, so an unknown name takes as long as a
         # wrong password and does not reveal which names exist.
         hasher = _hasher(settings)

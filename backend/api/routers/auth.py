@@ -2,18 +2,31 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Path, Response, status
 from fastapi.security import OAuth2PasswordRequestForm
+from sqlalchemy import delete
 from starlette.requests import Request
 
 from backend.api.deps import AdminUser, CurrentUser, DatabaseDep, SettingsDep
 from backend.api.errors import responses
-from backend.api.schemas import TokenOut, UserCreate, UserOut
-from backend.api.security import check_login, create_access_token
-from backend.db.models import ROLE_TIER
-from backend.db.people import create_person, list_people
+from backend.api.schemas import AccountOut, TokenOut, UserCreate, UserOut, UserPatch
+from backend.api.security import (
+    TokenSubject,
+    check_login,
+    clear_session_cookie,
+    create_access_token,
+)
+from backend.db.models import ROLE_TIER, Person, RevokedToken
+from backend.db.people import (
+    create_person,
+    list_people,
+    require_person,
+    set_disabled,
+    set_password,
+)
 
 router = APIRouter(tags=["auth"])
 
@@ -46,6 +59,41 @@ def me(user: CurrentUser) -> UserOut:
 
 
 @router.post(
+    "/auth/logout",
+    status_code=204,
+    response_class=Response,
+    summary="Sign out: the token (or page session) of this call stops working at once",
+    responses=responses(401, 403, 503),
+)
+def logout(request: Request, user: CurrentUser, db: DatabaseDep) -> Response:
+    subject: TokenSubject = request.state.token_subject
+    with db.session() as session:
+        # Signed-out tokens past their expiry are refused anyway: forget them.
+        session.execute(delete(RevokedToken).where(RevokedToken.expires_at < time.time()))
+        if session.get(RevokedToken, subject.token_hash) is None:
+            session.add(
+                RevokedToken(
+                    token_hash=subject.token_hash,
+                    person_id=user.id,
+                    expires_at=subject.expires_at,
+                )
+            )
+    response = Response(status_code=status.HTTP_204_NO_CONTENT)
+    if user.via_cookie:
+        clear_session_cookie(response)
+    return response
+
+
+def account_out(person: Person) -> AccountOut:
+    return AccountOut(
+        username=person.username,
+        role=person.role,
+        tier=ROLE_TIER.get(person.role),
+        disabled=person.disabled,
+    )
+
+
+@router.post(
     "/users",
     status_code=201,
     response_model=UserOut,
@@ -62,13 +110,32 @@ def create_user(
 
 @router.get(
     "/users",
-    response_model=list[UserOut],
+    response_model=list[AccountOut],
     summary="Every account (admin)",
     responses=responses(401, 403, 503),
 )
-def users(user: AdminUser, db: DatabaseDep) -> list[UserOut]:
+def users(user: AdminUser, db: DatabaseDep) -> list[AccountOut]:
     with db.session(write=False) as session:
-        return [
-            UserOut(username=p.username, role=p.role, tier=ROLE_TIER.get(p.role))
-            for p in list_people(session)
-        ]
+        return [account_out(p) for p in list_people(session)]
+
+
+@router.patch(
+    "/users/{username}",
+    response_model=AccountOut,
+    summary="Disable or enable an account, or set its password (admin); acts at once",
+    responses=responses(401, 403, 404, 409, 413, 422, 503),
+)
+def patch_user(
+    username: Annotated[str, Path(max_length=64, description="the name, in any case")],
+    body: UserPatch,
+    user: AdminUser,
+    db: DatabaseDep,
+    settings: SettingsDep,
+) -> AccountOut:
+    with db.session() as session:
+        person = require_person(session, username)
+        if body.password is not None:
+            set_password(session, person, body.password, settings)
+        if body.disabled is not None:
+            set_disabled(session, person, body.disabled)
+        return account_out(person)
