@@ -129,6 +129,26 @@ def decode_access_token(settings: Settings, token: str) -> TokenSubject:
         raise unauthorized("invalid token") from None
 
 
+def revoke_token(db: Database, subject: TokenSubject, person_id: int) -> None:
+    """Sign a verified token out: refused from the next request on, in every process (the
+    pages' POST /logout can call this with decode_access_token(settings, cookie))."""
+    from sqlalchemy import delete
+
+    from backend.db.models import RevokedToken
+
+    with db.session() as session:
+        # Signed-out tokens past their expiry are refused anyway: forget them.
+        session.execute(delete(RevokedToken).where(RevokedToken.expires_at < time.time()))
+        if session.get(RevokedToken, subject.token_hash) is None:
+            session.add(
+                RevokedToken(
+                    token_hash=subject.token_hash,
+                    person_id=person_id,
+                    expires_at=subject.expires_at,
+                )
+            )
+
+
 def unauthorized(detail: str = "not signed in") -> HTTPException:
     return HTTPException(
         status_code=status.HTTP_401_UNAUTHORIZED,

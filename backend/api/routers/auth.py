@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import time
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Response, status
 from fastapi.security import OAuth2PasswordRequestForm
-from sqlalchemy import delete
 from starlette.requests import Request
 
 from backend.api.deps import AdminUser, CurrentUser, DatabaseDep, SettingsDep
@@ -18,8 +16,9 @@ from backend.api.security import (
     check_login,
     clear_session_cookie,
     create_access_token,
+    revoke_token,
 )
-from backend.db.models import ROLE_TIER, Person, RevokedToken
+from backend.db.models import ROLE_TIER, Person
 from backend.db.people import (
     create_person,
     list_people,
@@ -67,17 +66,7 @@ def me(user: CurrentUser) -> UserOut:
 )
 def logout(request: Request, user: CurrentUser, db: DatabaseDep) -> Response:
     subject: TokenSubject = request.state.token_subject
-    with db.session() as session:
-        # Signed-out tokens past their expiry are refused anyway: forget them.
-        session.execute(delete(RevokedToken).where(RevokedToken.expires_at < time.time()))
-        if session.get(RevokedToken, subject.token_hash) is None:
-            session.add(
-                RevokedToken(
-                    token_hash=subject.token_hash,
-                    person_id=user.id,
-                    expires_at=subject.expires_at,
-                )
-            )
+    revoke_token(db, subject, user.id)
     response = Response(status_code=status.HTTP_204_NO_CONTENT)
     if user.via_cookie:
         clear_session_cookie(response)
