@@ -7,7 +7,7 @@ import json
 import re
 
 import pytest
-from browser_helpers import screenshot, sign_in
+from browser_helpers import clamp, screenshot, sign_in
 from sqlalchemy import select
 
 from backend.db.known_answers import KnownAnswerResponse
@@ -128,3 +128,42 @@ def test_a_crowd_worker_does_the_tutorial_then_labels_a_whole_rollout(page, serv
             assert rows[f["frame_id"]]["control"] == pytest.approx(expected, abs=1e-12)
     costs = server.api("GET", f"/runs/{run_id}/costs", admin).json()
     assert costs["by_tier"]["crowd"] == {"labels": limits.T, "demos": 1, "cost": pytest.approx(0.1)}
+
+
+def test_each_practice_frame_starts_from_its_own_action_not_the_last_answer(page, server, data):
+    crowd = data.person("crowd")
+    sign_in(page, server, crowd, next_path="/tutorial")
+    page.wait_for_selector("#sim-counter:has-text('Step 0 of 100')")
+    page.locator("#sim-canvas").focus()
+    for k in range(1, 4):
+        page.keyboard.press("Enter")
+        page.wait_for_selector(f"#sim-counter:has-text('Step {k} of 100')")
+    page.get_by_role("button", name="Continue to practice frames").click()
+    page.wait_for_selector("#practice-counter:has-text('Practice frame 1 of')", timeout=60_000)
+    items = page.evaluate("window.ladder.practice.items")
+    assert len(items) >= 2
+
+    def own_start(item) -> list[float]:
+        s = [item["state"][n] for n in limits.CONTROL_NAMES]
+        pc = item["policy_control"]
+        return [clamp(0, s[0], pc[0]), clamp(1, s[1], pc[1]), clamp(3, s[3], pc[3])]
+
+    assert page.evaluate("window.ladder.practice.overlay.correction") == pytest.approx(
+        own_start(items[0]), abs=1e-12
+    )
+    # A far-off answer on frame 1 (turned and extended to the bounds) is not frame 2's start.
+    page.locator("#practice-canvas").focus()
+    for key in ["Shift+a", "Shift+a", "Shift+a", "Shift+w", "Shift+w", "Shift+q"]:
+        page.keyboard.press(key)
+    answer = page.evaluate("window.ladder.practice.overlay.correction")
+    assert answer != pytest.approx(own_start(items[1]), abs=1e-6)
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#feedback:not([hidden])")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#practice-counter:has-text('Practice frame 2 of')")
+    assert page.evaluate("window.ladder.practice.overlay.correction") == pytest.approx(
+        own_start(items[1]), abs=1e-12
+    )
+    assert page.evaluate("window.ladder.practice.overlay.correction") != pytest.approx(
+        answer, abs=1e-6
+    )

@@ -65,7 +65,7 @@ async function simStep() {
 
 // --- part 2: practice frames -----------------------------------------------------------------------
 
-const practice = { overlay: null, controls: null, items: [], index: 0, images: [], checked: false, results: [], correction: null };
+const practice = { overlay: null, controls: null, items: [], index: 0, images: [], checked: false, results: [] };
 
 function showPractice(i) {
   practice.index = i;
@@ -73,7 +73,9 @@ function showPractice(i) {
   const item = practice.items[i];
   practice.overlay.enabled = true;
   practice.controls.setEnabled(true);
-  practice.overlay.show({ image: practice.images[i], state: item.state, policyControl: item.policy_control, correction: practice.correction });
+  // Each practice frame is a scene of its own: it starts from its own starting action (as a
+  // policy's), never from the answer given to the frame before.
+  practice.overlay.show({ image: practice.images[i], state: item.state, policyControl: item.policy_control, correction: null });
   practice.controls.update(practice.overlay.correction);
   $("practice-counter").textContent = `Practice frame ${i + 1} of ${practice.items.length}`;
   $("feedback").hidden = true;
@@ -87,11 +89,11 @@ async function checkPractice() {
   const mine = practice.overlay.label();
   const { data } = await api("POST", `/tutorial/practice/${item.id}/answer`, { control: mine });
   practice.checked = true;
-  practice.correction = [mine[0], mine[1], mine[3]];
+  const given = [mine[0], mine[1], mine[3]];
   practice.results.push(data.agrees);
   practice.overlay.enabled = false;
   practice.controls.setEnabled(false);
-  practice.overlay.show({ image: practice.images[practice.index], state: item.state, policyControl: item.policy_control, correction: practice.correction, expert: data.expert_control });
+  practice.overlay.show({ image: practice.images[practice.index], state: item.state, policyControl: item.policy_control, correction: given, expert: data.expert_control });
   const verdict = $("feedback-verdict");
   setMessage(verdict, data.message, data.agrees ? "ok" : "warn");
   $("fb-you-rot").textContent = formatRotation(mine[0]);
