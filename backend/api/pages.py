@@ -162,7 +162,9 @@ def secure_headers(response: Response) -> Response:
 
 def to_login(request: Request) -> RedirectResponse:
     target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
-    return RedirectResponse(f"/login?next={quote(target)}", status.HTTP_303_SEE_OTHER)
+    # A session cookie that no longer signs in: the session ended (expired, signed out elsewhere).
+    notice = "&notice=session-ended" if request.cookies.get(SESSION_COOKIE) else ""
+    return RedirectResponse(f"/login?next={quote(target)}{notice}", status.HTTP_303_SEE_OTHER)
 
 
 def forbidden(request: Request, user: Principal, what: str) -> HTMLResponse:
@@ -245,7 +247,11 @@ def login_form(request: Request, next: str = "", notice: str = "") -> Response:
     user = page_user(request)
     if user is not None:
         return RedirectResponse(safe_next(next, user.role), status.HTTP_303_SEE_OTHER)
-    notices = {"signed-out": "You are signed out."}
+    notices = {
+        "signed-out": "You are signed out.",
+        "session-ended": "Your session ended, so you were signed out. Sign in again to go on "
+        "where you were; a labelling draft is kept in this browser.",
+    }
     return _login_page(request, next_path=next, notice=notices.get(notice, ""))
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import io
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 
 import matplotlib
 
@@ -29,6 +29,9 @@ TIER_COLOURS = {
     "expert": "#7b4fa6",
 }
 TOTAL_COLOUR = "#1d2330"
+# The time axis spans at least this long: charges seconds apart would otherwise get sub-second
+# ticks ("21.5 22.0") instead of clock times.
+MIN_TIME_SPAN = timedelta(minutes=10)
 
 
 def tier_label(tier: str) -> str:
@@ -49,8 +52,17 @@ def _figure(width: float = 6.4, height: float = 3.6) -> Figure:
 
 def _svg(fig: Figure) -> bytes:
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="svg", metadata={"Date": None})  # no timestamp: stable bytes
+    # Text as <text>, not outlines: readable by screen readers and findable on the page.
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        fig.savefig(buffer, format="svg", metadata={"Date": None})  # no timestamp: stable bytes
     return buffer.getvalue()
+
+
+def _legend_outside(ax) -> None:
+    """The legend beside the plot, where it can cover no point or line."""
+    ax.legend(
+        loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0, fontsize=8, frameon=False
+    )
 
 
 def _empty(ax, text: str) -> None:
@@ -96,7 +108,7 @@ def score_vs_cost_svg(title: str, points: Sequence[ScorePoint]) -> bytes:
     ax.set_ylim(-0.05, 2.05)
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8, frameon=False)
+    _legend_outside(ax)
     return _svg(fig)
 
 
@@ -136,7 +148,9 @@ def cost_over_time_svg(title: str, charges: Sequence[Charge]) -> bytes:
     ax.set_ylabel("cumulative cost")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8, frameon=False)
+    _legend_outside(ax)
+    if times[-1] - times[0] < MIN_TIME_SPAN:
+        ax.set_xlim(times[0], times[0] + MIN_TIME_SPAN)
     locator = AutoDateLocator()
     ax.xaxis.set_major_locator(locator)
     ax.xaxis.set_major_formatter(ConciseDateFormatter(locator))

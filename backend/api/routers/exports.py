@@ -57,7 +57,11 @@ def get_dataset(
     return StreamingResponse(
         jsonl_chunks(query, frame_url),
         media_type="application/x-ndjson",
-        headers={"X-Ladder-Rows": str(query.count)},
+        # A named .jsonl file when saved, not "dataset" without an extension.
+        headers={
+            "Content-Disposition": f'attachment; filename="{name}.jsonl"',
+            "X-Ladder-Rows": str(query.count),
+        },
     )
 
 
