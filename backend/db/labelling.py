@@ -55,18 +55,55 @@ def _is_postgres(session: Session) -> bool:
 
 
 @functools.cache
-def _claim_sql(postgres: bool, by_run: bool) -> str:
+def _claim_sql(postgres: bool, by_run: bool, skipped_runs: int = 0) -> str:
     idle = ", ".join(f"'{s}'" for s in _IDLE_RUN_STATUSES)
     return (
-        "SELECT t.id, t.run_id, t.rollout_id, t.lease_expires_at IS NOT NULL"
+        "SELECT t.id, t.run_id, t.rollout_id, t.lease_expires_at IS NOT NULL, r.budget"
         " FROM label_tasks t JOIN runs r ON r.id = t.run_id"
         " WHERE t.tier = ? AND t.status = 'open'"
         " AND (t.lease_expires_at IS NULL OR t.lease_expires_at <= ?)"
         f" AND r.status NOT IN ({idle})"
+        # A spent budget hands out nothing (the exact cost of one roll-out is checked after).
+        f" AND (r.budget IS NULL OR r.budget > {_COMMITTED_SQL.format(run='r.id')})"
         + (" AND t.run_id = ?" if by_run else "")
+        + (f" AND t.run_id NOT IN ({', '.join('?' * skipped_runs)})" if skipped_runs else "")
         + " ORDER BY t.id LIMIT 1"
         + (" FOR UPDATE OF t SKIP LOCKED" if postgres else "")
     )
+
+
+# What a run has spent (its ledger) plus what its open assignments hold in reserve; the one
+# parameter is "now" (a lapsed lease reserves nothing).
+_COMMITTED_SQL = (
+    "(SELECT COALESCE(SUM(l.amount), 0) FROM cost_ledger l WHERE l.run_id = {run})"
+    " + (SELECT COALESCE(SUM(a.reserved), 0) FROM assignments a WHERE a.run_id = {run}"
+    " AND a.status = 'active' AND a.expires_at > ?)"
+)
+# pg_advisory_xact_lock's first key: this lock class (the second is the run id).
+_BUDGET_LOCK_CLASS = 0x1ADD
+
+
+def _assignment_cost(connection: Connection, run_id: int, rollout_id: int, tier: str) -> float:
+    """What submitting this roll-out will be charged: one label per frame at the run's rate."""
+    (tiers,) = run_sql(connection, "SELECT tiers FROM runs WHERE id = ?", (run_id,)).fetchone()
+    (frames,) = run_sql(
+        connection, "SELECT count(*) FROM frames WHERE rollout_id = ?", (rollout_id,)
+    ).fetchone()
+    return tier_cost_per_label(json_value(tiers), tier) * int(frames)
+
+
+def _budget_covers(
+    connection: Connection, run_id: int, budget: float, cost: float, stamp: object
+) -> bool:
+    """Whether what is left of the run's budget covers `cost`. On PostgreSQL claims of one
+    run are serialised first (a transaction-scoped advisory lock), so two claims never both
+    spend the same remainder; SQLite's write lock already serialises them."""
+    if connection.dialect.name == "postgresql":
+        run_sql(connection, "SELECT pg_advisory_xact_lock(?, ?)", (_BUDGET_LOCK_CLASS, run_id))
+    (committed,) = run_sql(
+        connection, "SELECT " + _COMMITTED_SQL.format(run="?"), (run_id, run_id, stamp)
+    ).fetchone()
+    return float(committed) + cost <= budget + 1e-9
 
 
 def claim_assignment(
@@ -87,15 +124,29 @@ def claim_assignment(
     """
     now = now or utcnow()
     connection = connection_of(session)
-    params: tuple = (tier, db_time(connection, now))
-    if run_id is not None:
-        params += (run_id,)
-    row = run_sql(
-        connection, _claim_sql(connection.dialect.name == "postgresql", run_id is not None), params
-    ).fetchone()
-    if row is None:
-        return None
-    task_id, task_run_id, rollout_id, leased_before = row
+    postgres = connection.dialect.name == "postgresql"
+    stamp_now = db_time(connection, now)
+    # Runs whose budget cannot cover their next roll-out are skipped, and the next run's work
+    # is looked at: a few runs at most in practice.
+    skipped: list[int] = []
+    while True:
+        params: tuple = (tier, stamp_now, stamp_now)
+        if run_id is not None:
+            params += (run_id,)
+        params += tuple(skipped)
+        row = run_sql(
+            connection, _claim_sql(postgres, run_id is not None, len(skipped)), params
+        ).fetchone()
+        if row is None:
+            return None
+        task_id, task_run_id, rollout_id, leased_before, budget = row
+        reserved = None
+        if budget is None:
+            break
+        reserved = _assignment_cost(connection, task_run_id, rollout_id, tier)
+        if _budget_covers(connection, task_run_id, float(budget), reserved, stamp_now):
+            break
+        skipped.append(task_run_id)
     if leased_before:  # leased before and the lease ran out
         run_sql(
             connection,
@@ -118,9 +169,9 @@ def claim_assignment(
     run_sql(
         connection,
         "INSERT INTO assignments (id, task_id, run_id, rollout_id, tier, person_id, status,"
-        " created_at, expires_at) VALUES (?, ?, ?, ?, ?, ?, 'active', ?, ?)",
+        " created_at, expires_at, reserved) VALUES (?, ?, ?, ?, ?, ?, 'active', ?, ?, ?)",
         (assignment.id, task_id, task_run_id, rollout_id, tier, person_id,
-         db_time(connection, now), stamp),
+         stamp_now, stamp, reserved),
     )  # fmt: skip
     run_sql(
         connection, "UPDATE label_tasks SET lease_expires_at = ? WHERE id = ?", (stamp, task_id)

@@ -213,6 +213,8 @@ class Assignment(Base):
     submission_hash: Mapped[str | None] = mapped_column(String(64))  # idempotency of the submit
     labels_count: Mapped[int | None] = mapped_column(Integer)
     cost: Mapped[float | None] = mapped_column(Float)
+    # The cost held back from a budgeted run's budget while the lease runs (None: no budget).
+    reserved: Mapped[float | None] = mapped_column(Float)
 
 
 class CostEntry(Base):
