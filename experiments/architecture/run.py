@@ -70,6 +70,10 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"hold_weight": 0.3, "loss": "l1"},
     ),
     "keypoint, 16 channels, l1 loss": ({"channels": 16}, {"loss": "l1"}),
+    "keypoint, 16 channels, hold weight 0.3, pool 4": (
+        {"channels": 16, "pool": 4},
+        {"hold_weight": 0.3},
+    ),
     # The paper's net on the portable path: fixed 300 batches (its 37M parameters make epochs
     # unaffordable on 2 AVX2 cores); its fan-in-scaled Adam rate (experiments/learning).
     "paper": ({"network": "paper"}, {"iterations": 300, "lr": 6.25e-5}),
@@ -121,7 +125,7 @@ def cmd_search(args: argparse.Namespace) -> None:
     done = {(r["name"], r["seed"]) for r in _all_runs()[0]}  # by any part, in any file
     names = (args.only or list(CANDIDATES))[part::parts]
     torch.set_num_threads(args.threads)
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.seeds):
         for name in names:
             if (name, seed) in done:
                 continue
@@ -242,6 +246,7 @@ def main() -> None:
     p.add_argument("--jobs", type=int, default=2)
     p = sub.add_parser("search")
     p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--first-seed", type=int, default=0, help="start at seed i instead of 0")
     p.add_argument("--only", nargs="*", choices=list(CANDIDATES))
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--part", default="0/1", help="I/N: every N-th candidate from the I-th")
