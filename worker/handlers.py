@@ -31,6 +31,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from backend.db import known_answers
 from backend.db.frames import FrameStore
 from backend.db.jobs import enqueue_job
 from backend.db.labelling import expire_leases, record_programmatic_labels
@@ -322,6 +323,13 @@ def handle_rollout(ctx: JobContext) -> None:
         )
         for t in range(len(done))
     ]
+    # A few frames of a roll-out people will label get the simulated expert's answers (the
+    # planner, outside the transaction): unannounced, they measure each person's quality.
+    quality = (
+        known_answers.answer_rollout_frames(done.snapshots, spec.seed)
+        if plan.tier in HUMAN_TIERS
+        else []
+    )
     store = frame_store(ctx.settings)
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
@@ -343,6 +351,7 @@ def handle_rollout(ctx: JobContext) -> None:
         session.flush()
         if plan.tier in HUMAN_TIERS:
             queue_for_labelling(session, stored.id, plan.tier)
+            known_answers.add_rollout_known_answers(session, stored.id, quality, spec.seed)
             if len(round_rollouts(session, run.id, g)) >= plan.demos:
                 _set_status(run, "waiting_for_labels")
         else:

@@ -1,18 +1,24 @@
-"""Known-answer frames (practice frames with the simulated expert's answer) and quality scores.
+"""Known-answer frames (frames with the simulated expert's answer) and quality scores.
 
-A known-answer frame is a frame of a simulated scene labelled by the simulated expert
-(backend.supervisors.sim_expert, a physics look-ahead planner): the answer is a *simulation*
-result and is named so wherever it is shown. The frames are stored as ordinary `frames` rows of
-one dedicated roll-out (of a run marked `options["purpose"] == KNOWN_ANSWER_PURPOSE`, status
-`done`, so it never hands out work), which lets the frame endpoint serve them like any other
-frame and lets them sit unannounced among a real assignment's frames.
+A known-answer frame is a frame labelled by the simulated expert (backend.supervisors.sim_expert,
+a physics look-ahead planner): the answer is a *simulation* result and is named so wherever it
+is shown. There are two disjoint sets, by `purpose`:
 
-They are used twice:
-- in the tutorial, where a person answers them and is shown the expert's answer;
-- mixed into real assignments: `plan_known_answers` when one is handed out, `mixed_frames` to
-  show them among its frames, `take_known_answer_labels` to split their answers out of the
-  submission (recorded, not stored as labels, not charged); a person's agreement with them is
-  their **quality score** (`quality_scores`).
+- **practice** frames, for the tutorial, where a person answers them and is shown the expert's
+  answer. They are ordinary `frames` rows of one dedicated roll-out (of a run marked
+  `options["purpose"] == KNOWN_ANSWER_PURPOSE`, status `done`, so it never hands out work).
+  Their answers are public, so they are never used to measure anyone.
+- **quality** frames: a few frames of each real roll-out queued for people, answered by the
+  simulated expert from the frame's stored world when the worker stores the roll-out
+  (`answer_rollout_frames`, `add_rollout_known_answers`). They are the roll-out's own frames,
+  so nothing in an assignment tells them apart (ids, t, scene, /worlds): the person labels them
+  like every other frame, the labels are stored and paid as usual, and their agreement with the
+  expert's answers (`plan_known_answers` when handed out, `take_known_answer_labels` at submit)
+  is their **quality score** (`quality_scores`).
+
+Assignments handed out before this (schema before ka02) may still carry practice frames mixed
+in from elsewhere (`mixed_frames`): they are shown, must be labelled exactly once, and are split
+out of the submission as before.
 
 Agreement is backend.supervisors.agreement's normalised distance over the components people
 correct (HUMAN_COMPONENTS: rotation, extension, turntable), with a tolerance looser than the
@@ -22,7 +28,6 @@ supervisors' EPSILON_TILDE: a person dragging a mouse is not a planner, and 25% 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import random
@@ -49,7 +54,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import Mapped, Session, mapped_column
 
 from backend.db.base import Base, utcnow
-from backend.db.errors import NotFound
+from backend.db.errors import InvalidInput, NotFound
 from backend.db.frames import FrameStore
 from backend.db.models import Assignment, Frame, Person, Run
 from backend.db.schemas import FrameIn, check_control
@@ -64,12 +69,14 @@ AGREEMENT_TOLERANCE: float = 0.25**2
 # How many known-answer frames go unannounced into each real assignment.
 MIXED_PER_ASSIGNMENT: int = 2
 CONTEXTS: tuple[str, ...] = ("tutorial", "assignment")
+PURPOSES: tuple[str, ...] = ("practice", "quality")
 
 
 class KnownAnswer(Base):
-    """One frame with its simulated expert's answer."""
+    """One frame with its simulated expert's answer: a practice frame or a quality frame."""
 
     __tablename__ = "known_answers"
+    __table_args__ = (CheckConstraint("purpose IN ('practice', 'quality')", name="purpose"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), unique=True)
@@ -77,6 +84,7 @@ class KnownAnswer(Base):
     source: Mapped[str] = mapped_column(String(32))  # the tier that answered: "sim_expert"
     scene_seed: Mapped[int] = mapped_column()
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    purpose: Mapped[str] = mapped_column(String(16), default="practice", server_default="practice")
 
 
 class KnownAnswerResponse(Base):
@@ -231,17 +239,99 @@ def add_known_answers(
 
 
 def list_known_answers(session: Session) -> list[KnownAnswer]:
-    return list(session.scalars(select(KnownAnswer).order_by(KnownAnswer.id)))
+    """The practice frames' answers (the tutorial's; quality frames are never listed)."""
+    return list(
+        session.scalars(
+            select(KnownAnswer).where(KnownAnswer.purpose == "practice").order_by(KnownAnswer.id)
+        )
+    )
 
 
 def known_answer_frames(session: Session) -> list[tuple[KnownAnswer, Frame]]:
+    """The practice frames with their answers."""
     return list(
         session.execute(
             select(KnownAnswer, Frame)
             .join(Frame, Frame.id == KnownAnswer.frame_id)
+            .where(KnownAnswer.purpose == "practice")
             .order_by(KnownAnswer.id)
         )
     )
+
+
+# --- quality frames: a real roll-out's own ----------------------------------------------------
+
+
+def answer_rollout_frames(
+    snapshots: Sequence[dict[str, Any] | None], seed: int, count: int = MIXED_PER_ASSIGNMENT
+) -> list[tuple[int, list[float]]]:
+    """(t, the simulated expert's answer) for `count` frames of a roll-out, from the worlds
+    stored with its frames; run it outside any transaction (the planner takes ~50 ms a frame).
+
+    Frames are picked deterministically from `seed`, never the first (it sets the starting
+    correction), preferring frames whose answer is not mostly a turn of the table (as the
+    practice frames); frames without a stored world are skipped.
+    """
+    from backend.sim.render import render
+    from backend.sim.world import World
+    from backend.supervisors.base import Observation
+    from backend.supervisors.sim_expert import SimExpertSupervisor
+
+    candidates = [t for t in range(1, len(snapshots)) if snapshots[t] is not None]
+    random.Random(seed).shuffle(candidates)
+    expert = SimExpertSupervisor(seed=seed)
+    chosen: list[tuple[int, list[float]]] = []
+    turns: list[tuple[int, list[float]]] = []
+    for t in candidates[: 4 * count]:
+        if len(chosen) == count:
+            break
+        world = World.from_snapshot(snapshots[t])
+        expert.reset()
+        answer = limits.clip_control(
+            expert.control(Observation(world.state, render(world), world.copy()))
+        ).tolist()
+        if abs(answer[3]) > 0.25 * limits.STEP_BOUNDS[3]:
+            turns.append((t, answer))
+        else:
+            chosen.append((t, answer))
+    chosen += turns[: count - len(chosen)]
+    return sorted(chosen)
+
+
+def add_rollout_known_answers(
+    session: Session,
+    rollout_id: int,
+    answers: Sequence[tuple[int, Sequence[float]]],
+    scene_seed: int,
+) -> list[KnownAnswer]:
+    """Store answers (answer_rollout_frames) for frames of a stored roll-out, as quality
+    frames. Frames that already have one keep it (a retried job adds nothing)."""
+    frames = dict(
+        session.execute(
+            select(Frame.t, Frame.id).where(
+                Frame.rollout_id == rollout_id, Frame.t.in_([t for t, _ in answers])
+            )
+        ).all()
+    )
+    taken = set(
+        session.scalars(
+            select(KnownAnswer.frame_id).where(KnownAnswer.frame_id.in_(frames.values()))
+        )
+    )
+    rows = [
+        KnownAnswer(
+            frame_id=frames[t],
+            expert_control=check_control(list(control)),
+            source="sim_expert",
+            scene_seed=int(scene_seed),
+            purpose="quality",
+        )
+        for t, control in answers
+        if t in frames and frames[t] not in taken
+    ]
+    session.add_all(rows)
+    session.flush()
+    return rows
 
 
 # --- answering ----------------------------------------------------------------------------------
@@ -268,7 +358,7 @@ def answer_in_tutorial(
 ) -> Verdict:
     """Record a practice answer and return the verdict (ValueError for a bad control)."""
     ka = session.get(KnownAnswer, known_answer_id)
-    if ka is None:
+    if ka is None or ka.purpose != "practice":  # a quality frame's answer is never shown
         raise NotFound(f"no practice frame {known_answer_id}")
     verdict = judge(control, ka.expert_control)
     now = utcnow()
@@ -311,78 +401,60 @@ def feedback_message(verdict: Verdict) -> str:
     return f"Not quite: the simulated expert would {hint}."
 
 
-# --- mixing into real work ----------------------------------------------------------------------
+# --- measuring real work ------------------------------------------------------------------------
 
 
 def plan_known_answers(session: Session, assignment: Assignment) -> list[KnownAnswerResponse]:
-    """Choose the known-answer frames to mix into a new assignment (call in the claim's write
-    transaction; calling again for the same assignment changes nothing).
-
-    Picks MIXED_PER_ASSIGNMENT frames the person has met least often in real work, at positions
-    other than the first (the first frame sets the starting correction), deterministically from
-    the assignment id, and records them as pending responses. Nothing when no known-answer frames
-    exist yet (they are built by the tutorial or `ladder known-answers build`).
-    """
+    """The quality frames of a new assignment's roll-out, recorded as this person's pending
+    responses (call in the claim's write transaction; calling again changes nothing)."""
     query = select(KnownAnswerResponse).where(KnownAnswerResponse.assignment_id == assignment.id)
     existing = list(session.scalars(query))
     if existing:
         return existing
-    if not mix_into_new_assignment(session, assignment):
-        return []
+    mix_into_new_assignment(session, assignment)
     return list(session.scalars(query.order_by(KnownAnswerResponse.position)))
 
 
 def mix_into_new_assignment(
     session: Session | Connection, assignment: Assignment, n_frames: int | None = None
 ) -> list[tuple[int, int]]:
-    """plan_known_answers for an assignment just claimed (so none are planned yet), at the
-    driver level for the hot path of handing out work: (position, frame id) of the frames
-    mixed in, in position order. `n_frames`: the roll-out's frame count, when already read.
-    """
+    """plan_known_answers for an assignment just claimed, at the driver level for the hot path
+    of handing out work. Its roll-out's own quality frames become pending responses; no frame is
+    added to what the person sees, so this returns [] (the (position, frame id) of frames to
+    insert, which only assignments from before ka02 have). `n_frames` is accepted for callers
+    that pass it."""
     connection = connection_of(session)
-    answers = run_sql(connection, "SELECT id, frame_id FROM known_answers ORDER BY id").fetchall()
-    if not answers:
-        return []
-    if n_frames is None:
-        n_frames = run_sql(
-            connection, "SELECT count(*) FROM frames WHERE rollout_id = ?", (assignment.rollout_id,)
-        ).fetchone()[0]
-    if n_frames < 2:
-        return []
-    met = dict(
+    rows = run_sql(
+        connection,
+        "SELECT k.id, f.t FROM known_answers k JOIN frames f ON f.id = k.frame_id"
+        " WHERE f.rollout_id = ? AND k.purpose = 'quality' ORDER BY f.t",
+        (assignment.rollout_id,),
+    ).fetchall()
+    if rows:
+        stamp = db_time(connection, utcnow())
         run_sql(
             connection,
-            "SELECT known_answer_id, count(*) FROM known_answer_responses"
-            " WHERE person_id = ? AND context = 'assignment' GROUP BY known_answer_id",
-            (assignment.person_id,),
-        ).fetchall()
-    )
-    rng = random.Random(int(hashlib.sha256(assignment.id.encode()).hexdigest()[:16], 16))
-    order = sorted(answers, key=lambda ka: (met.get(ka[0], 0), rng.random()))
-    k = min(MIXED_PER_ASSIGNMENT, len(order))
-    positions = sorted(rng.sample(range(1, n_frames + k), k))  # in the final, mixed list
-    stamp = db_time(connection, utcnow())
-    run_sql(
-        connection,
-        "INSERT INTO known_answer_responses (known_answer_id, person_id, assignment_id, context,"
-        " position, created_at) VALUES (?, ?, ?, 'assignment', ?, ?)",
-        [
-            (ka_id, assignment.person_id, assignment.id, pos, stamp)
-            for (ka_id, _), pos in zip(order[:k], positions, strict=True)
-        ],
-    )
-    return [(pos, frame_id) for (_, frame_id), pos in zip(order[:k], positions, strict=True)]
+            "INSERT INTO known_answer_responses (known_answer_id, person_id, assignment_id,"
+            " context, position, created_at) VALUES (?, ?, ?, 'assignment', ?, ?)",
+            [(ka_id, assignment.person_id, assignment.id, t, stamp) for ka_id, t in rows],
+        )
+    return []
 
 
 def mixed_frames(session: Session, assignment_id: str) -> list[tuple[int, Frame]]:
-    """The known-answer frames planned for an assignment: (position in the mixed list, frame),
-    in position order. Insert them in this order into the roll-out's frames."""
+    """Frames from elsewhere mixed into an assignment handed out before ka02: (position in the
+    mixed list, frame), in position order. Empty for every assignment handed out since (its
+    quality frames are its roll-out's own)."""
     return list(
         session.execute(
             select(KnownAnswerResponse.position, Frame)
             .join(KnownAnswer, KnownAnswer.id == KnownAnswerResponse.known_answer_id)
             .join(Frame, Frame.id == KnownAnswer.frame_id)
-            .where(KnownAnswerResponse.assignment_id == assignment_id)
+            .join(Assignment, Assignment.id == KnownAnswerResponse.assignment_id)
+            .where(
+                KnownAnswerResponse.assignment_id == assignment_id,
+                Frame.rollout_id != Assignment.rollout_id,
+            )
             .order_by(KnownAnswerResponse.position)
         )
     )
@@ -402,21 +474,24 @@ def take_known_answer_labels(
     person_id: int,
     labels: Sequence[tuple[int, Sequence[float]]],
 ) -> list[tuple[int, Sequence[float]]]:
-    """Split a submission: record the answers to this assignment's known-answer frames and
-    return the other labels (the real ones) for the normal, charged submission.
+    """Record the answers to this assignment's known-answer frames; return the labels to store
+    and charge (the normal submission).
 
-    Runs in the submission's transaction, so a refused submission records nothing. A repeated
-    submission keeps the first answers. Labels for known-answer frames that were not handed out
-    with this assignment are left in place, so the normal checks refuse them. One query when
-    none were mixed in (the hot path of every submission), two when some were.
+    A quality frame of the roll-out itself stays among the labels (it is a frame of the roll-out
+    like any other). A frame mixed in from elsewhere (assignments from before ka02) is split
+    out, and must be labelled exactly once: InvalidInput (422) if it is missing or repeated.
+    Runs in the submission's transaction, so a refused submission records nothing; a repeated
+    submission keeps the first answers. One query when the assignment has none.
     """
     connection = connection_of(session)
     pending = {
-        frame_id: (response_id, json_value(expert), answered)
-        for response_id, frame_id, expert, answered in run_sql(
+        frame_id: (response_id, json_value(expert), answered, foreign)
+        for response_id, frame_id, expert, answered, foreign in run_sql(
             connection,
-            "SELECT r.id, k.frame_id, k.expert_control, r.control IS NOT NULL"
+            "SELECT r.id, k.frame_id, k.expert_control, r.control IS NOT NULL,"
+            " f.rollout_id != a.rollout_id"
             " FROM known_answer_responses r JOIN known_answers k ON k.id = r.known_answer_id"
+            " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
             " WHERE r.assignment_id = ? AND r.person_id = ?",
             (str(assignment_id), person_id),
         )
@@ -425,21 +500,30 @@ def take_known_answer_labels(
         return list(labels)
     real: list[tuple[int, Sequence[float]]] = []
     answers = []
+    seen: dict[int, int] = {}
+    errors: list[dict] = []
     stamp = db_time(connection, utcnow())
-    for frame_id, control in labels:
+    for i, (frame_id, control) in enumerate(labels):
         hit = pending.get(int(frame_id)) if isinstance(frame_id, int | np.integer) else None
         if hit is None:
             real.append((frame_id, control))
             continue
-        response_id, expert, answered = hit
-        if answered:
-            continue  # answered by an earlier (identical or refused) submission, or above
+        response_id, expert, answered, foreign = hit
+        if not foreign:
+            real.append((frame_id, control))  # the roll-out's own: stored and checked as such
+        elif int(frame_id) in seen:
+            errors.append(
+                {"loc": ["labels", i, "frame_id"], "msg": f"frame {frame_id} is labelled twice"}
+            )
+        seen[int(frame_id)] = i
+        if answered or int(frame_id) in {a[-1] for a in answers}:
+            continue  # answered by an earlier (identical) submission, or above
         try:
             verdict = judge(control, expert)
-        except ValueError:
-            real.append((frame_id, control))  # let the normal checks name the problem
-            continue
-        pending[int(frame_id)] = (response_id, expert, True)
+        except ValueError as exc:
+            if foreign:  # not stored as a label, so no later check would name the problem
+                errors.append({"loc": ["labels", i, "control"], "msg": str(exc)})
+            continue  # an own frame's control is checked with the others
         answers.append(
             (
                 json.dumps(verdict.control),
@@ -447,14 +531,26 @@ def take_known_answer_labels(
                 bool(verdict.agrees),
                 stamp,
                 response_id,
+                int(frame_id),
             )
         )
+    missing = sorted(f for f, hit in pending.items() if hit[3] and f not in seen)
+    if missing:
+        errors.append(
+            {
+                "loc": ["labels"],
+                "msg": f"one label per frame is needed; {len(missing)} missing: "
+                + ", ".join(map(str, missing)),
+            }
+        )
+    if errors:
+        raise InvalidInput(errors)
     if answers:
         run_sql(
             connection,
             "UPDATE known_answer_responses SET control = ?json, distance = ?, agrees = ?,"
             " answered_at = ? WHERE id = ?",
-            answers,
+            [a[:-1] for a in answers],
         )
     return real
 

@@ -1,5 +1,5 @@
-"""Known-answer frames: judging an answer, mixing them into real assignments, splitting them out
-of a submission, and the quality scores they give (SQLite and PostgreSQL)."""
+"""Known-answer frames: judging an answer, a roll-out's own quality frames measuring the person
+who labels it, practice frames kept apart, and the quality scores (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -34,30 +34,32 @@ def test_an_answer_agrees_within_the_tolerance_on_the_corrected_components_only(
         ka.judge([1.0, 0, 0, 0], expert)
 
 
-def test_known_answers_are_mixed_unannounced_and_answered_apart_from_the_labels(db, store):
-    answers = build_known_answers(db, store)
+def test_a_rollouts_own_quality_frames_measure_the_person_labelling_it(db, store):
+    build_known_answers(db, store)  # practice frames: never planned into real work
     worker = person(db, "worker", "crowd")
     run_id = queued_rollout(db, store, n=6)
+    expert = {2: [0.1, 0.005, 0.0, 0.0], 4: [-0.1, -0.005, 0.0, 0.0]}
+    with db.session(write=False) as s:
+        (rollout_id,) = s.scalars(select(Frame.rollout_id).distinct().where(Frame.t == 5))
+    with db.session() as s:
+        made = ka.add_rollout_known_answers(s, rollout_id, sorted(expert.items()), 0)
+        assert ka.add_rollout_known_answers(s, rollout_id, sorted(expert.items()), 0) == []
     with db.session() as s:
         assignment = claim_assignment(s, worker, "crowd", 600.0)
         planned = ka.plan_known_answers(s, assignment)
         again = ka.plan_known_answers(s, assignment)
         assignment_id = assignment.id
-    assert len(planned) == ka.MIXED_PER_ASSIGNMENT == len(again)
+    assert {r.known_answer_id for r in planned} == {k.id for k in made}
     assert {r.id for r in planned} == {r.id for r in again}  # asking again changes nothing
+    assert [r.position for r in planned] == [2, 4]
     with db.session(write=False) as s:
-        mixed = ka.mixed_frames(s, assignment_id)
-        real = list(s.scalars(select(Frame).where(Frame.rollout_id == assignment.rollout_id)))
-    positions = [p for p, _ in mixed]
-    assert positions == sorted(positions) and 0 not in positions
-    in_order = ka.insert_mixed(real, mixed)
-    assert len(in_order) == 6 + ka.MIXED_PER_ASSIGNMENT
-    assert [in_order[p].id for p, _ in mixed] == [f.id for _, f in mixed]
-
-    expert = {a.frame_id: a.expert_control for a in answers}
+        assert ka.mixed_frames(s, assignment_id) == []  # nothing shown from elsewhere
+        real = list(
+            s.scalars(select(Frame).where(Frame.rollout_id == rollout_id).order_by(Frame.t))
+        )
     labels = [(f.id, [0.0, 0.005, 0.0, 0.0]) for f in real]
-    first, second = (f for _, f in mixed)
-    labels += [(first.id, expert[first.id]), (second.id, [-0.2, -0.01, 0.0, 0.0])]
+    labels[2] = (real[2].id, expert[2])
+    labels[4] = (real[4].id, [0.2, 0.01, 0.0, 0.0])
     # A submission refused by the normal checks records no answers either (one transaction).
     with pytest.raises(InvalidInput), db.session() as s:
         rest = ka.take_known_answer_labels(s, assignment_id, worker, labels[1:])
@@ -67,7 +69,7 @@ def test_known_answers_are_mixed_unannounced_and_answered_apart_from_the_labels(
     with db.session() as s:
         rest = ka.take_known_answer_labels(s, assignment_id, worker, labels)
         submission = submit_labels(s, assignment_id, worker, rest)
-    assert submission.labels == 6 and len(rest) == 6
+    assert submission.labels == 6 and len(rest) == 6  # the quality frames are labels too
     with db.session(write=False) as s:
         stored = s.scalars(select(Label.frame_id).where(Label.run_id == run_id)).all()
         quality = ka.quality_scores(s)["worker"]
@@ -87,16 +89,13 @@ def test_known_answers_are_mixed_unannounced_and_answered_apart_from_the_labels(
         assert ka.quality_scores(s)["worker"].answered == 2
 
 
-def test_a_person_meets_the_known_answers_they_have_met_least(db, store):
+def test_practice_frames_are_never_planned_into_real_work(db, store):
     build_known_answers(db, store, n=4)
     worker = person(db, "worker", "crowd")
-    seen: list[int] = []
-    for _ in range(2):
-        queued_rollout(db, store, n=4)
-        with db.session() as s:
-            a = claim_assignment(s, worker, "crowd", 600.0)
-            seen += [r.known_answer_id for r in ka.plan_known_answers(s, a)]
-    assert len(set(seen)) == 4  # two assignments, four different frames
+    queued_rollout(db, store, n=4)
+    with db.session() as s:
+        a = claim_assignment(s, worker, "crowd", 600.0)
+        assert ka.plan_known_answers(s, a) == []
 
 
 def test_practice_answers_count_apart_from_real_work(db, store):
