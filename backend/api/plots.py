@@ -150,7 +150,8 @@ def cost_over_time_svg(title: str, charges: Sequence[Charge]) -> bytes:
     ax.grid(alpha=0.3)
     _legend_outside(ax)
     if times[-1] - times[0] < MIN_TIME_SPAN:
-        ax.set_xlim(times[0], times[0] + MIN_TIME_SPAN)
+        # A little room before the first charge, so its step does not sit on the axis.
+        ax.set_xlim(times[0] - MIN_TIME_SPAN / 20, times[0] + MIN_TIME_SPAN)
     locator = AutoDateLocator()
     ax.xaxis.set_major_locator(locator)
     ax.xaxis.set_major_formatter(ConciseDateFormatter(locator))

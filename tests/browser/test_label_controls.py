@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from browser_helpers import clamp, open_label_page, state_of
+from browser_helpers import clamp, open_label_page, screenshot, state_of
 
 from backend.sim import camera
 
@@ -102,3 +102,22 @@ def test_the_status_line_never_shows_a_stale_count(page, server, data):
     assert page.locator("#progress-text").inner_text() == f"8 of {n}"
     counts = re.findall(rf"(\d+) of {n}", page.inner_text("#status"))
     assert all(int(c) == 8 for c in counts), page.inner_text("#status")
+
+
+def test_the_page_fits_a_375_px_phone_and_works_from_the_keyboard(page, server, data):
+    crowd = data.person("crowd")
+    data.rollout(data.run(), 4, "crowd", seed=34)
+    page.set_viewport_size({"width": 375, "height": 800})
+    frames = open_label_page(page, server, crowd)
+    assert page.evaluate("document.documentElement.scrollWidth") <= 375
+    box = page.locator("#overlay").bounding_box()
+    assert box["x"] >= 0 and box["x"] + box["width"] <= 375
+    assert abs(box["width"] - box["height"]) < 1  # square, only smaller
+    page.locator("#overlay").focus()
+    for _ in frames:
+        page.keyboard.press("d")
+        page.keyboard.press("Enter")
+    assert page.evaluate("document.activeElement.id") == "submit"
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#done:not([hidden])")
+    screenshot(page, "label-phone", full_page=True)
