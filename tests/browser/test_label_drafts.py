@@ -77,7 +77,7 @@ def test_a_stale_second_tab_never_writes_over_the_first_tabs_labels(context, ser
     submit.click()
     tab2.wait_for_selector("#done:not([hidden])")
     tab1.wait_for_selector("#done:not([hidden])")
-    assert "Another tab" in tab1.inner_text("#done-text")
+    assert "In another tab" in tab1.inner_text("#done-text")
     rows = dataset(server, run_id, "crowd", admin)
     checked = 0
     for label, frame in zip(given, frames[:4], strict=True):
@@ -119,6 +119,14 @@ def test_a_clock_an_hour_fast_keeps_the_reservation_and_the_draft(browser, serve
         assert "Resumed your draft" in page.inner_text("#status")
         page.wait_for_timeout(2500)
         assert page.locator("#workspace").is_visible()
+
+        # Renewals that cannot reach the server: said, and the draft stays.
+        page.route("**/renew", lambda route: route.abort())
+        expect(page.locator("#lease")).to_contain_text("Could not reach the server")
+        page.wait_for_timeout(2000)
+        assert page.locator("#workspace").is_visible() and page.evaluate(STORED_DRAFT)
+        page.unroute("**/renew")
+        expect(page.locator("#lease")).to_contain_text("Reserved for you for another")
 
         # Only the server ends it: once its own clock passes the end, the page says so.
         from sqlalchemy import update

@@ -44,6 +44,7 @@ let work = null;
 // answers (expires_at against the server's own Date), null until the server has said.
 let leaseDeadline = null;
 let renewalsOver = false;
+let renewError = ""; // why the last renewal could not reach the server, until one does
 let lastExpiryCheck = -Infinity;
 let images = [];
 let pollTimer = null;
@@ -149,7 +150,7 @@ function closedElsewhere(closed) {
     $("expired-text").textContent = closed.text;
     show(ui.expired);
   } else {
-    $("done-text").textContent = `Another tab of this browser submitted roll-out ${a.rollout_id}. ${closed.text || ""}`.trim();
+    $("done-text").textContent = `In another tab of this browser: ${closed.text || `submitted roll-out ${a.rollout_id}.`}`;
     show(ui.done);
   }
   setMessage(ui.status, "");
@@ -344,6 +345,12 @@ function expiryTick() {
 function showLease() {
   const left = leaseLeftMs();
   ui.lease.className = "lease";
+  if (renewError) {
+    const time = left === null ? "" : ` It is reserved for another ${formatLeft(left)} by the server's clock as last seen.`;
+    ui.lease.textContent = `Could not reach the server to renew the reservation (${renewError}); retrying. Your draft is kept.${time}`;
+    ui.lease.className = "lease message warn";
+    return;
+  }
   if (left === null) {
     ui.lease.textContent = "Checking your reservation with the server…";
   } else if (renewalsOver) {
@@ -364,6 +371,7 @@ async function renewLease() {
       expect: [404, 409],
     });
     if (!work || work.assignment.assignment_id !== id) return;
+    renewError = "";
     if (status === 200) {
       work.assignment.expires_at = data.expires_at;
       learnDeadline(data.expires_at, serverTime);
@@ -378,7 +386,8 @@ async function renewLease() {
     }
   } catch (err) {
     // Offline for a moment: the draft is safe; the next renewal tries again.
-    ui.lease.textContent = `Could not reach the server to renew the reservation (${err.message}); retrying. Your draft is kept.`;
+    renewError = err.message;
+    showLease();
   }
 }
 
