@@ -31,12 +31,25 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=1_048_576, gt=0, description="larger bodies get 413")
     assignment_lease_seconds: float = Field(default=1800.0, gt=0)
 
-    # Failed logins per (username, client IP), counted in-process: after `login_max_failures`
-    # failures within `login_window_seconds`, that pair is refused with 429 for
-    # `login_lockout_seconds`.
+    # Failed logins, counted in the database (every server process shares the count): after
+    # `login_max_failures` failures of one username from one client IP, or
+    # `login_ip_max_failures` from one IP whatever the names, within `login_window_seconds`,
+    # that pair or IP is refused with 429 for `login_lockout_seconds`.
     login_max_failures: int = Field(default=5, ge=1)
+    login_ip_max_failures: int = Field(default=20, ge=1)
     login_window_seconds: float = Field(default=300.0, gt=0)
     login_lockout_seconds: float = Field(default=60.0, gt=0)
+    # Password hashing is the costly part of a sign-in: at most this many at once per process
+    # (the rest wait, without holding a request thread), and no more than
+    # `login_max_waiting` waiting; beyond that a sign-in is answered 503 at once.
+    login_hash_concurrency: int = Field(
+        default_factory=lambda: max(1, (os.cpu_count() or 2) // 2), ge=1, le=256
+    )
+    login_max_waiting: int = Field(default=16, ge=0)
+    # Proxies whose X-Forwarded-For / X-Forwarded-Proto are believed (uvicorn's
+    # forwarded_allow_ips: comma-separated IPs or networks, "*" for any). Empty: none, so the
+    # client IP the login throttle counts is the connection's own.
+    trusted_proxies: str = Field(default="", description="e.g. 127.0.0.1,10.0.0.0/8")
 
     # argon2id cost (RFC 9106 second recommended profile by default); tests may lower it.
     argon2_time_cost: int = Field(default=3, ge=1)

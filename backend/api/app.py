@@ -25,7 +25,7 @@ from backend.api.deps import PeopleCache
 from backend.api.errors import BodySizeLimit, install_error_handlers
 from backend.api.routers import auth, exports, labelling, runs
 from backend.api.routers.labelling import API_PREFIX, FrameKeyCache
-from backend.api.security import LoginThrottle
+from backend.api.security import HashLimiter, LoginThrottle
 from backend.db.frames import FrameStore
 from backend.db.migrate import check_schema_current
 from backend.db.policies import policy_store
@@ -81,7 +81,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = db
     app.state.frame_store = FrameStore(settings.frames_dir)
     app.state.policy_store = policy_store(settings.policies_dir)
-    app.state.login_throttle = LoginThrottle.from_settings(settings)
+    app.state.login_throttle = LoginThrottle.from_settings(settings, db)
+    app.state.hash_limiter = HashLimiter.from_settings(settings)
     app.state.people_cache = PeopleCache()
     app.state.frame_keys = FrameKeyCache()
     app.state.storage_full_until = 0.0  # set by errors.storage_full_response

@@ -21,6 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.db.errors import Conflict, InvalidInput, NotFound
+from backend.db.people import HashBusy
 from backend.storage import is_storage_full
 
 log = logging.getLogger("ladder.api")
@@ -81,6 +82,10 @@ def install_error_handlers(app: FastAPI) -> None:
             {"loc": ["body", *e["loc"]], "msg": e["msg"], "type": "value_error"} for e in exc.errors
         ]
         return _error(422, detail)
+
+    @app.exception_handler(HashBusy)
+    async def _hash_busy(request: Request, exc: HashBusy) -> JSONResponse:
+        return _error(503, str(exc), {"Retry-After": "2"})
 
     @app.exception_handler(ValueError)
     async def _value(request: Request, exc: ValueError) -> JSONResponse:

@@ -7,7 +7,9 @@ state-changing request authenticated by the cookie must carry the header X-CSRF-
 plain HTML forms, the form field `csrf_token` checked by the page itself with check_csrf), whose
 value is csrf_token_for(<cookie value>): an HMAC of the session token, so nothing is stored.
 
-Login throttling is in-process (per server process), per (username, client IP): see LoginThrottle.
+Login throttling is counted in the database (shared by every server process), per (username,
+client IP) and per client IP (LoginThrottle); password hashing is bounded per process
+(HashLimiter).
 """
 
 from __future__ import annotations
@@ -16,16 +18,19 @@ import hashlib
 import hmac
 import math
 import re
-import threading
 import time
-from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
+from typing import TypeVar
 
+import anyio
+import anyio.to_thread
 import jwt
 from fastapi import HTTPException, Request, Response, status
 
 from backend.api.schemas import MAX_ID
+from backend.db import throttle
 from backend.db.base import utcnow
 from backend.db.models import ROLE_TIER
 from backend.db.people import MAX_PASSWORD_LENGTH, USERNAME_PATTERN, authenticate
@@ -37,6 +42,7 @@ SESSION_COOKIE = "ladder_session"
 CSRF_HEADER = "X-CSRF-Token"
 CSRF_FORM_FIELD = "csrf_token"
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -199,78 +205,115 @@ def client_ip(request: Request) -> str:
 
 
 class LoginThrottle:
-    """Failed logins per (username, IP) in a sliding window; too many lock the pair out a while.
+    """Failed logins, counted in the database so that every server process shares the count
+    (backend.db.throttle): per (username, client IP), and per client IP whatever the names, so
+    naming many usernames does not sidestep it. The client IP is the connection's own unless a
+    proxy named in the settings (trusted_proxies) forwarded it.
 
-    In-process: each server process counts on its own (a multi-process deployment multiplies the
-    allowance by the process count, which still bounds guessing to a slow trickle).
+    The methods keep the in-process throttle's signatures (the pages' sign-in uses them too).
     """
 
-    MAX_KEYS = 100_000
-
-    def __init__(self, max_failures: int, window_s: float, lockout_s: float):
+    def __init__(
+        self,
+        db: Database,
+        max_failures: int,
+        ip_max_failures: int,
+        window_s: float,
+        lockout_s: float,
+    ):
+        self.db = db
         self.max_failures = max_failures
+        self.ip_max_failures = ip_max_failures
         self.window_s = window_s
         self.lockout_s = lockout_s
-        self._failures: dict[tuple[str, str], deque[float]] = {}
-        self._locked_until: dict[tuple[str, str], float] = {}
-        self._lock = threading.Lock()
+        self._failures_seen = 0
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> LoginThrottle:
+    def from_settings(cls, settings: Settings, db: Database | None = None) -> LoginThrottle:
+        if db is None:
+            raise ValueError("the login throttle counts in the database: pass the Database")
         return cls(
+            db,
             settings.login_max_failures,
+            settings.login_ip_max_failures,
             settings.login_window_seconds,
             settings.login_lockout_seconds,
         )
 
+    @staticmethod
+    def _keys(username: str, ip: str) -> tuple[str, str]:
+        return f"name:{username[:64].lower()}@{ip[:100]}", f"ip:{ip[:100]}"
+
     def retry_after(self, username: str, ip: str) -> float:
-        """Seconds until this pair may try again (0: now)."""
-        key = (username.lower(), ip)
-        with self._lock:
-            until = self._locked_until.get(key, 0.0)
-            left = until - time.monotonic()
-            if left <= 0 and until:
-                del self._locked_until[key]
-            return max(left, 0.0)
+        """Seconds until this name may try again from this IP (0: now)."""
+        with self.db.connection(write=False) as connection:
+            return throttle.locked_for(connection, self._keys(username, ip))
 
     def failed(self, username: str, ip: str) -> None:
-        key = (username.lower(), ip)
-        now = time.monotonic()
-        with self._lock:
-            if len(self._failures) >= self.MAX_KEYS:
-                self._prune(now)
-            window = self._failures.setdefault(key, deque())
-            window.append(now)
-            while window and window[0] < now - self.window_s:
-                window.popleft()
-            if len(window) >= self.max_failures:
-                self._locked_until[key] = now + self.lockout_s
-                window.clear()
+        pair, by_ip = self._keys(username, ip)
+        with self.db.connection() as connection:
+            throttle.record_failure(
+                connection, pair, self.max_failures, self.window_s, self.lockout_s
+            )
+            throttle.record_failure(
+                connection, by_ip, self.ip_max_failures, self.window_s, self.lockout_s
+            )
+            self._failures_seen += 1
+            if self._failures_seen % 100 == 0:  # keep the table small
+                throttle.prune(connection, self.window_s)
 
     def succeeded(self, username: str, ip: str) -> None:
-        with self._lock:
-            self._failures.pop((username.lower(), ip), None)
+        # The pair only: one good account must not wash an IP's failures away.
+        with self.db.connection() as connection:
+            throttle.forget(connection, self._keys(username, ip)[:1])
 
-    def _prune(self, now: float) -> None:
-        for key in [k for k, w in self._failures.items() if not w or w[-1] < now - self.window_s]:
-            del self._failures[key]
-        for key in [k for k, t in self._locked_until.items() if t < now]:
-            del self._locked_until[key]
-        if len(self._failures) >= self.MAX_KEYS:  # still full: forget the oldest half
-            for key in list(self._failures)[: self.MAX_KEYS // 2]:
-                del self._failures[key]
+
+class LoginBusy(Exception):
+    """More sign-ins are waiting to be hashed than the settings allow."""
+
+
+class HashLimiter:
+    """At most `concurrency` password hashes at once in this process, and at most
+    `max_waiting` sign-ins waiting for one: the CPU a flood of sign-ins can take is bounded,
+    and the waiting ones hold no request thread (they wait on the event loop)."""
+
+    def __init__(self, concurrency: int, max_waiting: int):
+        self.limiter = anyio.CapacityLimiter(concurrency)
+        self.max_waiting = max_waiting
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> HashLimiter:
+        return cls(settings.login_hash_concurrency, settings.login_max_waiting)
+
+    async def run(self, func: Callable[[], T]) -> T:
+        """`func()` in a worker thread once a hashing slot is free; LoginBusy if too many wait."""
+        stats = self.limiter.statistics()
+        if stats.borrowed_tokens >= self.limiter.total_tokens and (
+            stats.tasks_waiting >= self.max_waiting
+        ):
+            raise LoginBusy()
+        return await anyio.to_thread.run_sync(func, limiter=self.limiter)
+
+
+def login_busy() -> HTTPException:
+    return HTTPException(
+        status.HTTP_503_SERVICE_UNAVAILABLE,
+        detail="too many sign-ins at once; retry shortly",
+        headers={"Retry-After": "2"},
+    )
 
 
 def check_login(
     request: Request, db: Database, settings: Settings, username: str, password: str
 ) -> Principal:
-    """Verify a username and password, throttled per (username, IP): the one login path, used by
-    the token endpoint and by the pages' /login. HTTP 401 on a wrong pair, 429 while locked out.
+    """Verify a username and password, throttled per (username, IP) and per IP: the token
+    endpoint's login (the pages' /login uses the same throttle). HTTP 401 on a wrong pair, 429
+    while locked out. Blocking: run it through HashLimiter.run from the event loop.
     """
-    throttle: LoginThrottle = request.app.state.login_throttle
+    throttle_: LoginThrottle = request.app.state.login_throttle
     ip = client_ip(request)
     key_name = username[:64]
-    wait = throttle.retry_after(key_name, ip)
+    wait = throttle_.retry_after(key_name, ip)
     if wait > 0:
         seconds = str(math.ceil(wait))
         raise HTTPException(
@@ -286,7 +329,7 @@ def check_login(
             if found is not None:
                 person = Principal(found.id, found.username, found.role)
     if person is None:
-        throttle.failed(key_name, ip)
+        throttle_.failed(key_name, ip)
         raise unauthorized("wrong username or password")
-    throttle.succeeded(key_name, ip)
+    throttle_.succeeded(key_name, ip)
     return person

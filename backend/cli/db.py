@@ -168,5 +168,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # full collection scans only what requests leave behind (it scanned ~130,000 objects for
     # 60-150 ms, every second or so under load, with the event loop stopped).
     gc.freeze()
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
+    settings = get_settings()
+    # X-Forwarded-For is believed only from the proxies the settings name (uvicorn itself
+    # trusts 127.0.0.1 by default, which would let any local client pick its throttled IP).
+    proxies = settings.trusted_proxies.strip()
+    uvicorn.run(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        proxy_headers=bool(proxies),
+        forwarded_allow_ips=proxies or "",
+    )
     return 0

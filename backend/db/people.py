@@ -7,6 +7,7 @@ of a name finds its account. A disabled account cannot sign in, and its tokens a
 from __future__ import annotations
 
 import re
+import threading
 import time
 
 from argon2 import PasswordHasher
@@ -132,18 +133,45 @@ def list_people(session: Session) -> list[Person]:
 
 
 _dummy_hashes: dict[int, str] = {}
+# Seconds a sign-in waits for a hashing slot before it is answered "busy".
+HASH_WAIT_S = 10.0
+_slots: dict[int, threading.BoundedSemaphore] = {}
+_slots_lock = threading.Lock()
+
+
+class HashBusy(Exception):
+    """No password-hashing slot came free in time (a flood of sign-ins): retry later."""
+
+
+def _hash_slots(settings: Settings | None) -> threading.BoundedSemaphore:
+    """The process's bound on concurrent password checks (settings.login_hash_concurrency)."""
+    n = (settings or get_settings()).login_hash_concurrency
+    with _slots_lock:
+        if n not in _slots:
+            _slots[n] = threading.BoundedSemaphore(n)
+        return _slots[n]
 
 
 def authenticate(
     session: Session, username: str, password: str, settings: Settings | None = None
 ) -> Person | None:
-    """The person if the password is right and the account enabled, else None."""
+    """The person if the password is right and the account enabled, else None.
+
+    At most settings.login_hash_concurrency checks run at once in a process, whatever the entry
+    (the token endpoint, the pages' sign-in): HashBusy if no slot comes free in HASH_WAIT_S.
+    """
     person = get_person_by_username(session, username)
-    if person is None or person.disabled:
-        # Verify against a dummy hash of the same cost, so an unknown name takes as long as a
-        # wrong password and does not reveal which names exist.
-        hasher = _hasher(settings)
-        dummy = _dummy_hashes.setdefault(id(hasher), hasher.hash("not a password"))
-        verify_password(dummy, password)
-        return None
-    return person if verify_password(person.password_hash, password) else None
+    slots = _hash_slots(settings)
+    if not slots.acquire(timeout=HASH_WAIT_S):
+        raise HashBusy("too many sign-ins at once; retry shortly")
+    try:
+        if person is None or person.disabled:
+            # Verify against a dummy hash of the same cost, so an unknown name takes as long as
+            # a wrong password and does not reveal which names exist.
+            hasher = _hasher(settings)
+            dummy = _dummy_hashes.setdefault(id(hasher), hasher.hash("not a password"))
+            verify_password(dummy, password)
+            return None
+        return person if verify_password(person.password_hash, password) else None
+    finally:
+        slots.release()

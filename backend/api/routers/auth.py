@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Response, status
@@ -12,10 +13,13 @@ from backend.api.deps import AdminUser, CurrentUser, DatabaseDep, SettingsDep
 from backend.api.errors import responses
 from backend.api.schemas import AccountOut, TokenOut, UserCreate, UserOut, UserPatch
 from backend.api.security import (
+    HashLimiter,
+    LoginBusy,
     TokenSubject,
     check_login,
     clear_session_cookie,
     create_access_token,
+    login_busy,
     revoke_token,
 )
 from backend.db.models import ROLE_TIER, Person
@@ -36,13 +40,21 @@ router = APIRouter(tags=["auth"])
     summary="Sign in: username and password (form fields) for a bearer token",
     responses=responses(400, 401, 413, 422, 429, 503),
 )
-def issue_token(
+async def issue_token(
     request: Request,
     form: Annotated[OAuth2PasswordRequestForm, Depends()],
     db: DatabaseDep,
     settings: SettingsDep,
 ) -> TokenOut:
-    person = check_login(request, db, settings, form.username, form.password)
+    # async: a sign-in waits for a hashing slot on the event loop, not in a request thread, so
+    # a flood of sign-ins leaves the other endpoints their threads.
+    limiter: HashLimiter = request.app.state.hash_limiter
+    try:
+        person = await limiter.run(
+            functools.partial(check_login, request, db, settings, form.username, form.password)
+        )
+    except LoginBusy:
+        raise login_busy() from None
     token = create_access_token(settings, person.id, person.username, person.role)
     return TokenOut(access_token=token, expires_in=int(settings.access_token_minutes * 60))
 
