@@ -242,7 +242,12 @@ class LoginThrottle:
 
     @staticmethod
     def _keys(username: str, ip: str) -> tuple[str, str]:
-        return f"name:{username[:64].lower()}@{ip[:100]}", f"ip:{ip[:100]}"
+        # Digests: any string a client sends (NUL bytes, lone surrogates) is a safe key.
+        def digest(text: str) -> str:
+            return hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:40]
+
+        name, address = digest(username[:64].lower()), digest(ip[:100])
+        return f"name:{name}@{address}", f"ip:{address}"
 
     def retry_after(self, username: str, ip: str) -> float:
         """Seconds until this name may try again from this IP (0: now)."""
@@ -303,6 +308,19 @@ def login_busy() -> HTTPException:
     )
 
 
+def refuse_if_locked(request: Request, username: str) -> None:
+    """HTTP 429 (with Retry-After) while this name at this IP, or this IP, is locked out."""
+    throttle_: LoginThrottle = request.app.state.login_throttle
+    wait = throttle_.retry_after(username[:64], client_ip(request))
+    if wait > 0:
+        seconds = str(math.ceil(wait))
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS,
+            detail=f"too many failed logins; retry in {seconds} s",
+            headers={"Retry-After": seconds},
+        )
+
+
 def check_login(
     request: Request, db: Database, settings: Settings, username: str, password: str
 ) -> Principal:
@@ -313,14 +331,7 @@ def check_login(
     throttle_: LoginThrottle = request.app.state.login_throttle
     ip = client_ip(request)
     key_name = username[:64]
-    wait = throttle_.retry_after(key_name, ip)
-    if wait > 0:
-        seconds = str(math.ceil(wait))
-        raise HTTPException(
-            status.HTTP_429_TOO_MANY_REQUESTS,
-            detail=f"too many failed logins; retry in {seconds} s",
-            headers={"Retry-After": seconds},
-        )
+    refuse_if_locked(request, username)
     person = None
     # Names that cannot exist (NUL bytes, too long) are refused without a database round trip.
     if re.fullmatch(USERNAME_PATTERN, username) and len(password) <= MAX_PASSWORD_LENGTH:

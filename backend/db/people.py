@@ -160,7 +160,9 @@ def authenticate(
     At most settings.login_hash_concurrency checks run at once in a process, whatever the entry
     (the token endpoint, the pages' sign-in): HashBusy if no slot comes free in HASH_WAIT_S.
     """
-    person = get_person_by_username(session, username)
+    # A name that cannot exist (NUL bytes, too long) never reaches the database.
+    valid = re.fullmatch(USERNAME_PATTERN, username) is not None
+    person = get_person_by_username(session, username) if valid else None
     slots = _hash_slots(settings)
     if not slots.acquire(timeout=HASH_WAIT_S):
         raise HashBusy("too many sign-ins at once; retry shortly")

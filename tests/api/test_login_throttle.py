@@ -112,3 +112,12 @@ def test_a_flood_of_sign_ins_is_bounded_and_the_rest_of_the_api_answers(
     assert set(statuses) <= {401, 503}, statuses
     assert statuses.count(503) > 0, statuses  # refused at once rather than queued
     assert max(latencies) < 2.0, latencies
+
+
+def test_a_name_that_cannot_exist_never_reaches_the_database(world):
+    """The pages' sign-in calls authenticate directly: a NUL byte must not reach PostgreSQL."""
+    from backend.db.people import authenticate
+
+    with world.db.session(write=False) as session:
+        assert authenticate(session, "bad\x00name", "whatever", world.settings) is None
+        assert authenticate(session, "x" * 65, "whatever", world.settings) is None

@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Response, status
 from fastapi.security import OAuth2PasswordRequestForm
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
 from backend.api.deps import AdminUser, CurrentUser, DatabaseDep, SettingsDep
@@ -20,6 +21,7 @@ from backend.api.security import (
     clear_session_cookie,
     create_access_token,
     login_busy,
+    refuse_if_locked,
     revoke_token,
 )
 from backend.db.models import ROLE_TIER, Person
@@ -49,6 +51,8 @@ async def issue_token(
     # async: a sign-in waits for a hashing slot on the event loop, not in a request thread, so
     # a flood of sign-ins leaves the other endpoints their threads.
     limiter: HashLimiter = request.app.state.hash_limiter
+    # A locked-out name or IP is refused before it waits for a hashing slot.
+    await run_in_threadpool(refuse_if_locked, request, form.username)
     try:
         person = await limiter.run(
             functools.partial(check_login, request, db, settings, form.username, form.password)

@@ -167,7 +167,7 @@ def _labelling_tier(user: Principal, tier: str | None) -> str:
     summary="Lease the next roll-out waiting for the caller's tier (204: no work)",
     responses={
         204: {"description": "no work for this tier now; ask again later"},
-        **responses(401, 403, 422, 503),
+        **responses(401, 403, 422, 503, 507),
     },
 )
 async def post_assignment(
@@ -236,7 +236,7 @@ def get_one_assignment(
             "model": SubmissionOut,
             "description": "the same body was submitted before; nothing charged",
         },
-        **responses(401, 403, 404, 409, 413, 422, 503),
+        **responses(401, 403, 404, 409, 413, 422, 503, 507),
     },
     openapi_extra=request_body(LabelsIn),
 )
