@@ -253,10 +253,10 @@ class Bot:
     ) -> list[float]:
         snapshot = world_of.get(frame["frame_id"])
         if snapshot is None:
-            # A frame without a recorded world (a known-answer frame mixed into the assignment,
-            # or a roll-out stored without snapshots): a simulated person cannot see the scene
-            # as the supervisor needs it, so it keeps the policy's proposal, as a hurried person
-            # would. Counted in stats.unseen.
+            # A frame without a recorded world (a roll-out stored without snapshots, or a frame
+            # mixed in from elsewhere before migration ka02): a simulated person cannot see the
+            # scene as the supervisor needs it, so it keeps the policy's proposal, as a hurried
+            # person would. Counted in stats.unseen.
             self.stats.unseen += 1
             bounds = np.asarray(STEP_BOUNDS)
             proposal = np.asarray(frame["policy_control"], dtype=np.float64)
