@@ -29,9 +29,10 @@ def sign_in(page, server, username: str, password: str = PASSWORD, next_path: st
     page.wait_for_url(lambda url: "/login" not in url)
 
 
-def simulated_frames(n: int, seed: int):
+def simulated_frames(n: int, seed: int, *, worlds: bool = False):
     """n frames of a real simulated episode driven by the analytical supervisor (a stand-in for a
-    policy): images, states and the driving control as policy_control."""
+    policy): images, states and the driving control as policy_control; with `worlds`, each frame's
+    world snapshot too (as the worker stores them, so the simulated expert can answer frames)."""
     from backend.db.schemas import FrameIn
     from backend.sim.render import render
     from backend.sim.scenes import sample_scene
@@ -46,7 +47,12 @@ def simulated_frames(n: int, seed: int):
         image = render(world)
         control = supervisor.control(Observation(world.state, image))
         frames.append(
-            FrameIn(image=image, state=world.state.tolist(), policy_control=control.tolist())
+            FrameIn(
+                image=image,
+                state=world.state.tolist(),
+                policy_control=control.tolist(),
+                world_snapshot=world.snapshot() if worlds else None,
+            )
         )
         world.step(control)
     return frames

@@ -250,15 +250,26 @@ class Data:
         with self.server.db.session() as s:
             return [a.frame_id for a in ka.add_known_answers(s, self.server.store, generated)]
 
-    def rollout(self, run_id: int, n_frames: int, tier: str, seed: int = 0) -> int:
+    def rollout(
+        self, run_id: int, n_frames: int, tier: str, seed: int = 0, *, quality: bool = False
+    ) -> int:
+        """A queued roll-out; with `quality`, as the worker stores one for people: its frames'
+        worlds kept and a few of its own frames answered by the simulated expert."""
+        from backend.db import known_answers as ka
         from backend.db.rollouts import create_rollout, queue_for_labelling
 
-        frames = simulated_frames(n_frames, seed)
+        frames = simulated_frames(n_frames, seed, worlds=quality)
+        # The planner runs outside the transaction, as in the worker.
+        answers = (
+            ka.answer_rollout_frames([f.world_snapshot for f in frames], seed) if quality else []
+        )
         with self.server.db.session() as s:
             rollout = create_rollout(
                 s, run_id, 1, None, frames, self.server.store, tier=tier, seed=seed
             )
             queue_for_labelling(s, rollout.id, tier)
+            if quality:
+                ka.add_rollout_known_answers(s, rollout.id, answers, seed)
             return rollout.id
 
 

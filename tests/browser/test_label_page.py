@@ -409,38 +409,87 @@ def test_with_no_work_the_page_says_so_and_checks_again_by_itself(page, server, 
     )
 
 
-def test_known_answer_frames_mixed_into_real_work_give_the_quality_score(page, server, data):
-    from backend.db import known_answers as ka
+def _set_sliders(page, correction: list[float]) -> None:
+    """Set a frame's whole action with the three sliders (degrees, millimetres)."""
+    r, e, t = correction
+    page.locator("#label-rot").fill(f"{r / DEG:.1f}")
+    page.locator("#label-ext").fill(f"{e * 1000:.1f}")
+    page.locator("#label-turn").fill(f"{t / DEG:.1f}")
 
-    known = set(data.known_answers())
+
+def test_known_answer_frames_mixed_into_real_work_give_the_quality_score(page, server, data):
+    from sqlalchemy import select
+
+    from backend.db import known_answers as ka
+    from backend.db.models import Frame
+
+    practice = set(data.known_answers())
     crowd, admin = data.person("crowd"), data.person("admin")
     run_id = data.run()
-    data.rollout(run_id, 8, "crowd", seed=11)
+    # As the worker stores a roll-out for people: two of its own frames answered by the
+    # simulated expert from their stored worlds.
+    rollout_id = data.rollout(run_id, 8, "crowd", seed=11, quality=True)
+    with server.db.session(write=False) as s:
+        own = s.scalars(select(Frame.id).where(Frame.rollout_id == rollout_id).order_by(Frame.t))
+        own = list(own)
+        expert = dict(
+            s.execute(
+                select(ka.KnownAnswer.frame_id, ka.KnownAnswer.expert_control)
+                .join(Frame, Frame.id == ka.KnownAnswer.frame_id)
+                .where(Frame.rollout_id == rollout_id, ka.KnownAnswer.purpose == "quality")
+            ).all()
+        )
+    assert len(expert) == ka.MIXED_PER_ASSIGNMENT
     frames = open_label_page(page, server, crowd)
-    mixed = [i for i, f in enumerate(frames) if f["frame_id"] in known]
-    # Unannounced: two more frames than the roll-out has, never the first, shaped like the rest.
-    assert len(frames) == 8 + ka.MIXED_PER_ASSIGNMENT and len(mixed) == ka.MIXED_PER_ASSIGNMENT
-    assert 0 not in mixed
+    # Unannounced: the assignment is the roll-out's own 8 frames, in order, nothing added; the
+    # quality frames are among them (never the first), shaped like the rest; no practice frame.
+    ids = [f["frame_id"] for f in frames]
+    assert ids == own and [f["t"] for f in frames] == list(range(8))
+    quality = [i for i, f in enumerate(frames) if f["frame_id"] in expert]
+    assert len(quality) == ka.MIXED_PER_ASSIGNMENT and 0 not in quality
+    assert not practice & set(ids)
     assert {tuple(sorted(f)) for f in frames} == {tuple(sorted(frames[0]))}
+
+    # The first quality frame is answered as the simulated expert would, the second far from it;
+    # every other frame carries its starting value over.
+    agree_at, miss_at = quality
     page.locator("#overlay").focus()
-    for _ in frames:
+    for i, f in enumerate(frames):
+        if i in quality:
+            answer = expert[f["frame_id"]]
+            if i == agree_at:
+                _set_sliders(page, [answer[0], answer[1], answer[3]])
+            else:
+                _set_sliders(page, [-math.copysign(15 * DEG, answer[0] or 1.0), 0.0, 0.0])
+            page.locator("#overlay").focus()
         page.keyboard.press("Enter")
+    given = page.evaluate("window.ladder.work.labels")
     page.get_by_role("button", name="Submit all labels").click()
     page.wait_for_selector("#done:not([hidden])")
-    # Only the roll-out's own frames became (charged) labels.
+    assert f"all 8 frames of roll-out {rollout_id}" in page.inner_text("#done-text")
+
+    # Every frame, the quality frames included, became a stored, paid label, as given.
     rows = dataset(server, run_id, "crowd", admin)
-    assert len(rows) == 8 and not set(rows) & known
+    assert sorted(rows) == sorted(own)
+    for lab, f in zip(given, frames, strict=True):
+        assert rows[f["frame_id"]]["control"] == pytest.approx(stored_control(lab, f), abs=1e-12)
     costs = server.api("GET", f"/runs/{run_id}/costs", admin).json()
     assert costs["by_tier"]["crowd"]["labels"] == 8
-    # The answers to the known-answer frames are this person's quality score.
+    assert costs["by_tier"]["crowd"]["cost"] == pytest.approx(8 * 0.1 / limits.T)
+    # The two answers, judged against the expert's, are this person's quality score.
+    verdicts = [
+        ka.judge(stored_control(given[i], frames[i]), expert[frames[i]["frame_id"]]).agrees
+        for i in quality
+    ]
+    assert verdicts == [True, False]
     overview = server.api("GET", "/admin/overview", admin).json()
     me = next(p for p in overview["people"] if p["username"] == crowd)
-    assert me["known_answers"] == ka.MIXED_PER_ASSIGNMENT
-    assert me["quality"] == me["agreed"] / me["known_answers"]
+    assert (me["known_answers"], me["agreed"]) == (ka.MIXED_PER_ASSIGNMENT, 1)
+    assert me["quality"] == pytest.approx(0.5)
     page.get_by_role("button", name="Sign out").click()
     sign_in(page, server, admin)
     person_row = page.locator("#people-body tr", has_text=crowd)
     person_row.wait_for()
     cells = person_row.locator("td").all_inner_texts()
-    assert cells[5] == f"{me['agreed']} of {me['known_answers']} agreed"
-    assert cells[6] == f"{round(me['quality'] * 100)}%"
+    assert cells[5] == "1 of 2 agreed"
+    assert cells[6] == "50%"
