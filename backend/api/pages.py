@@ -37,6 +37,7 @@ from backend.api.security import (
     csrf_token_for,
     decode_access_token,
     issue_session_cookie,
+    revoke_token,
 )
 from backend.db.people import authenticate
 from backend.settings import Settings
@@ -331,10 +332,20 @@ def logout_form(request: Request) -> Response:
 def logout(
     request: Request,
     settings: SettingsDep,
+    db: DatabaseDep,
     csrf_token: Annotated[str, Form(alias=CSRF_FORM_FIELD, max_length=256)] = "",
 ) -> Response:
-    if request.cookies.get(SESSION_COOKIE):
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if cookie:
         check_csrf(settings, request, csrf_token)  # 403 without this session's token
+        # Revoked, not only cleared: a copy of the cookie (another tab's, a stolen one) must stop
+        # working too, in every server process. An expired or forged cookie signs nobody in.
+        try:
+            subject = decode_access_token(settings, cookie)
+        except HTTPException:
+            subject = None
+        if subject is not None and page_user(request) is not None:
+            revoke_token(db, subject, int(subject))
     response = RedirectResponse("/login?notice=signed-out", status.HTTP_303_SEE_OTHER)
     clear_session_cookie(response)
     return response

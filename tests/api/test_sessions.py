@@ -64,6 +64,37 @@ def test_logout_by_page_session_needs_csrf_and_ends_the_cookie(world: World, set
     assert page.status_code == 303 and page.headers["location"].startswith("/login")
 
 
+def test_the_pages_sign_out_revokes_the_session_not_only_the_cookie(world: World, settings, other):
+    token = _token(world.user("crowd", "cleo"))
+    for client in (world.client, other):
+        client.cookies.set(SESSION_COOKIE, token)
+    assert other.get("/api/v1/me").status_code == 200
+    refused = world.client.post("/logout", data={}, follow_redirects=False)
+    assert refused.status_code == 403  # no CSRF token: still signed in
+    assert world.client.get("/api/v1/me").status_code == 200
+    r = world.client.post(
+        "/logout", data={"csrf_token": csrf_token_for(settings, token)}, follow_redirects=False
+    )
+    assert r.status_code == 303 and r.headers["location"] == "/login?notice=signed-out"
+    # A copy of the old cookie (another tab, another process) no longer signs anyone in.
+    for client in (world.client, other):
+        client.cookies.set(SESSION_COOKIE, token)
+        me = client.get("/api/v1/me")
+        assert me.status_code == 401 and "signed out" in me.json()["detail"]
+        page = client.get("/label", follow_redirects=False)
+        assert page.status_code == 303 and page.headers["location"].startswith("/login")
+        client.cookies.clear()
+        # Nor does the same token as a bearer.
+        bearer = client.get("/api/v1/me", headers={"Authorization": f"Bearer {token}"})
+        assert bearer.status_code == 401
+    # Signing out again with the dead cookie is harmless.
+    world.client.cookies.set(SESSION_COOKIE, token)
+    again = world.client.post(
+        "/logout", data={"csrf_token": csrf_token_for(settings, token)}, follow_redirects=False
+    )
+    assert again.status_code == 303
+
+
 def test_disabling_refuses_tokens_and_sign_in_at_once_and_enabling_needs_a_new_sign_in(
     world: World, other
 ):

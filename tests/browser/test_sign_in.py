@@ -27,6 +27,7 @@ def test_sign_in_shows_the_pages_of_each_role_and_sign_out_ends_the_session(page
     assert nav_titles(page) == ["Label", "Tutorial"]
     assert page.locator("#whoami").inner_text() == crowd
 
+    session = next(c for c in page.context.cookies() if c["name"] == "ladder_session")
     page.get_by_role("button", name="Sign out").click()
     page.wait_for_url(re.compile(r"/login\?notice=signed-out"))
     assert "You are signed out." in page.inner_text("main")
@@ -34,6 +35,13 @@ def test_sign_in_shows_the_pages_of_each_role_and_sign_out_ends_the_session(page
     assert "/login" in page.url
     # The API no longer accepts the browser either.
     assert page.request.get(server.url("/api/v1/me")).status == 401
+    # Not just forgotten by this browser: the session itself is over, so a copy of the old
+    # cookie (kept by another tab, or stolen) signs nobody in.
+    page.context.add_cookies([session])
+    me = page.request.get(server.url("/api/v1/me"))
+    assert me.status == 401 and "signed out" in me.json()["detail"]
+    page.goto(server.url("/label"))
+    assert "/login" in page.url
 
 
 def test_admins_see_the_dashboard_and_crowd_workers_may_not(page, server, data):
