@@ -17,6 +17,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 ADMIN_USERNAME = "admin"
@@ -48,13 +49,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "up", help="migrate, seed a demo run, start the server and a worker (Ctrl-C stops)"
     )
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the server listens on (default 127.0.0.1: this machine only; "
+        "0.0.0.0 for every network interface)",
+    )
+    parser.add_argument(
+        "--port", type=int, default=8000, help="port the server listens on (default 8000)"
+    )
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the data folder: the SQLite database, frames, policies, the secret key (default "
+        "LADDER_DATA_DIR, else ./data); the server, worker and bots all use it",
+    )
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument(
         "--bots", action="store_true", help="also start simulated crowd and expert labellers"
     )
-    parser.add_argument("--bot-pace", default="human", choices=("human", "fast"))
+    parser.add_argument(
+        "--bot-pace",
+        default="human",
+        choices=("human", "fast"),
+        help="with --bots: human (they pause to look and decide, as a person would) or fast "
+        "(no pauses) (default human)",
+    )
     parser.add_argument("--no-demo", action="store_true", help="do not seed the demo run")
     parser.set_defaults(func=cmd_up)
 
@@ -154,6 +176,12 @@ def _stop(processes: list[tuple[str, subprocess.Popen]], timeout: float = 40.0) 
 
 
 def cmd_up(args: argparse.Namespace) -> int:
+    if args.data_dir is not None:
+        # Through the environment, so the server, worker and bots started below use it too.
+        os.environ["LADDER_DATA_DIR"] = str(args.data_dir.expanduser().resolve())
+        from backend.settings import get_settings
+
+        get_settings.cache_clear()
     if not 0 < args.port < 65536:
         raise ValueError(f"--port must be 1-65535, got {args.port}")
     if args.workers < 1:
