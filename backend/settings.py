@@ -11,6 +11,7 @@ import os
 import secrets
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import AliasChoices, Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -67,6 +68,19 @@ class Settings(BaseSettings):
         default=False, description="set the Secure flag on the session cookie"
     )
 
+    # Operations (backend/metrics.py, backend/logs.py). /metrics answers loopback clients only,
+    # unless a token is set: then anyone who sends `Authorization: Bearer <token>`, and no one
+    # without it (a reverse proxy on the same host would make every client look local).
+    metrics_token: str | None = Field(default=None, description="bearer token for /metrics")
+    metrics_dir: Path | None = Field(
+        default=None,
+        description="the processes' shared metric files; default PROMETHEUS_MULTIPROC_DIR, "
+        "else <data_dir>/metrics",
+    )
+    log_format: Literal["text", "json"] = Field(
+        default="text", description="json: one JSON object a line (ladder serve, ladder worker)"
+    )
+
     _secret: str | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
@@ -86,6 +100,13 @@ class Settings(BaseSettings):
         if self.database_url:
             return self.database_url
         return f"sqlite:///{self.data_dir / 'ladder.db'}"
+
+    @property
+    def metrics_folder(self) -> Path:
+        """Where every process of this deployment writes its metric files."""
+        from backend.metrics import metrics_dir
+
+        return metrics_dir(self.data_dir, self.metrics_dir)
 
     @property
     def frames_dir(self) -> Path:

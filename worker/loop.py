@@ -38,6 +38,7 @@ from typing import Any
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
+from backend import metrics
 from backend.db.base import utcnow
 from backend.db.errors import Conflict
 from backend.db.jobs import claim_job, fail_job
@@ -283,6 +284,7 @@ class Worker:
         beat = _Heartbeat(self, ctx)
         beat.start()
         started = time.monotonic()
+        outcome = "done"
         try:
             self.handlers[ctx.kind](ctx)
             if not ctx.committed:
@@ -296,28 +298,36 @@ class Worker:
                 ctx.result or "",
             )
         except LeaseLost as exc:
+            outcome = "lease_lost"
             log.warning("%s", exc)
         except Deferred as exc:
+            outcome = "deferred"
             with self.db.session() as session:
                 release_job(session, ctx.job_id, self.name, exc.delay_seconds)
         except Exception as exc:
-            self._settle_failure(ctx, exc)
+            outcome = self._settle_failure(ctx, exc)
         finally:
+            metrics.job_finished(
+                ctx.kind, outcome, time.monotonic() - started, ctx.payload, ctx.result
+            )
             beat.stop_event.set()
             with self._in_hand_lock:
                 self._in_hand = None
             self.processed += 1
 
-    def _settle_failure(self, ctx: JobContext, exc: Exception) -> None:
+    def _settle_failure(self, ctx: JobContext, exc: Exception) -> str:
+        """Record the failure; "dead" when the job will not run again, else "failed"."""
         final = isinstance(exc, InvalidRunSpec)  # retrying cannot fix the run's settings
         error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
         record = error if final else "".join(traceback.format_exception(exc)).strip()
         log.error("job %s %s attempt %s failed: %s", ctx.job_id, ctx.kind, ctx.attempts, record)
         retry = None if final else self.worker_settings.retry_delay(ctx.attempts)
+        outcome = "dead" if final else "failed"
         try:
             with self.db.session() as session:
                 job = fail_job(session, ctx.job_id, self.name, record, retry_in_seconds=retry)
                 if job.status in ("dead", "failed"):
+                    outcome = "dead"
                     fail_run(
                         session,
                         job.run_id,
@@ -326,6 +336,7 @@ class Worker:
                     )
         except Conflict:
             log.warning("job %s: lease lost before its failure was recorded", ctx.job_id)
+        return outcome
 
     # -- stopping ------------------------------------------------------------------------------
 

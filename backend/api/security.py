@@ -29,6 +29,7 @@ import anyio.to_thread
 import jwt
 from fastapi import HTTPException, Request, Response, status
 
+from backend import metrics
 from backend.api.schemas import MAX_ID
 from backend.db import throttle
 from backend.db.base import utcnow
@@ -252,9 +253,13 @@ class LoginThrottle:
     def retry_after(self, username: str, ip: str) -> float:
         """Seconds until this name may try again from this IP (0: now)."""
         with self.db.connection(write=False) as connection:
-            return throttle.locked_for(connection, self._keys(username, ip))
+            wait = throttle.locked_for(connection, self._keys(username, ip))
+        if wait > 0:
+            metrics.login_throttled("locked")
+        return wait
 
     def failed(self, username: str, ip: str) -> None:
+        metrics.login_failed()
         pair, by_ip = self._keys(username, ip)
         with self.db.connection() as connection:
             throttle.record_failure(
@@ -296,6 +301,7 @@ class HashLimiter:
         if stats.borrowed_tokens >= self.limiter.total_tokens and (
             stats.tasks_waiting >= self.max_waiting
         ):
+            metrics.login_throttled("busy")
             raise LoginBusy()
         return await anyio.to_thread.run_sync(func, limiter=self.limiter)
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import logging
 
 from backend.cli._database import open_database
 from backend.settings import get_settings
@@ -154,21 +155,30 @@ def cmd_users_passwd(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from backend import metrics
     from backend.api.app import create_app
     from backend.db.migrate import SchemaOutOfDate
+    from backend.logs import configure_logging, uvicorn_log_config
 
     if not 0 < args.port < 65536:
         raise ValueError(f"--port must be 1-65535, got {args.port}")
+    settings = get_settings()
+    configure_logging(args.log_level, settings.log_format, "server")
     try:
-        app = create_app(get_settings())
+        app = create_app(settings)
     except SchemaOutOfDate as exc:
         raise ValueError(str(exc)) from None
-    print(f"Ladder at http://{args.host}:{args.port}/ (API docs at /docs)", flush=True)
+    # Before anything counts: the workers write into the same folder, /metrics adds them up.
+    metrics.enable(settings.metrics_folder)
+    where = f"Ladder at http://{args.host}:{args.port}/ (API docs at /docs)"
+    if settings.log_format == "json":  # every line of the output is then one JSON object
+        logging.getLogger("ladder.serve").info(where)
+    else:
+        print(where, flush=True)
     # Everything loaded so far lives as long as the process; out of the collector's sight, a
     # full collection scans only what requests leave behind (it scanned ~130,000 objects for
     # 60-150 ms, every second or so under load, with the event loop stopped).
     gc.freeze()
-    settings = get_settings()
     # X-Forwarded-For is believed only from the proxies the settings name (uvicorn itself
     # trusts 127.0.0.1 by default, which would let any local client pick its throttled IP).
     proxies = settings.trusted_proxies.strip()
@@ -177,6 +187,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         host=args.host,
         port=args.port,
         log_level=args.log_level,
+        log_config=uvicorn_log_config(args.log_level, settings.log_format),
         proxy_headers=bool(proxies),
         forwarded_allow_ips=proxies or "",
     )

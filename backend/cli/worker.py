@@ -38,12 +38,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _configure_logging(level: str) -> None:
-    logging.basicConfig(
-        level=getattr(logging, level.upper()),
-        format=f"%(asctime)s worker[{os.getpid()}] %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
-    logging.getLogger("alembic").setLevel(logging.WARNING)  # the schema check is not news
+    from backend.logs import configure_logging
+    from backend.settings import get_settings
+
+    configure_logging(level, get_settings().log_format, "worker")
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
@@ -60,6 +58,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 def _run_one(args: argparse.Namespace) -> int:
     import torch
 
+    from backend import metrics
     from backend.cli._database import open_database
     from worker.loop import Worker
     from worker.settings import WorkerSettings
@@ -67,6 +66,8 @@ def _run_one(args: argparse.Namespace) -> int:
     worker_settings = WorkerSettings()
     torch.set_num_threads(worker_settings.torch_threads or max(1, os.cpu_count() or 1))
     settings, db = open_database()
+    # The server's /metrics reads this folder: jobs, durations, programmatic labels.
+    metrics.enable(settings.metrics_folder)
     worker = Worker(db, settings, worker_settings)
     worker.install_signal_handlers()
     log = logging.getLogger("ladder.worker")

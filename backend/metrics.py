@@ -1,0 +1,300 @@
+"""Prometheus metrics of the server and the workers (prometheus-client, multiprocess mode).
+
+Every process of a deployment (`ladder serve`, each `ladder worker`) counts into its own files in
+one shared folder (PROMETHEUS_MULTIPROC_DIR, else LADDER_METRICS_DIR, else <data dir>/metrics:
+workers already share the data folder for frames and policies), and the server's `/metrics`
+adds them up (backend/api/routers/metrics.py). So one scrape of the API sees the workers too.
+
+Counters and histograms live here; what the database already knows (queue depth, open and
+expired leases, runs by status) is read from it at scrape time (`DatabaseCollector`), so it is
+never a gauge that drifts or that a dead process leaves behind.
+
+Every metric has labels: a child is created at its first `.labels()`, after `enable()` has
+switched prometheus-client to the shared files, never at import time.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import socket
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, values
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.multiprocess import MultiProcessCollector
+from prometheus_client.registry import Collector
+
+log = logging.getLogger("ladder.metrics")
+
+# Metrics of this process when multiprocess mode is off (in-process tests, a library user).
+REGISTRY = CollectorRegistry(auto_describe=True)
+
+LABELS = Counter(
+    "ladder_labels",
+    "Labels stored, per tier (people's through the API, programmatic tiers' by the worker)",
+    ["tier"],
+    registry=REGISTRY,
+)
+SUBMISSIONS = Counter(
+    "ladder_submissions",
+    "Label submissions accepted, per tier; result stored (new) or repeated (same body again)",
+    ["tier", "result"],
+    registry=REGISTRY,
+)
+LOGIN_FAILURES = Counter(
+    "ladder_login_failures",
+    "Failed sign-ins (API and pages), by reason: wrong_credentials (name or password)",
+    ["reason"],
+    registry=REGISTRY,
+)
+LOGIN_THROTTLED = Counter(
+    "ladder_login_throttled",
+    "Sign-ins refused by the throttle: locked (429, too many failures) or busy (503, hashing full)",
+    ["reason"],
+    registry=REGISTRY,
+)
+JOBS_FINISHED = Counter(
+    "ladder_jobs_finished",
+    "Job attempts ended, per kind; result done, failed (retried later), dead, deferred, lease_lost",
+    ["kind", "result"],
+    registry=REGISTRY,
+)
+JOB_FAILURES = Counter(
+    "ladder_job_failures",
+    "Failed job attempts (an exception in the handler), per kind",
+    ["kind"],
+    registry=REGISTRY,
+)
+# Jobs run from milliseconds (a skipped label job) to an hour (training the paper's network).
+_JOB_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1800, 3600)
+JOB_SECONDS = Histogram(
+    "ladder_job_duration_seconds",
+    "Wall time of a job's attempt, per kind (train: a round's training; rollout: one roll-out)",
+    ["kind", "result"],
+    buckets=_JOB_BUCKETS,
+    registry=REGISTRY,
+)
+HTTP_REQUESTS = Counter(
+    "ladder_http_requests",
+    "HTTP requests answered, per method, route template and status code",
+    ["method", "route", "status"],
+    registry=REGISTRY,
+)
+_HTTP_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10)
+HTTP_SECONDS = Histogram(
+    "ladder_http_request_duration_seconds",
+    "Time to answer an HTTP request, per method and route template",
+    ["method", "route"],
+    buckets=_HTTP_BUCKETS,
+    registry=REGISTRY,
+)
+
+_enabled_dir: Path | None = None
+
+
+def metrics_dir(data_dir: Path, configured: Path | None = None) -> Path:
+    """Where the processes' metric files go: PROMETHEUS_MULTIPROC_DIR when set (the library's own
+    setting), else `configured` (LADDER_METRICS_DIR), else <data dir>/metrics."""
+    env = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+    if env:
+        return Path(env)
+    return configured if configured is not None else data_dir / "metrics"
+
+
+def _host_tag() -> str:
+    # Containers of one compose stack share the folder and all have small pids (often 1): the
+    # host name (the container id) keeps their files apart. '_' separates the file name's
+    # fields, so it is kept out.
+    return re.sub(r"[^A-Za-z0-9.-]", "-", socket.gethostname())[:64] or "host"
+
+
+def enable(directory: Path) -> Path:
+    """Count into `directory` from now on (shared by every process of the deployment).
+
+    Call once at process start, before any metric is touched. Children of this process inherit
+    PROMETHEUS_MULTIPROC_DIR, so `ladder worker --concurrency N`'s processes count there too.
+    """
+    global _enabled_dir
+    directory = Path(directory).expanduser().resolve()
+    directory.mkdir(parents=True, exist_ok=True)
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(directory)
+    host = _host_tag()
+    values.ValueClass = values.MultiProcessValue(process_identifier=lambda: f"{host}-{os.getpid()}")
+    _enabled_dir = directory
+    return directory
+
+
+def enabled_dir() -> Path | None:
+    """The shared folder this process counts into, or None (in-process counters only)."""
+    return _enabled_dir
+
+
+def registry_for_scrape(extra: Collector | None = None) -> CollectorRegistry:
+    """A registry holding every process's metrics (or this process's alone), plus `extra`."""
+    if _enabled_dir is not None:
+        registry = CollectorRegistry()
+        MultiProcessCollector(registry, path=str(_enabled_dir))
+    else:
+        registry = CollectorRegistry()
+        registry.register(_Forward(REGISTRY))
+    if extra is not None:
+        registry.register(extra)
+    return registry
+
+
+class _Forward(Collector):
+    """Collects another registry's metrics (the in-process ones) into a scrape's registry."""
+
+    def __init__(self, source: CollectorRegistry):
+        self.source = source
+
+    def collect(self) -> Iterator[Metric]:
+        yield from self.source.collect()
+
+
+# -- what the code calls (one line at each place it counts) ---------------------------------
+
+
+def labels_stored(tier: str, count: int) -> None:
+    if count > 0:
+        LABELS.labels(tier).inc(count)
+
+
+def submission(tier: str, created: bool, labels: int) -> None:
+    """An accepted label submission (a repeat of the same body stores nothing new)."""
+    SUBMISSIONS.labels(tier, "stored" if created else "repeated").inc()
+    if created:
+        labels_stored(tier, labels)
+
+
+def login_failed(reason: str = "wrong_credentials") -> None:
+    LOGIN_FAILURES.labels(reason).inc()
+
+
+def login_throttled(reason: str) -> None:
+    LOGIN_THROTTLED.labels(reason).inc()
+
+
+def job_finished(
+    kind: str,
+    result: str,
+    seconds: float,
+    payload: Mapping[str, Any] | None = None,
+    outcome: Mapping[str, Any] | None = None,
+) -> None:
+    """A job attempt ended (result: done, failed, dead, deferred, lease_lost); a programmatic
+    tier's label job also counts its labels."""
+    JOBS_FINISHED.labels(kind, result).inc()
+    JOB_SECONDS.labels(kind, result).observe(seconds)
+    if result in ("failed", "dead"):
+        JOB_FAILURES.labels(kind).inc()
+    if kind == "label" and result == "done" and payload and outcome:
+        labels = outcome.get("labels")
+        if isinstance(labels, int):
+            labels_stored(str(payload.get("tier", "unknown")), labels)
+
+
+def http_request(method: str, route: str, status: int, seconds: float) -> None:
+    HTTP_REQUESTS.labels(method, route, str(status)).inc()
+    HTTP_SECONDS.labels(method, route).observe(seconds)
+
+
+# -- read from the database at scrape time ---------------------------------------------------
+
+
+class DatabaseCollector(Collector):
+    """Queue depth, leases and runs, counted in the database when Prometheus scrapes.
+
+    Lease events are totals over the assignments table: every row was a lease handed out, and
+    its status says how it ended (an active lease past its time counts as expired: claims treat
+    it so). A status added later (e.g. released) shows up under its own name.
+    """
+
+    def __init__(self, db: Any):
+        self.db = db
+
+    def collect(self) -> Iterator[Metric]:
+        up = GaugeMetricFamily("ladder_metrics_database_up", "1 when the scrape read the database")
+        try:
+            jobs, leases, runs = self._read()
+        except Exception:  # a scrape must answer even while the database is away
+            log.warning("metrics: reading the database failed", exc_info=True)
+            up.add_metric([], 0)
+            yield up
+            return
+        up.add_metric([], 1)
+        yield up
+
+        queue = GaugeMetricFamily(
+            "ladder_jobs",
+            "Jobs not done, by kind and status (queued: new or to retry, running, failed, dead)",
+            labels=["kind", "status"],
+        )
+        for (kind, status), count in sorted(jobs.items()):
+            queue.add_metric([kind, status], count)
+        yield queue
+
+        events = CounterMetricFamily(
+            "ladder_assignment_leases",
+            "Assignment leases by tier: handed_out, and how they ended (submitted, expired, ...)",
+            labels=["tier", "event"],
+        )
+        open_ = GaugeMetricFamily(
+            "ladder_assignment_leases_open", "Leases held now (active, in time)", labels=["tier"]
+        )
+        for tier, by_status in sorted(leases.items()):
+            events.add_metric([tier, "handed_out"], sum(by_status.values()))
+            for status, count in sorted(by_status.items()):
+                if status != "active":
+                    events.add_metric([tier, status], count)
+            open_.add_metric([tier], by_status.get("active", 0))
+        yield events
+        yield open_
+
+        by_run = GaugeMetricFamily("ladder_runs", "Runs by status", labels=["status"])
+        for status, count in sorted(runs.items()):
+            by_run.add_metric([status], count)
+        yield by_run
+
+    def _read(self) -> tuple[dict, dict, dict]:
+        from sqlalchemy import and_, case, func, select
+
+        from backend.db.base import utcnow
+        from backend.db.models import Assignment, Job, Run
+
+        now = utcnow()
+        with self.db.session(write=False) as session:
+            # Done jobs are history (ladder_jobs_finished_total counts them): the index on
+            # status keeps this a look at the live part of the table.
+            jobs = {
+                (kind, status): count
+                for kind, status, count in session.execute(
+                    select(Job.kind, Job.status, func.count())
+                    .where(Job.status != "done")
+                    .group_by(Job.kind, Job.status)
+                )
+            }
+            status = case(
+                (
+                    and_(Assignment.status == "active", Assignment.expires_at <= now),
+                    "expired",
+                ),
+                else_=Assignment.status,
+            )
+            leases: dict[str, dict[str, int]] = {}
+            for tier, state, count in session.execute(
+                select(Assignment.tier, status, func.count()).group_by(Assignment.tier, status)
+            ):
+                by_status = leases.setdefault(tier, {})
+                by_status[state] = by_status.get(state, 0) + count
+            runs = {
+                status: count
+                for status, count in session.execute(
+                    select(Run.status, func.count()).group_by(Run.status)
+                )
+            }
+        return jobs, leases, runs
