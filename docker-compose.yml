@@ -6,6 +6,11 @@
 # Workers share the job queue in PostgreSQL (FOR UPDATE SKIP LOCKED) and the /data volume (frames,
 # policies, datasets); scale them freely. On several machines, point DATABASE_URL at one
 # PostgreSQL and mount one shared file system at /data.
+#
+# Monitoring: Prometheus (http://127.0.0.1:9090) scrapes the API's /metrics, which adds up the
+# server's and every worker's counters (their files are in /data/metrics); Grafana
+# (http://127.0.0.1:3000, admin / $GRAFANA_ADMIN_PASSWORD) shows deploy/grafana/dashboards/.
+# /metrics wants LADDER_METRICS_TOKEN: set your own, the default below is public.
 
 x-ladder: &ladder
   build: .
@@ -44,6 +49,9 @@ services:
 
   api:
     <<: *ladder
+    environment:
+      <<: *ladder-env
+      LADDER_METRICS_TOKEN: ${LADDER_METRICS_TOKEN:-ladder-metrics-change-me}
     command: ["ladder", "serve", "--host", "0.0.0.0", "--port", "8000"]
     ports:
       - "${LADDER_PORT:-8000}:8000"
@@ -64,6 +72,46 @@ services:
       migrate:
         condition: service_completed_successfully
 
+  prometheus:
+    image: prom/prometheus:v3.5.0
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=30d
+    volumes:
+      - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    configs:
+      - source: metrics_token
+        target: /etc/prometheus/metrics_token
+    ports:
+      - "127.0.0.1:${PROMETHEUS_PORT:-9090}:9090"  # no auth of its own: this host only
+    restart: unless-stopped
+    depends_on:
+      - api
+
+  grafana:
+    image: grafana/grafana:12.1.0
+    environment:
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/ladder.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/etc/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "${GRAFANA_PORT:-3000}:3000"
+    restart: unless-stopped
+    depends_on:
+      - prometheus
+
+configs:
+  # The scrape's bearer token, the same value the api service checks.
+  metrics_token:
+    content: ${LADDER_METRICS_TOKEN:-ladder-metrics-change-me}
+
 volumes:
   pg-data:
   ladder-data:
+  prometheus-data:
+  grafana-data:
