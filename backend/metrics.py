@@ -45,6 +45,12 @@ SUBMISSIONS = Counter(
     ["tier", "result"],
     registry=REGISTRY,
 )
+RELEASES = Counter(
+    "ladder_assignment_releases",
+    "Assignments given back by their labeller (the roll-out went back to the queue), per tier",
+    ["tier"],
+    registry=REGISTRY,
+)
 LOGIN_FAILURES = Counter(
     "ladder_login_failures",
     "Failed sign-ins (API and pages), by reason: wrong_credentials (name or password)",
@@ -171,6 +177,10 @@ def submission(tier: str, created: bool, labels: int) -> None:
         labels_stored(tier, labels)
 
 
+def lease_released(tier: str) -> None:
+    RELEASES.labels(tier).inc()
+
+
 def login_failed(reason: str = "wrong_credentials") -> None:
     LOGIN_FAILURES.labels(reason).inc()
 
@@ -211,7 +221,9 @@ class DatabaseCollector(Collector):
 
     Lease events are totals over the assignments table: every row was a lease handed out, and
     its status says how it ended (an active lease past its time counts as expired: claims treat
-    it so). A status added later (e.g. released) shows up under its own name.
+    it so). A released assignment is stored as expired, so `expired` counts those too, and
+    ladder_assignment_releases_total tells them apart; a status added later shows up under its
+    own name.
     """
 
     def __init__(self, db: Any):
@@ -240,7 +252,8 @@ class DatabaseCollector(Collector):
 
         events = CounterMetricFamily(
             "ladder_assignment_leases",
-            "Assignment leases by tier: handed_out, and how they ended (submitted, expired, ...)",
+            "Assignment leases by tier: handed_out, and how they ended (submitted; expired: "
+            "ran out or released)",
             labels=["tier", "event"],
         )
         open_ = GaugeMetricFamily(
