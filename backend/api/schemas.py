@@ -153,6 +153,12 @@ class AssignmentOut(BaseModel):
     status: Literal["active", "submitted", "expired"]
     expires_at: datetime
     frames: list[FrameOut]
+    resumed: bool | None = Field(
+        None,
+        description="POST /assignments and GET /assignments/current: true when this is the "
+        "caller's own open assignment given back (handed to them earlier, e.g. on another "
+        "device), false when it was handed out just now; null elsewhere",
+    )
 
 
 class LabelIn(BaseModel):

@@ -460,6 +460,24 @@ def mixed_frames(session: Session, assignment_id: str) -> list[tuple[int, Frame]
     )
 
 
+def mixed_frame_positions(
+    session: Session | Connection, assignment_id: str
+) -> list[tuple[int, int]]:
+    """mixed_frames as (position, frame id), at the driver level: for an assignment given back
+    to its holder (POST /assignments resuming it), which is shown as it was first handed out."""
+    return [
+        (int(position), int(frame_id))
+        for position, frame_id in run_sql(
+            connection_of(session),
+            "SELECT r.position, k.frame_id FROM known_answer_responses r"
+            " JOIN known_answers k ON k.id = r.known_answer_id"
+            " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
+            " WHERE r.assignment_id = ? AND f.rollout_id != a.rollout_id ORDER BY r.position",
+            (str(assignment_id),),
+        )
+    ]
+
+
 def insert_mixed(items: list[Any], mixed: Sequence[tuple[int, Any]]) -> list[Any]:
     """`items` with each (position, item) of `mixed` inserted at its position, in order."""
     out = list(items)

@@ -8,6 +8,12 @@ row claimed and committed meanwhile is re-checked and skipped; on SQLite the cla
 index (one active assignment per task) backs both. An expired lease is simply claimable again: the
 old assignment is marked expired when the task is handed to the next person.
 
+One open assignment per person and tier (API.md v1.1): `take_assignment` gives back the
+person's own open assignment before it claims a new one (serialised per person: SQLite's write
+lock, a PostgreSQL advisory lock), so a second device or a retried request resumes the same
+roll-out instead of stranding one. `release_assignment` hands a roll-out back at once: its lease
+and its budget reservation end, nothing is charged.
+
 Submissions are all-or-nothing (one transaction: labels, the ledger charge, the assignment's and
 the task's new state) and idempotent: the body's digest is kept, the same body again returns the
 first answer, a different one is a Conflict.
@@ -177,6 +183,118 @@ def claim_assignment(
         connection, "UPDATE label_tasks SET lease_expires_at = ? WHERE id = ?", (stamp, task_id)
     )
     return assignment
+
+
+# pg_advisory_xact_lock's first key for one person's claims (the second is the person's id).
+_PERSON_LOCK_CLASS = 0x1ADE
+
+
+def open_assignment(
+    session: Session | Connection,
+    person_id: int,
+    tier: str | None = None,
+    *,
+    now: datetime | None = None,
+) -> Assignment | None:
+    """The person's own open assignment (active, lease not run out) for `tier` (any tier when
+    None), the oldest first; None if they hold none. Not attached to any session."""
+    connection = connection_of(session)
+    table = Assignment.__table__
+    query = select(table).where(
+        table.c.person_id == person_id,
+        table.c.status == "active",
+        table.c.expires_at > (now or utcnow()),
+    )
+    if tier is not None:
+        query = query.where(table.c.tier == tier)
+    row = connection.execute(query.order_by(table.c.created_at).limit(1)).mappings().first()
+    return Assignment(**row) if row is not None else None
+
+
+def take_assignment(
+    session: Session | Connection,
+    person_id: int,
+    tier: str,
+    lease_seconds: float,
+    *,
+    run_id: int | None = None,
+    now: datetime | None = None,
+) -> tuple[Assignment, bool] | None:
+    """(assignment, resumed): the person's own open assignment for `tier` if they hold one
+    (resumed True), else a newly claimed one (claim_assignment; resumed False); None when there
+    is no work. Conflict if they hold one of another run than `run_id` (one open assignment per
+    person and tier). Call inside a write unit of work."""
+    now = now or utcnow()
+    connection = connection_of(session)
+    if connection.dialect.name == "postgresql":
+        # Two requests of one person at once (two devices) must not both find none and claim.
+        run_sql(connection, "SELECT pg_advisory_xact_lock(?, ?)", (_PERSON_LOCK_CLASS, person_id))
+    held = open_assignment(connection, person_id, tier, now=now)
+    if held is not None:
+        if run_id is not None and held.run_id != run_id:
+            raise Conflict(
+                f"you hold assignment {held.id} (roll-out {held.rollout_id} of run "
+                f"{held.run_id}) for the {tier} tier; submit or release it first"
+            )
+        return held, True
+    claimed = claim_assignment(connection, person_id, tier, lease_seconds, run_id=run_id, now=now)
+    return (claimed, False) if claimed is not None else None
+
+
+def release_assignment(
+    session: Session | Connection,
+    assignment_id: str,
+    person_id: int,
+    *,
+    now: datetime | None = None,
+) -> bool:
+    """Give an assignment back: its roll-out is claimable again at once and its budget
+    reservation ends (a released assignment is marked expired, its lease ended now); nothing is
+    charged. True if it was released, False if it had already lapsed or been released (nothing
+    to do). NotFound for an unknown id; Conflict if it is someone else's or submitted."""
+    now = now or utcnow()
+    _check_assignment_id(assignment_id)
+    connection = connection_of(session)
+    lock = ""
+    if connection.dialect.name == "postgresql":
+        # Task, then assignment: the order claims and submissions lock in.
+        run_sql(
+            connection,
+            "SELECT id FROM label_tasks"
+            " WHERE id = (SELECT task_id FROM assignments WHERE id = ?) FOR UPDATE",
+            (assignment_id,),
+        )
+        lock = " FOR UPDATE"
+    stamp = db_time(connection, now)
+    row = run_sql(
+        connection,
+        "SELECT person_id, status, expires_at <= ?, task_id FROM assignments WHERE id = ?" + lock,
+        (stamp, assignment_id),
+    ).fetchone()
+    if row is None:
+        raise NotFound(f"no assignment {assignment_id}")
+    owner, status, lapsed, task_id = row
+    if owner != person_id:
+        raise Conflict(f"assignment {assignment_id} belongs to someone else")
+    if status == "submitted":
+        raise Conflict(f"assignment {assignment_id} is already submitted; nothing to release")
+    if status != "active" or lapsed:
+        return False  # already back in the queue (perhaps handed to someone else since)
+    run_sql(
+        connection,
+        "UPDATE assignments SET status = 'expired', expires_at = ? WHERE id = ?",
+        (stamp, assignment_id),
+    )
+    run_sql(
+        connection,
+        "UPDATE label_tasks SET lease_expires_at = NULL WHERE id = ? AND status = 'open'",
+        (task_id,),
+    )
+    if isinstance(session, Session):  # an Assignment it loaded before is stale now
+        loaded = session.identity_map.get(session.identity_key(Assignment, assignment_id))
+        if loaded is not None:
+            session.expire(loaded)
+    return True
 
 
 _UUID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")

@@ -11,6 +11,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from sqlalchemy import Connection
 
+from backend import metrics
 from backend.api.deps import (
     CurrentUser,
     DatabaseDep,
@@ -31,7 +32,13 @@ from backend.api.security import Principal
 from backend.api.transactions import read_transaction, write_transaction
 from backend.db import known_answers
 from backend.db.errors import NotFound
-from backend.db.labelling import Submission, claim_assignment, submit_labels
+from backend.db.labelling import (
+    Submission,
+    open_assignment,
+    release_assignment,
+    submit_labels,
+    take_assignment,
+)
 from backend.db.models import Assignment, Frame
 from backend.db.rollouts import frame_rows, frame_text_rows, frame_text_rows_by_id
 from backend.db.session import run_sql
@@ -54,10 +61,12 @@ def _assignment_payload(
     assignment: Assignment,
     frames: list[tuple[int, int, list, list]],
     mixed: Sequence[tuple[int, tuple[int, int, list, list]]],
+    resumed: bool | None = None,
 ) -> dict:
     if mixed:
         frames = known_answers.insert_mixed(frames, mixed)
     return {
+        "resumed": resumed,
         "assignment_id": assignment.id,
         "run_id": assignment.run_id,
         "rollout_id": assignment.rollout_id,
@@ -85,6 +94,7 @@ def assignment_out(
     assignment: Assignment,
     frames: list[tuple[int, int, list, list]],
     mixed: Sequence[tuple[int, Frame]] = (),
+    resumed: bool | None = None,
 ) -> AssignmentOut:
     """The assignment with its frames (rows of rollouts.frame_rows).
 
@@ -92,7 +102,7 @@ def assignment_out(
     (known_answers.mixed_frames), which the person labels like the others.
     """
     rows = [(pos, _frame_row(f)) for pos, f in mixed]
-    return AssignmentOut.model_validate(_assignment_payload(assignment, frames, rows))
+    return AssignmentOut.model_validate(_assignment_payload(assignment, frames, rows, resumed))
 
 
 _FRAME_TEMPLATE = (
@@ -125,6 +135,7 @@ def assignment_json(
     assignment: Assignment,
     frames: Sequence[tuple[int, int, str, str]],
     mixed: Sequence[tuple[int, tuple[int, int, str, str]]] = (),
+    resumed: bool | None = None,
 ) -> bytes:
     """The assignment as AssignmentOut's JSON, made from frame text rows (frame_text_rows;
     `mixed`: (position, text row) pairs) without decoding and re-encoding their vectors or
@@ -139,6 +150,7 @@ def assignment_json(
             "tier": assignment.tier,
             "status": assignment.status,
             "expires_at": assignment.expires_at.isoformat().replace("+00:00", "Z"),
+            "resumed": resumed,
         }
     )
     body = ", ".join(_frame_json(*row) for row in frames)
@@ -164,10 +176,16 @@ def _labelling_tier(user: Principal, tier: str | None) -> str:
     "/assignments",
     status_code=201,
     response_model=AssignmentOut,
-    summary="Lease the next roll-out waiting for the caller's tier (204: no work)",
+    summary="Lease the next roll-out waiting for the caller's tier, or give back the caller's "
+    "own open one (204: no work)",
+    description="One person holds at most one open assignment per tier: while they hold one "
+    "(same tier; same run when `run_id` is given), it is returned again (`resumed`: true), "
+    "with the time left on its lease, instead of a new one. 409 if it is of another run than "
+    "`run_id`. A new assignment of a budgeted run reserves its cost until it is submitted, "
+    "released or its lease runs out.",
     responses={
         204: {"description": "no work for this tier now; ask again later"},
-        **responses(401, 403, 422, 503, 507),
+        **responses(401, 403, 409, 422, 503, 507),
     },
 )
 async def post_assignment(
@@ -186,26 +204,87 @@ async def post_assignment(
 ) -> AssignmentOut | Response:
     tier = _labelling_tier(user, tier)
 
-    # One short write transaction of driver-level SQL: the lease, the known-answer frames mixed
-    # in, and the frames read back (a second, read transaction would cost more than the read).
+    # One short write transaction of driver-level SQL: the lease (or the person's own open
+    # assignment), the known-answer frames, and the frames read back (a second, read
+    # transaction would cost more than the read).
     def lease(connection: Connection) -> tuple | None:
-        assignment = claim_assignment(
+        taken = take_assignment(
             connection, user.id, tier, settings.assignment_lease_seconds, run_id=run_id
         )
-        if assignment is None:
+        if taken is None:
             return None
+        assignment, resumed = taken
         frames = frame_text_rows(connection, assignment.rollout_id)
-        planned = known_answers.mix_into_new_assignment(connection, assignment, len(frames))
+        if resumed:  # shown as first handed out (frames mixed in before ka02 included)
+            planned = known_answers.mixed_frame_positions(connection, assignment.id)
+        else:
+            planned = known_answers.mix_into_new_assignment(connection, assignment, len(frames))
         mixed = []
         if planned:
             by_id = frame_text_rows_by_id(connection, [frame_id for _, frame_id in planned])
             mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
-        return assignment, frames, mixed
+        return assignment, frames, mixed, resumed
 
     leased = await write_transaction(db, lease)
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
+    # 201 either way: v1 clients take any 201 as their assignment to label.
     return Response(assignment_json(*leased), status_code=201, media_type="application/json")
+
+
+@router.get(
+    "/assignments/current",
+    response_model=AssignmentOut,
+    summary="The caller's own open assignment, to resume it on another device (204: none)",
+    description="Active, with its lease not run out; for the caller's tier (admins: `tier` "
+    "if given, else any). Reading it does not renew the lease.",
+    responses={
+        204: {"description": "the caller holds no open assignment"},
+        **responses(401, 403, 503),
+    },
+)
+def get_current_assignment(
+    user: LabellerUser,
+    db: DatabaseDep,
+    tier: Annotated[
+        Literal["crowd", "expert"] | None,
+        Query(description="the tier: by role for crowd and expert; admins may name one"),
+    ] = None,
+) -> AssignmentOut | Response:
+    if user.role != "admin":
+        tier = _labelling_tier(user, tier)
+    with db.session(write=False) as session:
+        assignment = open_assignment(session, user.id, tier)
+        if assignment is None:
+            return Response(status_code=status.HTTP_204_NO_CONTENT)
+        return assignment_out(
+            assignment,
+            frame_rows(session, assignment.rollout_id),
+            known_answers.mixed_frames(session, assignment.id),
+            resumed=True,
+        )
+
+
+@router.post(
+    "/assignments/{assignment_id}/release",
+    status_code=204,
+    response_class=Response,
+    summary="Give one of your assignments back: its roll-out goes back to the queue at once",
+    description="Nothing is charged, and a budgeted run's reservation for it ends. Releasing "
+    "one already released or whose lease ran out answers 204 too; someone else's or a "
+    "submitted one → 409.",
+    responses=responses(401, 403, 404, 409, 422, 503, 507),
+)
+async def post_release(
+    assignment_id: AssignmentId, user: LabellerUser, db: DatabaseDep
+) -> Response:
+    released = await write_transaction(
+        db,
+        functools.partial(release_assignment, assignment_id=assignment_id, person_id=user.id),
+    )
+    if released:
+        metrics.lease_released(user.tier or "admin")
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.get(
@@ -256,6 +335,7 @@ async def post_labels(
         return submit_labels(connection, assignment_id, user.id, real)
 
     submission = await write_transaction(db, submit)
+    metrics.submission(user.tier or "admin", submission.created, submission.labels)
     # A Response, not the model: validating the return value costs more than building it
     # (SubmissionOut documents it).
     out = {

@@ -2,7 +2,9 @@
 // assignment and every correction so far) lives in localStorage, so a reload or a closed tab loses
 // nothing; tabs of one browser share it (each write carries a revision, and a tab never writes over
 // a newer one); the lease is renewed while the page is open, and its time left is reckoned from
-// the server's clock, never this computer's.
+// the server's clock, never this computer's. A person holds one open roll-out per tier: asking for
+// work on another device gives back the same one, and "Return this roll-out" puts it back in the
+// queue at once.
 
 import { api, ApiError, detailText, setMessage } from "./api.js";
 import { CorrectionControls, keyBelongsToFocus } from "./controls.js";
@@ -23,6 +25,7 @@ const ui = {
   noWork: $("no-work"),
   expired: $("expired"),
   done: $("done"),
+  released: $("released"),
   counter: $("counter"),
   scrub: $("scrub"),
   progress: $("progress"),
@@ -53,7 +56,8 @@ let expiryTimer = null;
 let submitting = false;
 
 function show(section) {
-  for (const s of [ui.workspace, ui.noWork, ui.expired, ui.done]) s.hidden = s !== section;
+  for (const s of [ui.workspace, ui.noWork, ui.expired, ui.done, ui.released]) s.hidden = s !== section;
+  $("return-confirm").hidden = true;
 }
 
 // --- draft ------------------------------------------------------------------------------------
@@ -149,6 +153,9 @@ function closedElsewhere(closed) {
   if (closed.reason === "expired") {
     $("expired-text").textContent = closed.text;
     show(ui.expired);
+  } else if (closed.reason === "released") {
+    $("released-text").textContent = `In another tab of this browser: ${closed.text}`;
+    show(ui.released);
   } else {
     $("done-text").textContent = `In another tab of this browser: ${closed.text || `submitted roll-out ${a.rollout_id}.`}`;
     show(ui.done);
@@ -184,6 +191,15 @@ async function requestWork() {
     }
     learnDeadline(data.expires_at, serverTime);
     start({ assignment: data, labels: data.frames.map(() => null), done: data.frames.map(() => false), index: 0, rev: 0 }, false);
+    if (data.resumed) {
+      // Reserved for this person earlier, elsewhere: the same roll-out again, not a second one.
+      setMessage(
+        ui.status,
+        `Roll-out ${data.rollout_id} was already reserved for you (in another browser or on another device), so here it is again. ` +
+          "Labels given there are not here; whichever copy is submitted first counts.",
+        "warn",
+      );
+    }
   } catch (err) {
     // A network hiccup or a server error: say so, and keep trying.
     setMessage(ui.status, `Could not get work: ${err.message}. Trying again shortly.`, "error");
@@ -409,6 +425,57 @@ function leaseExpired() {
   $("new-work").focus();
 }
 
+// --- returning a roll-out -----------------------------------------------------------------------
+
+// Ask first when labels would be dropped (inline, not a dialog: no work is lost by a slip).
+function askRelease() {
+  if (!work || submitting) return;
+  const k = work.done.filter(Boolean).length;
+  if (k === 0) {
+    release();
+    return;
+  }
+  $("return-question").textContent =
+    `Return roll-out ${work.assignment.rollout_id} to the queue? ` +
+    `The ${k} frame${k === 1 ? "" : "s"} you labelled will be dropped, and someone else may take it.`;
+  $("return-confirm").hidden = false;
+  $("return-no").focus();
+}
+
+function keepLabelling() {
+  $("return-confirm").hidden = true;
+  ui.canvas.focus();
+}
+
+async function release() {
+  if (!work || submitting) return;
+  $("return-confirm").hidden = true;
+  const a = work.assignment;
+  try {
+    const { status, data } = await api("POST", `/assignments/${encodeURIComponent(a.assignment_id)}/release`, undefined, {
+      expect: [404, 409],
+    });
+    if (status === 409) {
+      setMessage(ui.status, `Could not return it: ${detailText(data && data.detail)}`, "error");
+      return;
+    }
+  } catch (err) {
+    setMessage(ui.status, `Could not return it: ${err.message}. Your draft is kept; try again.`, "error");
+    return;
+  }
+  if (!work || work.assignment.assignment_id !== a.assignment_id) return;
+  stopLeaseTimers();
+  overlay.enabled = false;
+  controls.setEnabled(false);
+  const text = `You returned roll-out ${a.rollout_id}: it has gone back to the queue, and nothing was charged.`;
+  dropDraft("released", text);
+  work = null;
+  $("released-text").textContent = text;
+  setMessage(ui.status, "");
+  show(ui.released);
+  $("after-release").focus();
+}
+
 // --- submit -------------------------------------------------------------------------------------
 
 async function submit() {
@@ -499,6 +566,10 @@ async function main() {
   ui.submit.addEventListener("click", submit);
   $("new-work").addEventListener("click", requestWork);
   $("next-rollout").addEventListener("click", requestWork);
+  $("after-release").addEventListener("click", requestWork);
+  $("return").addEventListener("click", askRelease);
+  $("return-yes").addEventListener("click", release);
+  $("return-no").addEventListener("click", keepLabelling);
   document.addEventListener("keydown", onKey);
   window.addEventListener("storage", onStorage);
   window.ladder = { overlay, world, get work() { return work; } };
