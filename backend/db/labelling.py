@@ -247,11 +247,12 @@ def release_assignment(
     person_id: int,
     *,
     now: datetime | None = None,
-) -> bool:
+) -> str | None:
     """Give an assignment back: its roll-out is claimable again at once and its budget
     reservation ends (a released assignment is marked expired, its lease ended now); nothing is
-    charged. True if it was released, False if it had already lapsed or been released (nothing
-    to do). NotFound for an unknown id; Conflict if it is someone else's or submitted."""
+    charged. Its tier if it was released, None if it had already lapsed or been released
+    (nothing to do). NotFound for an unknown id; Conflict if it is someone else's or
+    submitted."""
     now = now or utcnow()
     _check_assignment_id(assignment_id)
     connection = connection_of(session)
@@ -268,18 +269,19 @@ def release_assignment(
     stamp = db_time(connection, now)
     row = run_sql(
         connection,
-        "SELECT person_id, status, expires_at <= ?, task_id FROM assignments WHERE id = ?" + lock,
+        "SELECT person_id, status, expires_at <= ?, task_id, tier FROM assignments WHERE id = ?"
+        + lock,
         (stamp, assignment_id),
     ).fetchone()
     if row is None:
         raise NotFound(f"no assignment {assignment_id}")
-    owner, status, lapsed, task_id = row
+    owner, status, lapsed, task_id, tier = row
     if owner != person_id:
         raise Conflict(f"assignment {assignment_id} belongs to someone else")
     if status == "submitted":
         raise Conflict(f"assignment {assignment_id} is already submitted; nothing to release")
     if status != "active" or lapsed:
-        return False  # already back in the queue (perhaps handed to someone else since)
+        return None  # already back in the queue (perhaps handed to someone else since)
     run_sql(
         connection,
         "UPDATE assignments SET status = 'expired', expires_at = ? WHERE id = ?",
@@ -294,7 +296,7 @@ def release_assignment(
         loaded = session.identity_map.get(session.identity_key(Assignment, assignment_id))
         if loaded is not None:
             session.expire(loaded)
-    return True
+    return tier
 
 
 _UUID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")

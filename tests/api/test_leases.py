@@ -14,6 +14,7 @@ import pytest
 from api_support import PASSWORD, World, labels_body
 from sqlalchemy import func, select, update
 
+from backend import metrics
 from backend.db.base import utcnow
 from backend.db.models import Assignment, CostEntry, Label, LabelTask
 
@@ -118,6 +119,7 @@ def test_release_puts_the_rollout_back_at_once_and_charges_nothing(world: World)
     unknown = "00000000-0000-4000-8000-000000000000"
     assert _release(world, crowd, unknown).status_code == 404
     assert _release(world, crowd, "not-a-uuid").status_code == 404
+    counted = metrics.RELEASES.labels("crowd")._value.get()
     r = _release(world, crowd, a["assignment_id"])
     assert r.status_code == 204, r.text
     assert world.client.get("/api/v1/assignments/current", headers=crowd).status_code == 204
@@ -130,6 +132,7 @@ def test_release_puts_the_rollout_back_at_once_and_charges_nothing(world: World)
     renew = world.client.post(f"/api/v1/assignments/{a['assignment_id']}/renew", headers=crowd)
     assert renew.status_code == 409
     assert _release(world, crowd, a["assignment_id"]).status_code == 204
+    assert metrics.RELEASES.labels("crowd")._value.get() == counted + 1  # not the repeat
     assert (
         world.client.get("/api/v1/assignments/current", headers=other).json()["assignment_id"]
         == b["assignment_id"]

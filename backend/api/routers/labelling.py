@@ -282,8 +282,8 @@ async def post_release(
         db,
         functools.partial(release_assignment, assignment_id=assignment_id, person_id=user.id),
     )
-    if released:
-        metrics.lease_released(user.tier or "admin")
+    if released is not None:  # the assignment's tier; None: already released or lapsed
+        metrics.lease_released(released)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
