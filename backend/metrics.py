@@ -129,7 +129,16 @@ def enable(directory: Path) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(directory)
     host = _host_tag()
-    values.ValueClass = values.MultiProcessValue(process_identifier=lambda: f"{host}-{os.getpid()}")
+    ident = {"pid": -1, "name": ""}
+
+    def process_identifier() -> str:
+        # Asked at every increment (it notices a fork): a cached string, not a new one.
+        pid = os.getpid()
+        if pid != ident["pid"]:
+            ident["pid"], ident["name"] = pid, f"{host}-{pid}"
+        return ident["name"]
+
+    values.ValueClass = values.MultiProcessValue(process_identifier=process_identifier)
     _enabled_dir = directory
     return directory
 
@@ -208,9 +217,21 @@ def job_finished(
             labels_stored(str(payload.get("tier", "unknown")), labels)
 
 
+_http_children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+
+
 def http_request(method: str, route: str, status: int, seconds: float) -> None:
-    HTTP_REQUESTS.labels(method, route, str(status)).inc()
-    HTTP_SECONDS.labels(method, route).observe(seconds)
+    # Every request passes here: the labelled children are looked up once per series.
+    key = (method, route, status)
+    children = _http_children.get(key)
+    if children is None:
+        children = (
+            HTTP_REQUESTS.labels(method, route, str(status)),
+            HTTP_SECONDS.labels(method, route),
+        )
+        _http_children[key] = children
+    children[0].inc()
+    children[1].observe(seconds)
 
 
 # -- read from the database at scrape time ---------------------------------------------------

@@ -68,6 +68,8 @@ def test_labelling_through_the_api_moves_the_counters(world, server_factory):
     labels_url = f"{url}/api/v1/assignments/{assignment['assignment_id']}/labels"
     assert httpx.post(labels_url, json=body, headers=headers, timeout=30).status_code == 201
     assert httpx.post(labels_url, json=body, headers=headers, timeout=30).status_code == 200
+    frame_url = f"{url}{assignment['frames'][0]['image_url']}"
+    assert httpx.get(frame_url, headers=headers, timeout=30).status_code == 200
 
     after = scrape(url)
     frames = len(assignment["frames"])
@@ -83,6 +85,10 @@ def test_labelling_through_the_api_moves_the_counters(world, server_factory):
     assert value(after, "ladder_http_requests_total", method="POST", route=route, status="200") == 1
     count = value(after, "ladder_http_request_duration_seconds_count", method="POST", route=route)
     assert count == 2
+    frames_route = "/api/v1/frames/{frame_id}.png"  # a series per route, not per frame
+    assert value(
+        after, "ladder_http_requests_total", method="GET", route=frames_route, status="200"
+    )
     assert value(after, "ladder_runs", status="pending") == 1
 
 

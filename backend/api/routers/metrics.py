@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import logging
 import re
 import time
 
@@ -50,7 +51,12 @@ def check_metrics_access(settings: Settings, request: Request) -> None:
         )
 
 
+log = logging.getLogger("ladder.metrics")
+
 _PARAM = re.compile(r"{(\w+)(?::\w+)?}")
+
+
+_TEMPLATES: dict[int, str] = {}  # id(route) -> its full template (routes live with the app)
 
 
 def route_template(scope: Scope) -> str:
@@ -61,6 +67,9 @@ def route_template(scope: Scope) -> str:
     local = getattr(route, "path", None)
     if local is None:  # a mount (static files: its prefix), or nothing matched (404)
         return f"{scope['root_path']}/*" if scope.get("root_path") else "unmatched"
+    known = _TEMPLATES.get(id(route))
+    if known is not None:
+        return known
     path, params, end = scope["path"], scope.get("path_params", {}), len(scope["path"])
     for name in reversed(_PARAM.findall(local)):
         value = str(params.get(name, ""))
@@ -69,6 +78,7 @@ def route_template(scope: Scope) -> str:
             return local
         path = f"{path[:start]}{{{name}}}{path[start + len(value) :]}"
         end = start
+    _TEMPLATES[id(route)] = path
     return path
 
 
@@ -97,7 +107,10 @@ class HttpMetrics:
             await self.app(scope, receive, send_wrapper)
         finally:
             elapsed = time.perf_counter() - started
-            metrics.http_request(scope["method"], route_template(scope), code, elapsed)
+            try:
+                metrics.http_request(scope["method"], route_template(scope), code, elapsed)
+            except Exception:  # counting must never cost a request its answer
+                log.exception("metrics: counting %s %s failed", scope["method"], scope["path"])
 
 
 def register(app: FastAPI) -> None:
