@@ -70,14 +70,22 @@ def test_labelling_through_the_api_moves_the_counters(world, server_factory):
     assert httpx.post(labels_url, json=body, headers=headers, timeout=30).status_code == 200
     frame_url = f"{url}{assignment['frames'][0]['image_url']}"
     assert httpx.get(frame_url, headers=headers, timeout=30).status_code == 200
+    world.rollout(run_id, "crowd", seed=1)  # taken and given back
+    r = httpx.post(f"{url}/api/v1/assignments", headers=headers, timeout=30)
+    assert r.status_code == 201, r.text
+    release_url = f"{url}/api/v1/assignments/{r.json()['assignment_id']}/release"
+    assert httpx.post(release_url, headers=headers, timeout=30).status_code == 204
 
     after = scrape(url)
     frames = len(assignment["frames"])
     assert value(after, "ladder_labels_total", tier="crowd") == frames
     assert value(after, "ladder_submissions_total", tier="crowd", result="stored") == 1
     assert value(after, "ladder_submissions_total", tier="crowd", result="repeated") == 1
-    assert value(after, "ladder_assignment_leases_total", tier="crowd", event="handed_out") == 1
+    assert value(after, "ladder_assignment_leases_total", tier="crowd", event="handed_out") == 2
     assert value(after, "ladder_assignment_leases_total", tier="crowd", event="submitted") == 1
+    # A released assignment is stored as expired; the releases counter tells them apart.
+    assert value(after, "ladder_assignment_leases_total", tier="crowd", event="expired") == 1
+    assert value(after, "ladder_assignment_releases_total", tier="crowd") == 1
     assert value(after, "ladder_assignment_leases_open", tier="crowd") == 0
     assert value(after, "ladder_login_failures_total", reason="wrong_credentials") == 1
     route = "/api/v1/assignments/{assignment_id}/labels"
