@@ -25,9 +25,11 @@ class WorkerSettings(BaseSettings):
         ge=0,
         description="after SIGTERM, how long the job in hand may run before it is released",
     )
-    torch_threads: int | None = Field(
-        default=None, ge=1, description="torch's intra-op threads; default all cores / processes"
-    )
+    # One: the worker shares its cores with the server, the labelling bots and other workers, and
+    # torch's threads collapse when a core is taken (the default network's training on 2 shared
+    # cores: 541 samples/s on one thread, 112 on two; benchmarks/train.py). Scale out with
+    # processes (`ladder worker --concurrency N`) instead.
+    torch_threads: int = Field(default=1, ge=1, description="torch's intra-op threads per process")
     # Fault injection for tests and drills: "kind=seconds,..." holds each job of that kind for so
     # long after its work is computed and before its result is committed (where a crash hurts most).
     hold: str = Field(default="", description="kind=seconds,... (fault-injection drills)")

@@ -24,20 +24,21 @@ ADMIN_USERNAME = "admin"
 DEMO_RUN_NAME = "demo"
 # Small enough that 2 cores finish it in minutes with the simulated labellers, and big enough to
 # show learning on the score-against-cost plot: the run's own network and training settings
-# (RunSpec's defaults), a few demonstrations per tier, tiers and costs the paper's. `aggregate`
-# keeps the analytical tier's data when the crowd's few on-policy roll-outs arrive (with
-# transfer_agree, 2 crowd roll-outs would be the whole dataset), and half the test set scores
-# each policy version.
+# (RunSpec's defaults), a few demonstrations per tier, tiers and costs the paper's. The analytical
+# tier gives most of the data (its labels on the policy's own states help; the simulated
+# people's, few here, do not yet: experiments/targets), `aggregate` keeps it when the crowd's few
+# on-policy roll-outs arrive (with transfer_agree, 4 crowd roll-outs would be the whole dataset),
+# and half the test set scores each policy version.
 DEMO_RUN: dict[str, Any] = {
     "name": DEMO_RUN_NAME,
     "tiers": [
-        {"tier": "analytical", "demos": 10},
+        {"tier": "analytical", "demos": 20},
         {"tier": "crowd", "demos": 4},
         {"tier": "expert", "demos": 2},
     ],
     "strategy": "aggregate",
     "epsilon": 0.05,
-    "rollouts_per_round": 5,
+    "rollouts_per_round": 10,
     "max_rounds_per_tier": 3,
     "seed": 0,
     "eval_configs": 10,

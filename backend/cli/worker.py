@@ -64,7 +64,7 @@ def _run_one(args: argparse.Namespace) -> int:
     from worker.settings import WorkerSettings
 
     worker_settings = WorkerSettings()
-    torch.set_num_threads(worker_settings.torch_threads or max(1, os.cpu_count() or 1))
+    torch.set_num_threads(worker_settings.torch_threads)
     settings, db = open_database()
     # The server's /metrics reads this folder: jobs, durations, programmatic labels.
     metrics.enable(settings.metrics_folder)
@@ -88,9 +88,6 @@ def _run_one(args: argparse.Namespace) -> int:
 def _supervise(args: argparse.Namespace) -> int:
     log = logging.getLogger("ladder.worker")
     env = dict(os.environ)
-    env.setdefault(
-        "LADDER_WORKER_TORCH_THREADS", str(max(1, (os.cpu_count() or 1) // args.concurrency))
-    )
     command = [sys.executable, "-m", "backend", "worker", "--log-level", args.log_level]
     if args.idle_exit is not None:
         command += ["--idle-exit", str(args.idle_exit)]

@@ -5,7 +5,9 @@ drives; the network and training settings are RunSpec's defaults unless a condit
 
 - `bc_sim_expert_20`: behaviour cloning, 20 sim_expert demonstrations (one round at β = 1).
 - `dagger_sim_expert_20`: DAgger from sim_expert with the same 20 labelled roll-outs: a first
-  round of demonstrations, then rounds of the policy's own roll-outs labelled by sim_expert.
+  round of demonstrations, then rounds of the policy's own roll-outs labelled by sim_expert
+  (β 0.5: each step of those roll-outs executes the expert's control with probability 0.5, the
+  best setting of the DAgger-defaults study on the validation set).
 - `analytical_only`: DAgger from the analytical tier alone (compare: the tier's own test score).
 - `bc_sim_expert_20_paper`: the paper's network on the BC data (portable path, fixed batches).
 
@@ -53,6 +55,7 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "dagger_sim_expert_20": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 5,
+        "beta": 0.5,  # the best of the DAgger-defaults study on the validation set
         "epsilon": 0.0,  # run every round: the comparison is at the same number of labels
     },
     "analytical_only": {

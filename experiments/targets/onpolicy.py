@@ -1,0 +1,167 @@
+"""Do on-policy labels from the simulated expert help behaviour cloning? — SIMULATION results.
+
+DAgger adds, to the demonstrations, the expert's labels on the states the policy itself visits.
+This study isolates that one step on the validation configurations (training shapes):
+
+1. behaviour cloning on the architecture search's 20 sim_expert demonstrations
+   (experiments/architecture/data, made by `experiments/architecture/run.py data --demos 20`),
+   with the default network and training settings; scored on the validation set;
+2. that policy rolls out from ROLLOUTS new training-shape scenes, with sim_expert riding along
+   and labelling every visited state (DAgger's round, β = 0);
+3. retrained on demonstrations + on-policy labels, from the BC weights (`warm`) and from a fresh
+   initialisation (`fresh`); each scored on the validation set.
+
+    onpolicy.py [--seeds 1] [--first-seed 0] [--rollouts 10] [--jobs 2]   # resumes per seed
+
+Results per seed go to onpolicy-SEED.json as each finishes; onpolicy.md is the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from backend.learning import preprocess  # noqa: E402
+from backend.learning.dataset import LabelledDataset  # noqa: E402
+from backend.learning.demos import demo_configs  # noqa: E402
+from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
+from backend.learning.policy import PolicyController, build_policy  # noqa: E402
+from backend.learning.rollouts import rollout  # noqa: E402
+from backend.learning.training import TrainingConfig, train  # noqa: E402
+from backend.sim.scenes import VALIDATION_SET  # noqa: E402
+from backend.supervisors.registry import make_supervisor  # noqa: E402
+
+DEMOS = HERE.parents[0] / "architecture" / "data" / "sim_expert.npz"
+SCENE_SEED = 7000  # the on-policy roll-outs' scenes (training shapes), apart from the demos'
+
+
+def _labelled_rollout(
+    job: tuple[bytes, int, int],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    import pickle
+
+    torch.set_num_threads(1)
+    payload, i, seed = job
+    policy = pickle.loads(payload)
+    config = demo_configs(i + 1, seed)[i]
+    r = rollout(
+        PolicyController(policy), config, seed=seed + i, supervisor=make_supervisor("sim_expert")
+    )
+    packed = preprocess.pack_frames(preprocess.binarise(r.frames))
+    return packed, r.states, r.supervisor_controls, r.outcome
+
+
+def run_seed(seed: int, rollouts: int, jobs: int) -> dict:
+    import multiprocessing
+    import pickle
+
+    full = LabelledDataset.load(DEMOS)
+    demos = full.subset(full.rollout_ids < 20)
+    torch.manual_seed(seed)
+    policy = build_policy("keypoint")
+    t0 = time.perf_counter()
+    train(policy, demos, TrainingConfig(seed=seed, progress=False))
+    scores = {"bc": evaluate(PolicyController(policy), VALIDATION_SET, processes=jobs).outcomes}
+    print(f"seed {seed}: BC {np.mean(scores['bc']):.2f}", flush=True)
+
+    payload = pickle.dumps(policy)
+    work = [(payload, i, SCENE_SEED + 100 * seed) for i in range(rollouts)]
+    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+        done = pool.map(_labelled_rollout, work)
+    aggregate = LabelledDataset(capacity=len(demos) + sum(len(d[0]) for d in done))
+    aggregate.add_packed(
+        demos.packed, demos.controls, states=demos.states, tier="sim_expert",
+        rollout_id=demos.rollout_ids,
+    )  # fmt: skip
+    for i, (packed, states, labels, _) in enumerate(done):
+        aggregate.add_packed(
+            packed,
+            LabelledDataset.normalised(labels, len(labels)),
+            states=states,
+            tier="sim_expert",
+            rollout_id=100 + i,
+        )
+    for name in ("warm", "fresh"):
+        if name == "warm":
+            retrained = pickle.loads(payload)
+        else:
+            torch.manual_seed(seed + 1)
+            retrained = build_policy("keypoint")
+        train(retrained, aggregate, TrainingConfig(seed=seed + 1, progress=False))
+        scores[name] = evaluate(
+            PolicyController(retrained), VALIDATION_SET, processes=jobs
+        ).outcomes
+        print(f"seed {seed}: + on-policy, {name} {np.mean(scores[name]):.2f}", flush=True)
+    return {
+        "seed": seed,
+        "rollouts": rollouts,
+        "onpolicy_outcomes": [d[3] for d in done],
+        "outcomes": scores,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def report() -> str:
+    runs = [json.loads(p.read_text()) for p in sorted(HERE.glob("onpolicy-*.json"))]
+    lines = [
+        "# On-policy labels from sim_expert added to behaviour cloning — SIMULATION results",
+        "",
+        "Validation set (20 configurations, training shapes). BC: 20 sim_expert demonstrations; "
+        "then the BC policy's own roll-outs labelled by sim_expert are added and the policy "
+        "retrained. 95% CI: bootstrap over the episodes of all seeds.",
+        "",
+        "| policy | labelled roll-outs | scores per seed (seed) | mean | 95% CI |",
+        "|---|---|---|---|---|",
+    ]
+    for name, label in (
+        ("bc", "BC"),
+        ("warm", "+ on-policy, warm"),
+        ("fresh", "+ on-policy, fresh"),
+    ):
+        outcomes = [o for r in runs for o in r["outcomes"][name]]
+        if not outcomes:
+            continue
+        lo, hi = score_confidence_interval(outcomes)
+        per_seed = ", ".join(f"{np.mean(r['outcomes'][name]):.2f} ({r['seed']})" for r in runs)
+        n = 20 + (0 if name == "bc" else runs[0]["rollouts"])
+        lines.append(
+            f"| {label} | {n} | {per_seed} | {np.mean(outcomes):.2f} | [{lo:.2f}, {hi:.2f}] |"
+        )
+    lines += ["", "Command: `.venv/bin/python experiments/targets/onpolicy.py --seeds N`", ""]
+    text = "\n".join(lines)
+    (HERE / "onpolicy.md").write_text(text)
+    return text
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--rollouts", type=int, default=10)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--report", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    if not args.report:
+        if not DEMOS.is_file():
+            parser.error(f"{DEMOS} is missing: run experiments/architecture/run.py data first")
+        for seed in range(args.first_seed, args.seeds):
+            path = HERE / f"onpolicy-{seed}.json"
+            if not path.is_file():
+                path.write_text(json.dumps(run_seed(seed, args.rollouts, args.jobs)) + "\n")
+    print(report())
+
+
+if __name__ == "__main__":
+    main()
