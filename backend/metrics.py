@@ -15,6 +15,7 @@ switched prometheus-client to the shared files, never at import time.
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import re
@@ -25,6 +26,7 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, values
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.mmap_dict import MmapedDict
 from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.registry import Collector
 
@@ -141,6 +143,61 @@ def enable(directory: Path) -> Path:
     values.ValueClass = values.MultiProcessValue(process_identifier=process_identifier)
     _enabled_dir = directory
     return directory
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def compact_dead_processes(directory: Path) -> int:
+    """Fold the metric files of this host's finished processes into one archive file per type;
+    returns how many files it folded.
+
+    Every process start adds its own files (the pid names them), so a folder that sees many
+    restarts would grow, and every scrape reads it all. The totals stay the same (a counter that
+    went down would read as a reset). Called by `ladder serve` before it listens, so none of its
+    scrapes sees the folder half-compacted; a lock keeps two starts from folding the same files.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return 0
+    host = _host_tag()
+    pattern = re.compile(rf"(counter|histogram|summary)_{re.escape(host)}-(\d+)\.db")
+    with open(directory / ".compact.lock", "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return 0
+        dead: dict[str, list[Path]] = {}
+        for path in directory.iterdir():
+            match = pattern.fullmatch(path.name)
+            if match and int(match.group(2)) != os.getpid() and not _alive(int(match.group(2))):
+                dead.setdefault(match.group(1), []).append(path)
+        for typ, paths in dead.items():
+            archive = directory / f"{typ}_{host}-archive.db"
+            totals: dict[str, float] = {}
+            for source in ([archive] if archive.exists() else []) + paths:
+                for key, value, _timestamp, _pos in MmapedDict.read_all_values_from_file(
+                    str(source)
+                ):
+                    totals[key] = totals.get(key, 0.0) + value
+            # Written aside and renamed into place: a reader sees the old archive or the new.
+            tmp = directory / f".{typ}_{host}-archive.tmp"
+            tmp.unlink(missing_ok=True)
+            out = MmapedDict(str(tmp))
+            for key, value in totals.items():
+                out.write_value(key, value, 0.0)
+            out.close()
+            os.replace(tmp, archive)
+            for path in paths:
+                path.unlink(missing_ok=True)
+        return sum(len(paths) for paths in dead.values())
 
 
 def enabled_dir() -> Path | None:

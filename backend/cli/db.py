@@ -169,6 +169,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except SchemaOutOfDate as exc:
         raise ValueError(str(exc)) from None
     # Before anything counts: the workers write into the same folder, /metrics adds them up.
+    metrics.compact_dead_processes(settings.metrics_folder)
     metrics.enable(settings.metrics_folder)
     where = f"Ladder at http://{args.host}:{args.port}/ (API docs at /docs)"
     if settings.log_format == "json":  # every line of the output is then one JSON object

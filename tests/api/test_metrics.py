@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
 import time
 
 import httpx
@@ -173,3 +174,48 @@ def test_json_logs_are_one_json_object_a_line(settings):
     assert any("Ladder at" in e["message"] for e in entries)
     access = [e for e in entries if e["logger"] == "uvicorn.access"]
     assert any(e["path"] == "/api/v1/runs" and e["status"] == 401 for e in access), access
+
+
+def _count_in_a_process(directory) -> None:
+    code = (
+        "import sys; from pathlib import Path; from backend import metrics; "
+        "metrics.enable(Path(sys.argv[1])); metrics.labels_stored('crowd', 5); "
+        "metrics.job_finished('train', 'done', 1.5)"
+    )
+    subprocess.run([sys.executable, "-c", code, str(directory)], check=True, cwd=REPO)
+
+
+def _totals(directory) -> Samples:
+    from prometheus_client import CollectorRegistry
+    from prometheus_client.multiprocess import MultiProcessCollector
+
+    registry = CollectorRegistry()
+    MultiProcessCollector(registry, path=str(directory))
+    return {
+        (s.name, frozenset(s.labels.items())): s.value
+        for family in registry.collect()
+        for s in family.samples
+    }
+
+
+def test_finished_processes_files_are_folded_into_one_archive_with_the_same_totals(tmp_path):
+    from backend import metrics
+
+    for _ in range(2):
+        _count_in_a_process(tmp_path)
+    before = _totals(tmp_path)
+    assert value(before, "ladder_labels_total", tier="crowd") == 10
+    assert len(list(tmp_path.glob("*.db"))) == 4  # a counter and a histogram file each
+
+    assert metrics.compact_dead_processes(tmp_path) == 4
+    assert _totals(tmp_path) == before
+    assert sorted(p.name.split("_")[0] for p in tmp_path.glob("*.db")) == ["counter", "histogram"]
+
+    _count_in_a_process(tmp_path)  # the next restart folds into the same archive
+    assert metrics.compact_dead_processes(tmp_path) == 2
+    after = _totals(tmp_path)
+    assert value(after, "ladder_labels_total", tier="crowd") == 15
+    train = {"kind": "train", "result": "done"}
+    assert value(after, "ladder_job_duration_seconds_count", **train) == 3
+    assert value(after, "ladder_job_duration_seconds_sum", **train) == 4.5
+    assert len(list(tmp_path.glob("*.db"))) == 2
