@@ -128,7 +128,15 @@ def enable(directory: Path) -> Path:
     """
     global _enabled_dir
     directory = Path(directory).expanduser().resolve()
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        if not os.access(directory, os.W_OK | os.X_OK):
+            raise PermissionError("not writable")
+    except OSError as exc:  # one line from the CLI, not a traceback from the first count
+        raise ValueError(
+            f"cannot write metrics into {directory} ({exc}); set LADDER_METRICS_DIR "
+            "(or PROMETHEUS_MULTIPROC_DIR) to a writable folder every process shares"
+        ) from None
     os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(directory)
     host = _host_tag()
     ident = {"pid": -1, "name": ""}
