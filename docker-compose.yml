@@ -106,7 +106,8 @@ services:
       - prometheus
 
 configs:
-  # The scrape's bearer token, the same value the api service checks.
+  # The scrape's bearer token, the same value the api service checks (inline `content`:
+  # Docker Compose 2.23 or newer).
   metrics_token:
     content: ${LADDER_METRICS_TOKEN:-ladder-metrics-change-me}
 
