@@ -219,3 +219,19 @@ def test_finished_processes_files_are_folded_into_one_archive_with_the_same_tota
     assert value(after, "ladder_job_duration_seconds_count", **train) == 3
     assert value(after, "ladder_job_duration_seconds_sum", **train) == 4.5
     assert len(list(tmp_path.glob("*.db"))) == 2
+
+
+def test_an_admins_labels_count_for_the_tier_they_labelled_for(world):
+    from backend import metrics
+
+    admin = world.user("admin")
+    world.rollout(world.run(), "expert")
+    stored = metrics.SUBMISSIONS.labels("expert", "stored")._value.get()
+    labels = metrics.LABELS.labels("expert")._value.get()
+    r = world.client.post("/api/v1/assignments?tier=expert", headers=admin)
+    assert r.status_code == 201, r.text
+    frames = [f["frame_id"] for f in r.json()["frames"]]
+    submit = f"/api/v1/assignments/{r.json()['assignment_id']}/labels"
+    assert world.client.post(submit, json=labels_body(frames), headers=admin).status_code == 201
+    assert metrics.SUBMISSIONS.labels("expert", "stored")._value.get() == stored + 1
+    assert metrics.LABELS.labels("expert")._value.get() == labels + len(frames)

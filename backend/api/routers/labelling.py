@@ -328,14 +328,19 @@ async def post_labels(
     body = await json_body(request, LabelsIn)
     labels = [(label.frame_id, label.control) for label in body.labels]
 
-    def submit(connection: Connection) -> Submission:
+    def submit(connection: Connection) -> tuple[Submission, str]:
         # Answers to the known-answer frames mixed into this assignment are recorded (quality
         # scores), not stored as labels; the rest is the charged submission.
         real = known_answers.take_known_answer_labels(connection, assignment_id, user.id, labels)
-        return submit_labels(connection, assignment_id, user.id, real)
+        submission = submit_labels(connection, assignment_id, user.id, real)
+        # For the metrics: an admin labels for the tier the assignment was leased for.
+        if user.tier is not None:
+            return submission, user.tier
+        row = run_sql(connection, "SELECT tier FROM assignments WHERE id = ?", (assignment_id,))
+        return submission, row.fetchone()[0]
 
-    submission = await write_transaction(db, submit)
-    metrics.submission(user.tier or "admin", submission.created, submission.labels)
+    submission, tier = await write_transaction(db, submit)
+    metrics.submission(tier, submission.created, submission.labels)
     # A Response, not the model: validating the return value costs more than building it
     # (SubmissionOut documents it).
     out = {
