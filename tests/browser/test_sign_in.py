@@ -116,12 +116,21 @@ def test_form_posts_and_api_calls_without_their_csrf_token_are_refused(page, ser
     assert page.request.get(server.url("/api/v1/me")).json()["username"] == crowd
 
 
-def test_a_username_containing_markup_is_shown_as_text(page, server, data):
+def test_a_username_containing_markup_is_refused_and_echoed_only_as_text(page, server, data):
+    # Such names can no longer be created (USERNAME_PATTERN) and do not sign in; a row left from
+    # before the rule is refused like any wrong sign-in, and the name typed is echoed back into
+    # the form as text, never as markup.
     name = data.person_named('<script>alert("x")</script><b>bold</b>', "crowd")
-    sign_in(page, server, name)
-    assert page.locator("#whoami").inner_text() == name
-    assert page.locator("h1").inner_text() == f"Welcome, {name}"
-    assert page.locator("header b").count() == 0  # no element was made from the name
-    assert page.evaluate("document.body.dataset.username") == name
+    page.goto(server.url("/login"))
+    page.get_by_label("Username").fill(name)
+    page.get_by_label("Password").fill(PASSWORD)
+    page.get_by_role("button", name="Sign in").click()
+    assert (
+        page.locator("#login-error").inner_text()
+        == "That username and password do not match an account."
+    )
+    assert "/login" in page.url
+    assert page.get_by_label("Username").input_value() == name
+    assert page.locator("main b, form b").count() == 0  # no element was made from the name
     screenshot(page, "escaped-username")
     # The page fixture fails the test if any dialog opened or script error happened.
