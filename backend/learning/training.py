@@ -8,6 +8,7 @@ tier's loss, though turning the wrong way is what fails a grasp), and `hold_weig
 whose label is "hold still" in rotation, extension and turntable (most of the simulated expert's
 frames once it holds the goal). The frame-weighted mean is normalised by the weights' sum, so
 with both at 1 this is the paper's loss. DAgger's ε test (mean_loss) is always the unweighted one.
+`loss` "l1" puts the absolute error in place of the square (measured worse; l2 is the default).
 
 How long: a round trains for `epochs` passes over its dataset, at least `min_iterations` and at
 most `max_iterations` batches (an explicit `iterations` overrides the rule), so a round's training
@@ -40,7 +41,7 @@ from backend.sim.limits import normalise_control
 
 OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
 # "l2": the paper's squared error (the labels' mean where they disagree); "l1": absolute error
-# (their median: a saturated label that most frames agree on is followed, not averaged away).
+# (their median; measured worse in experiments/architecture: most labels are "hold", so is it).
 LOSSES: tuple[str, ...] = ("l2", "l1")
 PATHS: tuple[str, ...] = ("fast", "portable")
 DEFAULT_LR: dict[str, float] = {"sgd": 0.003, "adam": 1e-3}
