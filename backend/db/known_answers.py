@@ -56,7 +56,7 @@ from sqlalchemy.orm import Mapped, Session, mapped_column
 from backend.db.base import Base, utcnow
 from backend.db.errors import InvalidInput, NotFound
 from backend.db.frames import FrameStore
-from backend.db.models import Assignment, Frame, Person, Run
+from backend.db.models import Assignment, Frame, Person, Run, Seed
 from backend.db.schemas import FrameIn, check_control
 from backend.db.session import connection_of, db_time, json_value, run_sql
 from backend.sim import limits
@@ -82,7 +82,7 @@ class KnownAnswer(Base):
     frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), unique=True)
     expert_control: Mapped[list[float]] = mapped_column(JSON)
     source: Mapped[str] = mapped_column(String(32))  # the tier that answered: "sim_expert"
-    scene_seed: Mapped[int] = mapped_column()
+    scene_seed: Mapped[int] = mapped_column(Seed)  # a roll-out's: unsigned 32-bit
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     purpose: Mapped[str] = mapped_column(String(16), default="practice", server_default="practice")
 

@@ -189,3 +189,17 @@ def test_the_simulated_expert_answers_a_rollouts_own_frames_from_their_worlds():
         assert np.all(np.abs(control) <= np.asarray(limits.STEP_BOUNDS) + 1e-12)
     assert ka.answer_rollout_frames(snapshots, seed=11) == answers  # deterministic
     assert ka.answer_rollout_frames([None] * 5, seed=1) == []  # no worlds, no answers
+
+
+def test_a_quality_frame_keeps_its_rollouts_unsigned_seed(world: World):
+    # A roll-out's seed is unsigned 32-bit; on PostgreSQL an INTEGER column refused the upper
+    # half ("integer out of range") and the worker's roll-out job died with it.
+    from backend.sim.seeds import MAX_SEED
+
+    run_id = world.run()
+    rollout_id, _ = world.rollout(run_id, "crowd", n=4)
+    with world.db.session() as session:
+        made = ka.add_rollout_known_answers(session, rollout_id, [(1, [0.0] * 4)], MAX_SEED)
+        answer_id = made[0].id
+    with world.db.session(write=False) as session:
+        assert session.get(ka.KnownAnswer, answer_id).scene_seed == MAX_SEED
