@@ -79,6 +79,7 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
     "5 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 5},
     "10 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 10},
     "5 a round, β 0.5, warm start": {**_DAGGER_20, "rollouts_per_round": 5, "beta": 0.5},
+    "5 a round, β 0.9, warm start": {**_DAGGER_20, "rollouts_per_round": 5, "beta": 0.9},
     "5 a round, β 0, retrain": {**_DAGGER_20, "rollouts_per_round": 5, "warm_start": False},
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
