@@ -241,6 +241,21 @@ def take_assignment(
     return (claimed, False) if claimed is not None else None
 
 
+def _lock_task_of(connection: Connection, assignment_id: str) -> bool:
+    """On PostgreSQL, lock the assignment's task row first, the order claims use, so a release
+    or submission never deadlocks with a claim; the caller then locks the assignment (True).
+    SQLite's write transaction already holds the database's write lock (False)."""
+    if connection.dialect.name != "postgresql":
+        return False
+    run_sql(
+        connection,
+        "SELECT id FROM label_tasks"
+        " WHERE id = (SELECT task_id FROM assignments WHERE id = ?) FOR UPDATE",
+        (assignment_id,),
+    )
+    return True
+
+
 def release_assignment(
     session: Session | Connection,
     assignment_id: str,
@@ -256,16 +271,7 @@ def release_assignment(
     now = now or utcnow()
     _check_assignment_id(assignment_id)
     connection = connection_of(session)
-    lock = ""
-    if connection.dialect.name == "postgresql":
-        # Task, then assignment: the order claims and submissions lock in.
-        run_sql(
-            connection,
-            "SELECT id FROM label_tasks"
-            " WHERE id = (SELECT task_id FROM assignments WHERE id = ?) FOR UPDATE",
-            (assignment_id,),
-        )
-        lock = " FOR UPDATE"
+    lock = " FOR UPDATE" if _lock_task_of(connection, assignment_id) else ""
     stamp = db_time(connection, now)
     row = run_sql(
         connection,
@@ -425,17 +431,7 @@ def submit_labels(
     now = now or utcnow()
     _check_assignment_id(assignment_id)
     connection = connection_of(session)
-    lock = ""
-    if connection.dialect.name == "postgresql":
-        # Lock order task, then assignment: the order claims use, so the two never deadlock.
-        # (SQLite: the write transaction already holds the database's write lock.)
-        run_sql(
-            connection,
-            "SELECT id FROM label_tasks"
-            " WHERE id = (SELECT task_id FROM assignments WHERE id = ?) FOR UPDATE",
-            (assignment_id,),
-        )
-        lock = " FOR UPDATE OF a"
+    lock = " FOR UPDATE OF a" if _lock_task_of(connection, assignment_id) else ""
     row = run_sql(
         connection,
         "SELECT a.person_id, a.status, a.submission_hash, a.labels_count, a.cost,"

@@ -40,6 +40,23 @@ def start_worker(settings, tmp_path: Path, *args: str, **env: str) -> subprocess
     )
 
 
+def run_to_the_end(db, run_id: int, worker: subprocess.Popen, timeout: float) -> None:
+    """Wait until the run is done or failed, or the worker exits (at most `timeout` s); then
+    stop the worker."""
+    from backend.db.runs import get_run
+
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and worker.poll() is None:
+            with db.session(write=False) as session:
+                if get_run(session, run_id).status in ("done", "failed"):
+                    break
+            time.sleep(0.5)
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
+
+
 def start_job(db) -> Job | None:
     with db.session(write=False) as session:
         return session.scalars(select(Job).where(Job.kind == "start_run")).first()

@@ -4,11 +4,9 @@ unsigned range included), labelled from their world snapshots, trained, evaluate
 
 from __future__ import annotations
 
-import time
-
 import pytest
 from sqlalchemy import select
-from test_signals import start_worker
+from test_signals import run_to_the_end, start_worker
 
 from backend.db.ledger import costs_for_run
 from backend.db.models import Job, Rollout
@@ -34,17 +32,7 @@ def test_a_worker_process_runs_sim_crowd_then_sim_expert_to_done(db, make_run, s
         supervisors={"sim_expert": {"samples": 2, "elites": 1, "iterations": 1, "horizon": 5}},
     )
     worker = start_worker(settings, tmp_path, "--idle-exit", "3")
-    try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline:
-            with db.session(write=False) as session:
-                status = get_run(session, run_id).status
-            if status in ("done", "failed") or worker.poll() is not None:
-                break
-            time.sleep(0.5)
-    finally:
-        worker.terminate()
-        worker.wait(timeout=60)
+    run_to_the_end(db, run_id, worker, timeout=240)
     log = (tmp_path / "worker.log").read_text()
     with db.session(write=False) as session:
         run = get_run(session, run_id)

@@ -9,13 +9,12 @@ import os
 import socket
 import subprocess
 import sys
-import time
 
 import httpx
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import func, select
-from test_signals import start_worker
+from test_signals import run_to_the_end, start_worker
 
 from backend.db.jobs import enqueue_job
 from backend.db.models import Label
@@ -62,16 +61,7 @@ def test_a_worker_process_counts_jobs_durations_labels_and_failures(
     with db.session() as session:  # a job that cannot run: it fails once and is dead
         enqueue_job(session, "label", {}, max_attempts=1)
     worker = start_worker(settings, tmp_path, "--idle-exit", "3", LADDER_LOG_FORMAT="json")
-    try:
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and worker.poll() is None:
-            with db.session(write=False) as session:
-                if get_run(session, run_id).status in ("done", "failed"):
-                    break
-            time.sleep(0.5)
-    finally:
-        worker.terminate()
-        worker.wait(timeout=60)
+    run_to_the_end(db, run_id, worker, timeout=300)
     log = (tmp_path / "worker.log").read_text()
     with db.session(write=False) as session:
         assert get_run(session, run_id).status == "done", log[-3000:]
