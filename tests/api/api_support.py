@@ -136,8 +136,15 @@ class Server:
     process: subprocess.Popen
 
 
-def start_server(settings: Settings, port: int | None = None, timeout: float = 60.0) -> Server:
-    """`ladder serve` in its own process against `settings`' database and data folder."""
+def start_server(
+    settings: Settings,
+    port: int | None = None,
+    timeout: float = 60.0,
+    log_level: str = "warning",
+    **env_extra: str,
+) -> Server:
+    """`ladder serve` in its own process against `settings`' database and data folder (more
+    environment in `env_extra`)."""
     port = port or free_port()
     env = dict(os.environ)
     env.update(
@@ -148,9 +155,10 @@ def start_server(settings: Settings, port: int | None = None, timeout: float = 6
         LADDER_ARGON2_MEMORY_KIB=str(settings.argon2_memory_kib),
         LADDER_ARGON2_PARALLELISM=str(settings.argon2_parallelism),
         LADDER_ASSIGNMENT_LEASE_SECONDS=str(settings.assignment_lease_seconds),
+        **env_extra,
     )
     process = subprocess.Popen(
-        [str(REPO / ".venv/bin/ladder"), "serve", "--port", str(port), "--log-level", "warning"],
+        [str(REPO / ".venv/bin/ladder"), "serve", "--port", str(port), "--log-level", log_level],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

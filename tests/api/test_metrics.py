@@ -4,18 +4,16 @@ scraped over HTTP, on SQLite and PostgreSQL; who may read it; JSON logs."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
 
 import httpx
 import pytest
-from api_support import PASSWORD, REPO, cheap_settings, free_port, labels_body
+from api_support import PASSWORD, REPO, cheap_settings, labels_body, start_server
 from prometheus_client.parser import text_string_to_metric_families
 
 from backend.db.jobs import enqueue_job
-from backend.health import wait_until_healthy
 
 Samples = dict[tuple[str, frozenset], float]
 
@@ -147,27 +145,12 @@ def test_without_a_token_remote_clients_are_refused(client):
 
 @pytest.mark.parametrize("backend", ["sqlite"])
 def test_json_logs_are_one_json_object_a_line(settings):
-    port = free_port()
-    env = {
-        **os.environ,
-        "LADDER_DATA_DIR": str(settings.data_dir),
-        "DATABASE_URL": settings.sqlalchemy_url,
-        "LADDER_SECRET_KEY": settings.secret,
-        "LADDER_LOG_FORMAT": "json",
-    }
-    process = subprocess.Popen(
-        [str(REPO / ".venv/bin/ladder"), "serve", "--port", str(port), "--log-level", "info"],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
+    server = start_server(settings, log_level="info", LADDER_LOG_FORMAT="json")
     try:
-        assert wait_until_healthy(url, timeout=60, process=process)
-        assert httpx.get(f"{url}/api/v1/runs", timeout=10).status_code == 401
+        assert httpx.get(f"{server.url}/api/v1/runs", timeout=10).status_code == 401
     finally:
-        process.terminate()
-        out, _ = process.communicate(timeout=30)
+        server.process.terminate()
+        out, _ = server.process.communicate(timeout=30)
     lines = [line for line in out.decode().splitlines() if line.strip()]
     entries = [json.loads(line) for line in lines]  # every line parses
     assert all({"time", "level", "logger", "message", "pid"} <= set(e) for e in entries)
