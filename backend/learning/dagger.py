@@ -484,6 +484,7 @@ def run_offline(
     progress: bool = True,
     processes: int = 1,
     on_round: Callable[[HierarchicalDAgger, RoundRecord], None] | None = None,
+    state: Mapping[str, Any] | None = None,
 ) -> tuple[Policy, list[RoundRecord]]:
     """Run hierarchical DAgger in-process with programmatic supervisors, start to finish.
 
@@ -491,8 +492,11 @@ def run_offline(
     everything else is plan_round/complete_round, as the worker runs it. `on_round(loop, record)`
     is called after every round (to save the history as it grows, say). Without
     `supervisors_by_tier`, each tier is the run's own (RunSpec.supervisor); `policy` None is the
-    run's untrained policy. processes > 1 runs a round's roll-outs in that many spawned processes
-    (the same roll-outs: each resets the policy's controller and the supervisor from its seed).
+    run's untrained policy. `state` (HierarchicalDAgger.state_dict(), saved with `policy` and
+    `dataset`) resumes a stopped run where it stood: its finished rounds are not run again, and
+    the rounds after are those an unstopped run would have run. processes > 1 runs a round's
+    roll-outs in that many spawned processes (the same roll-outs: each resets the policy's
+    controller and the supervisor from its seed).
     """
     if supervisors_by_tier is None:
         supervisors_by_tier = {t.tier.value: config.supervisor(t.tier.value) for t in config.tiers}
@@ -500,6 +504,8 @@ def run_offline(
     if missing:
         raise ValueError(f"no supervisor given for tier {missing[0]!r}")
     loop = HierarchicalDAgger(config, policy, dataset)
+    if state is not None:
+        loop.load_state_dict(state)
     while (plan := loop.plan_round()) is not None:
         supervisor = supervisors_by_tier[plan.tier]
         bar = tqdm(

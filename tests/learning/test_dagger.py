@@ -441,3 +441,36 @@ def test_a_keypoint_network_runs_the_loop_on_the_robots_states(tmp_path):
     assert [r.tier for r in restored.history] == ["analytical", "analytical", "crowd"]
     assert len(restored.dataset) == 3 * T
     assert restored.dataset.states.shape == (3 * T, 4)
+
+
+def test_run_offline_resumes_a_stopped_run_from_its_saved_state(tmp_path, capsys):
+    """A run stopped after its first round and resumed from the saved state, policy and dataset
+    runs only the rounds left, and ends where the unstopped run ends (the experiment runner's
+    resume)."""
+    spec = config(tiers=[("analytical", 2), ("sim_crowd", 1)])
+    supervisors = {"analytical": AnalyticalSupervisor(), "sim_crowd": SimCrowdSupervisor(seed=1)}
+    whole_policy, whole = run_offline(spec, supervisors, policy=tiny_policy(), progress=False)
+
+    saved = {}
+
+    def stop_after_first(loop, record):
+        loop.policy.save(tmp_path / "policy.pt", version=loop.policy_version)
+        loop.dataset.save(tmp_path / "dataset.npz")
+        saved["state"] = json.loads(json.dumps(loop.state_dict()))
+        loop.finish("stopped")
+
+    run_offline(spec, supervisors, policy=tiny_policy(), progress=False, on_round=stop_after_first)
+    rounds = []
+    policy, history = run_offline(
+        spec,
+        {"analytical": AnalyticalSupervisor(), "sim_crowd": SimCrowdSupervisor(seed=1)},
+        policy=Policy.load(tmp_path / "policy.pt"),
+        dataset=LabelledDataset.load(tmp_path / "dataset.npz"),
+        state={**saved["state"], "stopped": None},
+        progress=False,
+        on_round=lambda loop, record: rounds.append(record.global_round),
+    )
+    assert rounds == [2, 3]
+    assert [r.to_dict() for r in history] == [r.to_dict() for r in whole]
+    for a, b in zip(policy.state_dict().values(), whole_policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
