@@ -47,10 +47,12 @@ from backend.db.online import (
     round_rollouts,
 )
 from backend.db.policies import add_policy_version, policy_store
+from backend.db.reviews import not_rejected, rejected_label_keys
 from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling
 from backend.db.runs import get_run, run_spec
 from backend.db.schemas import FrameIn
 from backend.learning.dagger import HierarchicalDAgger, RoundPlan
+from backend.learning.dataset import LabelledDataset
 from backend.learning.evaluation import evaluate
 from backend.learning.policy import PolicyController
 from backend.learning.rollouts import label_rollout, rollout
@@ -421,9 +423,49 @@ def _round_inputs(
                 f"roll-out {row.id} has {len(control_of)} {plan.tier} labels for "
                 f"{len(frames)} frames"
             )
+        # A label an admin rejected is left out of training (its frame with it).
+        kept = set(
+            session.scalars(
+                not_rejected(
+                    select(Label.frame_id).where(
+                        Label.rollout_id == row.id, Label.tier == plan.tier
+                    )
+                )
+            )
+        )
+        frames = [f for f in frames if f.id in kept]
         rollouts.append(stored_rollout(store, row.config, row.seed, row.outcome, frames))
-        labels.append(np.asarray([control_of[f.id] for f in frames], dtype=np.float64))
+        labels.append(
+            np.asarray([control_of[f.id] for f in frames], dtype=np.float64).reshape(-1, 4)
+        )
     return rollouts, labels
+
+
+def without_rejected(session: Session, run_id: int, dataset: LabelledDataset) -> LabelledDataset:
+    """The aggregated dataset less the rows of labels rejected since they were added (a
+    transfer_agree row at the same frame and tier goes too: it agreed with a rejected label)."""
+    import numpy as np
+
+    rejected = rejected_label_keys(session, run_id)
+    if not rejected or not len(dataset):
+        return dataset
+    plan_index = dict(
+        session.execute(
+            select(OnlineRollout.rollout_id, OnlineRollout.plan_index).where(
+                OnlineRollout.run_id == run_id
+            )
+        ).all()
+    )
+    keys = {(plan_index[r], t, tier) for r, t, tier in rejected if r in plan_index}
+    drop = np.fromiter(
+        (
+            (int(r), int(t), str(tier)) in keys
+            for r, t, tier in zip(dataset.rollout_ids, dataset.ts, dataset.tiers, strict=True)
+        ),
+        dtype=bool,
+        count=len(dataset),
+    )
+    return dataset.subset(~drop) if drop.any() else dataset
 
 
 def handle_train(ctx: JobContext) -> None:
@@ -437,9 +479,10 @@ def handle_train(ctx: JobContext) -> None:
         if plan is None:
             return
         policy = load_policy(session, ctx.settings, run.id, plan.policy_version)
-        loop = HierarchicalDAgger(
-            run_spec(run), policy, load_dataset(ctx.settings, loop_row.dataset_key)
+        dataset = without_rejected(
+            session, run.id, load_dataset(ctx.settings, loop_row.dataset_key)
         )
+        loop = HierarchicalDAgger(run_spec(run), policy, dataset)
         loop.load_state_dict(loop_row.dagger_state)
         old_dataset_key = loop_row.dataset_key
         rollouts, labels = _round_inputs(session, frame_store(ctx.settings), run.id, plan)

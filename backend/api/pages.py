@@ -81,6 +81,20 @@ NAV_ITEMS: list[dict[str, Any]] = [
         "blurb": "Runs, costs by tier, labels per person, score against cost.",
     },
     {
+        "id": "people",
+        "href": "/admin/people",
+        "title": "People",
+        "roles": ("admin",),
+        "blurb": "Add people, disable or enable them, set their passwords.",
+    },
+    {
+        "id": "review",
+        "href": "/admin/review",
+        "title": "Review",
+        "roles": ("admin",),
+        "blurb": "Approve or reject people's labels, drawn over their frames.",
+    },
+    {
         "id": "docs",
         "href": "/docs",
         "title": "API docs",
@@ -400,9 +414,10 @@ def admin_page(request: Request) -> Response:
 
 def install(app: FastAPI) -> None:
     """Add the pages, the JSON endpoints they need beyond API.md, and /static to `app`."""
-    from backend.api import dashboard, lease, tutorial, world
+    from backend.api import console, dashboard, lease, tutorial, world
 
     app.include_router(router)
+    app.include_router(console.router)  # the admin console's pages
     for module in (world, tutorial, lease, dashboard):
         app.include_router(module.router, prefix="/api/v1")
     app.mount("/static", StaticFiles(directory=str(FRONTEND_DIR / "static")), name="static")

@@ -2,7 +2,8 @@
 
 Nothing is loaded whole. Rows are read in keyset-paginated batches (label id order) below the
 largest label id seen when the export starts, so a long download is a consistent snapshot while
-labels keep arriving (labels are never updated or deleted). The NPZ is a zip written on the fly
+labels keep arriving (labels are never updated or deleted). Rejected labels
+(backend.db.reviews) are left out. The NPZ is a zip written on the fly
 to a non-seekable sink (zipfile then uses data descriptors, and ZIP64 for the image member): each
 array member is one pass over the rows, its .npy header written first from the known row count,
 its data appended batch by batch, the bytes handed out as they are produced.
@@ -22,6 +23,7 @@ from sqlalchemy import Select, func, select
 
 from backend.db.frames import FrameStore
 from backend.db.models import Frame, Label, Person
+from backend.db.reviews import not_rejected
 from backend.db.runs import get_run
 from backend.db.session import Database
 from backend.sim.limits import CONTROL_NAMES, IMAGE_SIZE
@@ -67,6 +69,8 @@ class DatasetQuery:
             self.count = int(session.scalar(self._filtered(count)))
 
     def _filtered(self, query: Select) -> Select:
+        # A label an admin rejected is in no export (it stays in the tables and the ledger).
+        query = not_rejected(query)
         query = query.where(Label.run_id == self.run_id, Label.id <= self.max_label_id)
         if self.tier is not None:
             query = query.where(Label.tier == self.tier)
