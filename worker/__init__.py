@@ -2,10 +2,11 @@
 through the hierarchical-DAgger code (worker.handlers). Start it with `ladder worker`.
 
     from worker import Worker, WorkerSettings
-    Worker(Database(url), get_settings(), WorkerSettings()).run()
+    from worker.handlers import HANDLERS, Sweep
+    Worker(Database(url), get_settings(), WorkerSettings(), handlers=HANDLERS, sweep=Sweep()).run()
 """
 
-from worker.loop import Deferred, JobContext, LeaseLost, Worker
+from worker.loop import Deferred, FinalFailure, JobContext, LeaseLost, Worker
 from worker.settings import WorkerSettings
 
-__all__ = ["Deferred", "JobContext", "LeaseLost", "Worker", "WorkerSettings"]
+__all__ = ["Deferred", "FinalFailure", "JobContext", "LeaseLost", "Worker", "WorkerSettings"]

@@ -24,6 +24,7 @@ charge's idempotency key), policy versions (run, version), evaluations (run, ver
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from typing import Any
@@ -56,8 +57,9 @@ from backend.learning.dataset import LabelledDataset
 from backend.learning.evaluation import evaluate
 from backend.learning.policy import PolicyController
 from backend.learning.rollouts import label_rollout, rollout
+from backend.learning.spec import InvalidRunSpec
 from backend.supervisors.tiers import HUMAN_TIERS
-from worker.loop import Deferred, JobContext, Worker, fail_run
+from worker.loop import Deferred, FinalFailure, Handler, JobContext, Worker, fail_run
 from worker.runstate import (
     dataset_bytes,
     dataset_store,
@@ -209,7 +211,7 @@ def handle_start_run(ctx: JobContext) -> None:
         if get_run_loop(session, run.id) is not None:
             ctx.result = {"skipped": "already started"}
             return
-        spec = run_spec(run)  # InvalidRunSpec: final, the run fails naming the setting
+        spec = run_spec(run)  # InvalidRunSpec: final (FinalFailure), the run fails naming it
         loop = HierarchicalDAgger(spec)
         policy, first_tier = loop.policy, loop.current_tier
         weights = policy_bytes(policy, 0, {"run_id": run.id, "untrained": True})
@@ -571,20 +573,50 @@ def handle_evaluate(ctx: JobContext) -> None:
         ctx.result = {"policy_version": version, "score": result.score}
 
 
-HANDLERS = {
-    "start_run": handle_start_run,
-    "plan_round": handle_plan_round,
-    "rollout": handle_rollout,
-    "label": handle_label,
-    "train": handle_train,
-    "evaluate": handle_evaluate,
+def _final_on_bad_settings(handler: Handler) -> Handler:
+    """A run whose stored settings do not validate is a decision, not a glitch: FinalFailure."""
+
+    @functools.wraps(handler)
+    def run(ctx: JobContext) -> None:
+        try:
+            handler(ctx)
+        except InvalidRunSpec as exc:
+            raise FinalFailure(str(exc)) from exc
+
+    return run
+
+
+HANDLERS: dict[str, Handler] = {
+    "start_run": _final_on_bad_settings(handle_start_run),
+    "plan_round": _final_on_bad_settings(handle_plan_round),
+    "rollout": _final_on_bad_settings(handle_rollout),
+    "label": _final_on_bad_settings(handle_label),
+    "train": _final_on_bad_settings(handle_train),
+    "evaluate": _final_on_bad_settings(handle_evaluate),
 }
 
 
 # --- the sweep ----------------------------------------------------------------------------------
 
 
-def sweep(worker: Worker) -> None:
+class Sweep:
+    """The worker's sweep (every `sweep_seconds`): `sweep_runs`, and labelling leases run out
+    expired at most once a minute (it writes, and SQLite has one writer)."""
+
+    def __init__(self, lease_expiry_seconds: float = 60.0):
+        self.lease_expiry_seconds = lease_expiry_seconds
+        self.last_lease_expiry = -float("inf")
+
+    def __call__(self, worker: Worker) -> None:
+        sweep_runs(worker)
+        now = time.monotonic()
+        if now - self.last_lease_expiry >= self.lease_expiry_seconds:
+            self.last_lease_expiry = now
+            with worker.db.session() as session:
+                expire_leases(session)
+
+
+def sweep_runs(worker: Worker) -> None:
     """Start new runs, close rounds whose labels came in from people, fail runs with dead jobs.
 
     Every worker sweeps; the job keys make it harmless that several do so at once. Reads first,
@@ -641,8 +673,3 @@ def sweep(worker: Worker) -> None:
             fail_run(session, run_id, f"{kind} job {job_id} {status}: {error or ''}".strip())
     if pending or closable:
         log.info("sweep: started %s, closing rounds of %s", pending, closable)
-    now = time.monotonic()
-    if now - getattr(worker, "_last_lease_expiry", 0.0) > 60.0:
-        worker._last_lease_expiry = now
-        with worker.db.session() as session:
-            expire_leases(session)

@@ -9,10 +9,10 @@ Guarantees, whatever happens to the process:
 - A heartbeat thread renews the lease while the handler computes, with a conditional update that
   also tells the worker when the lease was lost.
 - A failed job is queued again with exponential backoff, its traceback in the job's record
-  (`last_error`): an exception in a handler is a bug or a glitch, whatever its type. Only the
-  run specification's own validation (InvalidRunSpec) is final and fails the job and its run at
-  once. After its last attempt a job is dead, its run failed, and both are visible to admins
-  (GET /api/v1/jobs?status=dead, the run's `error`).
+  (`last_error`): an exception in a handler is a bug or a glitch, whatever its type. Only
+  FinalFailure, which a handler raises for a decision (the run's settings do not validate), fails
+  the job and its run at once. After its last attempt a job is dead, its run failed, and both are
+  visible to admins (GET /api/v1/jobs?status=dead, the run's `error`).
 - SIGTERM (or SIGINT): the job in hand is finished, or released for another worker after
   `grace_seconds` (or at a second signal); since effects are one transaction, a released or
   killed job leaves nothing half-applied. kill -9: the lease runs out and another worker retries.
@@ -31,29 +31,35 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from datetime import timedelta
 from types import FrameType
 from typing import Any
 
-from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from backend import metrics
-from backend.db.base import utcnow
 from backend.db.errors import Conflict
-from backend.db.jobs import claim_job, fail_job
-from backend.db.models import Job
+from backend.db.jobs import (
+    LeaseLost,
+    claim_job,
+    complete_job,
+    fail_job,
+    held_job,
+    release_job,
+    renew_lease,
+)
 from backend.db.online import TERMINAL_RUN_STATUSES, lock_run
 from backend.db.session import Database
-from backend.learning.spec import InvalidRunSpec
 from backend.settings import Settings
 from worker.settings import WorkerSettings
 
 log = logging.getLogger("ladder.worker")
 
 
-class LeaseLost(Exception):
-    """This worker no longer holds the job's lease; nothing of the job was applied."""
+__all__ = ["Deferred", "FinalFailure", "JobContext", "LeaseLost", "Worker"]
+
+
+class FinalFailure(Exception):
+    """A decision, not a glitch: the job fails at once, its run with it; retrying cannot help."""
 
 
 class Deferred(Exception):
@@ -67,44 +73,6 @@ class Deferred(Exception):
 def worker_name() -> str:
     """host:pid:random, the lease owner written on the jobs this worker holds."""
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
-
-
-def lock_job(session: Session, job_id: int, owner: str) -> Job:
-    """The job row, locked on PostgreSQL, if `owner` still holds its lease; else LeaseLost."""
-    query = select(Job).where(Job.id == job_id).execution_options(populate_existing=True)
-    if session.get_bind().dialect.name == "postgresql":
-        query = query.with_for_update()
-    job = session.scalars(query).first()
-    if job is None or job.status != "running" or job.lease_owner != owner:
-        holder = None if job is None else f"{job.status}, lease {job.lease_owner}"
-        raise LeaseLost(f"job {job_id} is no longer leased to {owner} ({holder})")
-    return job
-
-
-def renew_lease(session: Session, job_id: int, owner: str, lease_seconds: float) -> bool:
-    """Push the lease forward if `owner` still holds it; False when it was lost."""
-    result = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
-        .values(lease_expires_at=utcnow() + timedelta(seconds=lease_seconds))
-    )
-    return bool(result.rowcount)
-
-
-def release_job(session: Session, job_id: int, owner: str, delay_seconds: float = 0.0) -> bool:
-    """Hand a held job back to the queue without counting the attempt; False if not held."""
-    result = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
-        .values(
-            status="queued",
-            lease_owner=None,
-            lease_expires_at=None,
-            attempts=Job.attempts - 1,
-            run_after=utcnow() + timedelta(seconds=delay_seconds),
-        )
-    )
-    return bool(result.rowcount)
 
 
 def fail_run(session: Session, run_id: int | None, error: str) -> None:
@@ -157,14 +125,9 @@ class JobContext:
             log.warning("job %s (%s): holding %.1fs before commit", self.job_id, self.kind, hold)
             time.sleep(hold)
         with self.db.session() as session:
-            job = lock_job(session, self.job_id, self.worker.name)
+            held_job(session, self.job_id, self.worker.name)  # fencing, before any effect
             yield session
-            job.status = "done"
-            job.result = dict(self.result)
-            job.lease_owner = None
-            job.lease_expires_at = None
-            job.finished_at = utcnow()
-            session.flush()
+            complete_job(session, self.job_id, self.worker.name, dict(self.result))
             self.committed = True
 
 
@@ -196,7 +159,11 @@ class _Heartbeat(threading.Thread):
 
 
 class Worker:
-    """One job loop. `run()` until stopped; `run_once()` claims and processes at most one job."""
+    """One job loop. `run()` until stopped; `run_once()` claims and processes at most one job.
+
+    `handlers` maps a job kind to its handler and `sweep` runs every `sweep_seconds` (the online
+    runs' are worker.handlers.HANDLERS and worker.handlers.Sweep()).
+    """
 
     def __init__(
         self,
@@ -204,17 +171,15 @@ class Worker:
         settings: Settings,
         worker_settings: WorkerSettings | None = None,
         *,
-        handlers: dict[str, Handler] | None = None,
-        sweep: Callable[[Worker], None] | None = None,
+        handlers: dict[str, Handler],
+        sweep: Callable[[Worker], None],
         name: str | None = None,
     ):
-        from worker import handlers as default_handlers
-
         self.db = db
         self.settings = settings
         self.worker_settings = worker_settings or WorkerSettings()
-        self.handlers = handlers if handlers is not None else default_handlers.HANDLERS
-        self.sweep = sweep if sweep is not None else default_handlers.sweep
+        self.handlers = handlers
+        self.sweep = sweep
         self.name = name or worker_name()
         self.stopping = threading.Event()
         self._last_sweep = 0.0
@@ -263,8 +228,7 @@ class Worker:
             if job is None:
                 return False
             if self.stopping.is_set():  # a signal came while claiming: hand it straight back
-                job.status, job.lease_owner, job.lease_expires_at = "queued", None, None
-                job.attempts -= 1
+                release_job(session, job.id, self.name)
                 return False
             ctx = JobContext(
                 worker=self,
@@ -317,9 +281,12 @@ class Worker:
 
     def _settle_failure(self, ctx: JobContext, exc: Exception) -> str:
         """Record the failure; "dead" when the job will not run again, else "failed"."""
-        final = isinstance(exc, InvalidRunSpec)  # retrying cannot fix the run's settings
-        error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
-        record = error if final else "".join(traceback.format_exception(exc)).strip()
+        final = isinstance(exc, FinalFailure)
+        if final:  # its message says what was decided; a traceback would say nothing more
+            error = record = str(exc)
+        else:
+            error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+            record = "".join(traceback.format_exception(exc)).strip()
         log.error("job %s %s attempt %s failed: %s", ctx.job_id, ctx.kind, ctx.attempts, record)
         retry = None if final else self.worker_settings.retry_delay(ctx.attempts)
         outcome = "dead" if final else "failed"

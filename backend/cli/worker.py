@@ -60,6 +60,7 @@ def _run_one(args: argparse.Namespace) -> int:
 
     from backend import metrics
     from backend.cli._database import open_database
+    from worker.handlers import HANDLERS, Sweep
     from worker.loop import Worker
     from worker.settings import WorkerSettings
 
@@ -68,7 +69,7 @@ def _run_one(args: argparse.Namespace) -> int:
     settings, db = open_database()
     # The server's /metrics reads this folder: jobs, durations, programmatic labels.
     metrics.enable(settings.metrics_folder)
-    worker = Worker(db, settings, worker_settings)
+    worker = Worker(db, settings, worker_settings, handlers=HANDLERS, sweep=Sweep())
     worker.install_signal_handlers()
     log = logging.getLogger("ladder.worker")
     log.info(

@@ -1,10 +1,11 @@
-"""The worker's job queue in SQL: enqueue idempotently, claim with a lease, finish or retry.
+"""The job queue's SQL, all of it: enqueue idempotently, claim with a lease, renew or release the
+lease, finish or retry. The worker (worker/loop.py) calls these; nothing else writes jobs.
 
 Claiming: PostgreSQL selects the next due job `FOR UPDATE SKIP LOCKED` (any number of workers on
 any number of machines); SQLite claims inside a `BEGIN IMMEDIATE` transaction. A job whose lease
 ran out (its worker died) is claimable again; after `max_attempts` claims it is `dead`.
-Every state change checks the lease owner, so a worker that lost its lease cannot finish a job
-someone else now holds.
+Every state change checks the lease owner (LeaseLost otherwise), so a worker that lost its lease
+cannot finish a job someone else now holds.
 """
 
 from __future__ import annotations
@@ -18,8 +19,12 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.db.base import utcnow
-from backend.db.errors import Conflict, NotFound
+from backend.db.errors import Conflict
 from backend.db.models import Job
+
+
+class LeaseLost(Conflict):
+    """The job is not (or no longer) leased to this owner; nothing of it may be applied."""
 
 
 def enqueue_job(
@@ -107,27 +112,52 @@ def claim_job(
         return job
 
 
-def _owned(session: Session, job_id: int, owner: str) -> Job:
-    job = session.get(Job, job_id)
-    if job is None:
-        raise NotFound(f"no job {job_id}")
-    if job.status != "running" or job.lease_owner != owner:
-        raise Conflict(f"job {job_id} is not leased to {owner!r} (status {job.status})")
+def held_job(session: Session, job_id: int, owner: str) -> Job:
+    """The job row, locked on PostgreSQL, if `owner` still holds its lease; else LeaseLost.
+
+    Fencing: a job's effects are written after this in the same transaction.
+    """
+    query = select(Job).where(Job.id == job_id).execution_options(populate_existing=True)
+    if session.get_bind().dialect.name == "postgresql":
+        query = query.with_for_update()
+    job = session.scalars(query).first()
+    if job is None or job.status != "running" or job.lease_owner != owner:
+        holder = "no such job" if job is None else f"{job.status}, lease {job.lease_owner}"
+        raise LeaseLost(f"job {job_id} is no longer leased to {owner} ({holder})")
     return job
 
 
-def extend_lease(session: Session, job_id: int, owner: str, lease_seconds: float) -> Job:
-    """Heartbeat: push the lease of a long job forward."""
-    job = _owned(session, job_id, owner)
-    job.lease_expires_at = utcnow() + timedelta(seconds=lease_seconds)
-    session.flush()
-    return job
+def renew_lease(session: Session, job_id: int, owner: str, lease_seconds: float) -> bool:
+    """Heartbeat: push the lease forward if `owner` still holds it; False when it was lost."""
+    result = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .values(lease_expires_at=utcnow() + timedelta(seconds=lease_seconds))
+    )
+    return bool(result.rowcount)
+
+
+def release_job(session: Session, job_id: int, owner: str, delay_seconds: float = 0.0) -> bool:
+    """Hand a held job back to the queue without counting the attempt; False if not held."""
+    result = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .values(
+            status="queued",
+            lease_owner=None,
+            lease_expires_at=None,
+            attempts=Job.attempts - 1,
+            run_after=utcnow() + timedelta(seconds=delay_seconds),
+        )
+    )
+    return bool(result.rowcount)
 
 
 def complete_job(
     session: Session, job_id: int, owner: str, result: dict[str, Any] | None = None
 ) -> Job:
-    job = _owned(session, job_id, owner)
+    """Mark a held job done with its result (in the transaction that applied its effects)."""
+    job = held_job(session, job_id, owner)
     job.status = "done"
     job.result = result
     job.lease_owner = None
@@ -148,7 +178,7 @@ def fail_job(
     """Record a failure. With retry_in_seconds (a transient error) the job is queued again unless
     out of attempts (then dead); without it (a decision, not a glitch) the job is failed for good.
     """
-    job = _owned(session, job_id, owner)
+    job = held_job(session, job_id, owner)
     job.last_error = error[-10_000:]
     job.lease_owner = None
     job.lease_expires_at = None
@@ -160,18 +190,3 @@ def fail_job(
         job.finished_at = utcnow()
     session.flush()
     return job
-
-
-def jobs_for_run(session: Session, run_id: int) -> list[Job]:
-    return list(session.scalars(select(Job).where(Job.run_id == run_id).order_by(Job.id)))
-
-
-def requeue_stale(session: Session, now: datetime | None = None) -> int:
-    """Jobs whose worker vanished, back to queued (claim_job also takes them directly)."""
-    now = now or utcnow()
-    result = session.execute(
-        update(Job)
-        .where(Job.status == "running", Job.lease_expires_at <= now)
-        .values(status="queued", lease_owner=None, lease_expires_at=None)
-    )
-    return int(result.rowcount or 0)

@@ -1,5 +1,6 @@
-"""The worker's job queue (backend.db.jobs) on both backends: idempotent enqueue, leases,
-fencing, retries, dead jobs, and concurrent claims that never share a job."""
+"""The worker's job queue (backend.db.jobs, the SQL the worker runs) on both backends: idempotent
+enqueue, leases, renewal and release, fencing, retries, dead jobs, and concurrent claims that never
+share a job."""
 
 from __future__ import annotations
 
@@ -7,17 +8,20 @@ import threading
 from datetime import timedelta
 
 import pytest
+from sqlalchemy import select
 
 from backend.db.base import utcnow
-from backend.db.errors import Conflict
 from backend.db.jobs import (
+    LeaseLost,
     claim_job,
     complete_job,
     enqueue_job,
-    extend_lease,
     fail_job,
-    jobs_for_run,
+    held_job,
+    release_job,
+    renew_lease,
 )
+from backend.db.models import Job
 from backend.db.session import Database
 
 
@@ -29,7 +33,8 @@ def test_enqueue_is_idempotent_by_key(world):
         assert again.id == first.id and again.payload == {"round": 0}
         enqueue_job(session, "train", run_id=run_id)
     with world.db.session(write=False) as session:
-        assert [j.kind for j in jobs_for_run(session, run_id)] == ["rollout", "train"]
+        jobs = session.scalars(select(Job).where(Job.run_id == run_id).order_by(Job.id))
+        assert [j.kind for j in jobs] == ["rollout", "train"]
 
 
 def test_a_claimed_job_is_invisible_until_its_lease_runs_out(world):
@@ -46,19 +51,39 @@ def test_a_claimed_job_is_invisible_until_its_lease_runs_out(world):
         assert (retried.id, retried.attempts, retried.lease_owner) == (job_id, 2, "w2")
 
 
-def test_only_the_lease_holder_may_finish_a_job(world):
+def test_only_the_lease_holder_may_renew_or_finish_a_job(world):
     with world.db.session() as session:
         job_id = enqueue_job(session, "train").id
     with world.db.session() as session:
         claim_job(session, "w1", 60)
-    with pytest.raises(Conflict), world.db.session() as session:
+    with pytest.raises(LeaseLost), world.db.session() as session:
         complete_job(session, job_id, "someone else")
     with world.db.session() as session:
-        extend_lease(session, job_id, "w1", 120)
+        assert renew_lease(session, job_id, "someone else", 120) is False
+        assert renew_lease(session, job_id, "w1", 120) is True
+        assert held_job(session, job_id, "w1").lease_expires_at > utcnow() + timedelta(seconds=60)
         done = complete_job(session, job_id, "w1", {"ok": True})
         assert done.status == "done" and done.result == {"ok": True} and done.lease_owner is None
-    with pytest.raises(Conflict), world.db.session() as session:
+    with pytest.raises(LeaseLost), world.db.session() as session:
         complete_job(session, job_id, "w1")
+    with world.db.session() as session:
+        assert renew_lease(session, job_id, "w1", 120) is False
+
+
+def test_a_released_job_is_queued_again_without_losing_an_attempt(world):
+    with world.db.session() as session:
+        job_id = enqueue_job(session, "rollout").id
+    with world.db.session() as session:
+        claim_job(session, "w1", 60)
+    with world.db.session() as session:
+        assert release_job(session, job_id, "w2") is False  # not w2's to release
+        assert release_job(session, job_id, "w1", delay_seconds=30) is True
+        assert release_job(session, job_id, "w1") is False  # already back in the queue
+    with world.db.session() as session:
+        assert claim_job(session, "w2", 60) is None  # not due for 30 s
+    with world.db.session() as session:
+        again = claim_job(session, "w2", 60, now=utcnow() + timedelta(seconds=31))
+        assert (again.id, again.attempts, again.lease_owner) == (job_id, 1, "w2")
 
 
 def test_transient_failures_retry_later_and_run_out_into_dead(world):
@@ -94,9 +119,7 @@ def test_a_job_whose_workers_keep_dying_becomes_dead(world):
     with world.db.session() as session:
         assert claim_job(session, "w9", 10, now=now) is None
     with world.db.session(write=False) as session:
-        from backend.db.models import Job
-
-        assert session.query(Job).one().status == "dead"
+        assert session.scalars(select(Job)).one().status == "dead"
 
 
 def test_concurrent_claims_never_take_the_same_job(world, db_url):

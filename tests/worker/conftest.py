@@ -17,6 +17,7 @@ from backend.db.runs import create_run
 from backend.db.schemas import RunCreate
 from backend.db.session import Database
 from backend.settings import Settings
+from worker.handlers import HANDLERS, Sweep
 from worker.loop import Worker
 from worker.settings import WorkerSettings
 
@@ -115,7 +116,12 @@ def make_worker(db: Database, settings: Settings) -> Callable[..., Worker]:
         }
         values.update(overrides)
         return Worker(
-            db, settings, WorkerSettings(**values), handlers=handlers, sweep=sweep, name=name
+            db,
+            settings,
+            WorkerSettings(**values),
+            handlers=HANDLERS if handlers is None else handlers,
+            sweep=Sweep() if sweep is None else sweep,
+            name=name,
         )
 
     return make

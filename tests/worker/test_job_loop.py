@@ -12,7 +12,7 @@ from backend.db.jobs import claim_job, enqueue_job
 from backend.db.models import Job
 from backend.db.online import cancel_run, pause_run, resume_run
 from backend.db.runs import get_run
-from worker.loop import JobContext, LeaseLost, Worker
+from worker.loop import FinalFailure, JobContext, LeaseLost, Worker
 
 
 def no_sweep(_worker: Worker) -> None:
@@ -152,13 +152,11 @@ def test_a_bug_in_a_handler_is_retried_with_its_traceback_in_the_jobs_record(
         assert get_run(session, run_id).status == "pending"
 
 
-def test_only_the_run_specifications_own_errors_are_final(db, make_worker, make_run):
-    from backend.learning.spec import InvalidRunSpec
-
+def test_only_a_final_failure_is_final(db, make_worker, make_run):
     run_id = make_run()
 
     def refuse(ctx: JobContext) -> None:
-        raise InvalidRunSpec("run has a bad setting: eval_configs must be 1-20, got 0")
+        raise FinalFailure("run has a bad setting: eval_configs must be 1-20, got 0")
 
     worker = make_worker(handlers={"refuse": refuse}, sweep=no_sweep)
     job_id = enqueue(db, "refuse", run_id=run_id)
@@ -208,7 +206,9 @@ def test_a_database_outage_is_waited_out_not_fatal(settings, caplog):
     from worker.settings import WorkerSettings
 
     unreachable = Database("postgresql+psycopg://nobody@127.0.0.1:9/nothing")
-    worker = Worker(unreachable, settings, WorkerSettings(poll_seconds=0.05), sweep=no_sweep)
+    worker = Worker(
+        unreachable, settings, WorkerSettings(poll_seconds=0.05), handlers={}, sweep=no_sweep
+    )
     threading.Timer(1.5, worker.stop).start()
     try:
         assert worker.run() == 0  # returns when stopped, having retried instead of crashing
