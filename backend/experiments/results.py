@@ -1,0 +1,223 @@
+"""The paper's experiments, summarised: results.json, results.md and the figures' numbers.
+
+Intervals (95%):
+- a score's: the project's percentile bootstrap of the mean outcome
+  (backend.learning.evaluation.score_confidence_interval) over the test-set episodes of all
+  the condition's seeds, as the other experiment tables report theirs;
+- the cost to reach expert-only's score: a percentile bootstrap over seeds (the condition's and
+  expert-only's resampled together), since that cost is a property of a whole curve.
+
+Every number is a simulation result with simulated supervisors (analytical, sim_crowd,
+sim_expert), on the test set (held-out shapes), which is used for reporting only.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from backend.experiments.conditions import CONDITION_NAMES, EXPERT_ONLY
+from backend.learning.evaluation import score_confidence_interval
+from backend.sim.scenes import TEST_SET
+from backend.supervisors.tiers import COST_PER_DEMO
+
+LABEL = (
+    "SIMULATION results: every label comes from a simulated supervisor (analytical, sim_crowd, "
+    "sim_expert), not from people; scores are on the held-out test set, used for reporting only."
+)
+RESAMPLES = 2000
+
+
+def _ci(outcomes: list[int]) -> list[float]:
+    lo, hi = score_confidence_interval(outcomes)
+    return [round(lo, 4), round(hi, 4)]
+
+
+def summarise_condition(name: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One condition's entry of results.json from its finished seeds."""
+    runs = sorted(runs, key=lambda r: r["seed_index"])
+    spec = runs[0]["spec"]
+    n_rounds = min(len(r["rounds"]) for r in runs)
+    curve = []
+    for k in range(n_rounds):
+        at = [r["rounds"][k] for r in runs]
+        curve.append(
+            {
+                "round": k + 1,
+                "tier": at[0]["record"]["tier"],
+                "cost": float(np.mean([a["record"]["cumulative_cost"] for a in at])),
+                "score_mean": float(np.mean([a["score"] for a in at])),
+                "score_ci95": _ci([o for a in at for o in a["outcomes"]]),
+            }
+        )
+    return {
+        "name": name,
+        "tiers": [
+            {
+                "tier": t["tier"],
+                "demos": t["demos"],
+                "cost_per_demo": t["cost_per_demo"]
+                if t.get("cost_per_demo") is not None
+                else COST_PER_DEMO[t["tier"]],
+            }
+            for t in spec["tiers"]
+        ],
+        # One tier switches nothing: no strategy.
+        "strategy": spec["strategy"] if len(spec["tiers"]) > 1 else None,
+        "network": spec["network"],
+        "seeds": [r["seed"] for r in runs],
+        "scores": [r["score"] for r in runs],
+        "score_mean": float(np.mean([r["score"] for r in runs])),
+        "score_ci95": _ci([o for r in runs for o in r["outcomes"]]),
+        "cost_mean": float(np.mean([r["cost"] for r in runs])),
+        "seconds_mean": float(np.mean([r["seconds"] for r in runs])),
+        "curve": curve,
+        "_per_seed": [
+            [(a["record"]["cumulative_cost"], a["score"]) for a in r["rounds"]] for r in runs
+        ],
+    }
+
+
+def first_cost_reaching(costs: np.ndarray, scores: np.ndarray, target: float) -> float:
+    """The cumulative cost at which a (mean) curve first reaches `target`; inf if never."""
+    reached = np.nonzero(scores >= target - 1e-9)[0]
+    return float(costs[reached[0]]) if reached.size else math.inf
+
+
+def _mean_curve(per_seed: list[list[tuple[float, float]]], pick: np.ndarray):
+    n = min(len(per_seed[i]) for i in pick)
+    costs = np.mean([[c for c, _ in per_seed[i][:n]] for i in pick], axis=0)
+    scores = np.mean([[s for _, s in per_seed[i][:n]] for i in pick], axis=0)
+    return costs, scores
+
+
+def cost_to_reach(
+    entry: dict[str, Any], expert: dict[str, Any], *, seed: int = 0
+) -> dict[str, Any]:
+    """Where `entry`'s mean curve first reaches expert-only's final mean score, as a cost and as
+    a ratio of expert-only's cost, with bootstrap intervals over seeds (inf: not reached)."""
+    target = expert["score_mean"]
+    costs, scores = _mean_curve(entry["_per_seed"], np.arange(len(entry["_per_seed"])))
+    cost = first_cost_reaching(costs, scores, target)
+    rng = np.random.default_rng(seed)
+    n, m = len(entry["_per_seed"]), len(expert["_per_seed"])
+    replicates = []
+    for _ in range(RESAMPLES):
+        mine = rng.integers(0, n, n)
+        theirs = rng.integers(0, m, m)
+        e_costs, e_scores = _mean_curve(expert["_per_seed"], theirs)
+        c, s = _mean_curve(entry["_per_seed"], mine)
+        replicates.append(first_cost_reaching(c, s, float(e_scores[-1])) / float(e_costs[-1]))
+    lo, hi = np.quantile(np.asarray(replicates), [0.025, 0.975])
+    reference = expert["cost_mean"]
+
+    def finite(x: float) -> float | None:  # JSON has no infinity: null means "not reached"
+        return None if not math.isfinite(x) else round(float(x), 4)
+
+    return {
+        "name": entry["name"],
+        "target_score": round(target, 4),
+        "expert_only_cost": reference,
+        "cost": finite(cost),
+        "ratio": finite(cost / reference),
+        "ratio_ci95": [finite(lo), finite(hi)],
+        "reached_in_resamples": float(np.mean(np.isfinite(replicates))),
+    }
+
+
+def summarise(
+    finished: list[dict[str, Any]], *, preset: str, command: str, machine: dict[str, Any]
+) -> dict[str, Any]:
+    """results.json's content from every finished (condition, seed)."""
+    by_name: dict[str, list[dict[str, Any]]] = {}
+    for run in finished:
+        by_name.setdefault(run["condition"], []).append(run)
+    entries = [summarise_condition(n, by_name[n]) for n in CONDITION_NAMES if n in by_name]
+    expert = next((e for e in entries if e["name"] == EXPERT_ONLY), None)
+    reach = (
+        [cost_to_reach(e, expert) for e in entries if e["name"] != EXPERT_ONLY] if expert else []
+    )
+    for e in entries:
+        del e["_per_seed"]
+    eval_configs = {r["spec"]["eval_configs"] for r in finished}
+    return {
+        "label": LABEL,
+        "preset": preset,
+        "command": command,
+        "machine": machine,
+        "machines": sorted({f"{r['machine']['host']}: {r['machine']['cpu']}" for r in finished}),
+        "test_configurations": sorted(eval_configs),
+        "test_set_size": len(TEST_SET),
+        "conditions": entries,
+        "cost_to_reach_expert_only": reach,
+    }
+
+
+def _interval(ci: list[float | None]) -> str:
+    lo, hi = ("not reached" if x is None else f"{x:.2f}" for x in ci)
+    return f"[{lo}, {hi}]"
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """results.md: the table, the cost-to-reach table, the command and the machine."""
+    m = results["machine"]
+    configs = ", ".join(str(n) for n in results["test_configurations"])
+    lines = [
+        f"# The paper's experiments, preset `{results['preset']}` — SIMULATION results",
+        "",
+        results["label"],
+        "",
+        f"Score: mean outcome (0–2) on the first {configs} of the {results['test_set_size']} "
+        "test configurations, after the last round; mean over seeds. 95% CI: bootstrap over "
+        "the episodes of all seeds. Cost: cumulative, in the paper's units (analytical 0.01, "
+        "crowd 0.1, expert 1.0 per demonstration).",
+        "",
+        "| condition | tiers (demos) | strategy | network | seeds | scores per seed | mean | "
+        "95% CI | cost | s per seed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in results["conditions"]:
+        tiers = " → ".join(f"{t['tier']} {t['demos']}" for t in c["tiers"])
+        lo, hi = c["score_ci95"]
+        strategy = c["strategy"] or "—"
+        lines.append(
+            f"| {c['name']} | {tiers} | {strategy} | {c['network']} | {len(c['seeds'])} | "
+            + ", ".join(f"{s:.2f}" for s in c["scores"])
+            + f" | {c['score_mean']:.2f} | [{lo:.2f}, {hi:.2f}] | {c['cost_mean']:g} | "
+            f"{c['seconds_mean']:.0f} |"
+        )
+    if results["cost_to_reach_expert_only"]:
+        target = results["cost_to_reach_expert_only"][0]["target_score"]
+        reference = results["cost_to_reach_expert_only"][0]["expert_only_cost"]
+        lines += [
+            "",
+            f"## Cost to reach expert-only's score ({target:.2f} at cost {reference:g})",
+            "",
+            "The cumulative cost at which a condition's mean curve first reaches expert-only's "
+            "final mean score, as a ratio of expert-only's cost (below 1: cheaper). 95% CI: "
+            "bootstrap over seeds; 'not reached' where the resampled curve never gets there.",
+            "",
+            "| condition | cost | ratio | 95% CI of the ratio | reached in resamples |",
+            "|---|---|---|---|---|",
+        ]
+        for r in results["cost_to_reach_expert_only"]:
+            cost = "not reached" if r["cost"] is None else f"{r['cost']:g}"
+            ratio = "—" if r["ratio"] is None else f"{r['ratio']:.2f}"
+            lines.append(
+                f"| {r['name']} | {cost} | {ratio} | {_interval(r['ratio_ci95'])} | "
+                f"{r['reached_in_resamples']:.0%} |"
+            )
+    lines += [
+        "",
+        f"Command: `{results['command']}`",
+        "",
+        f"Machine: {m['cpu']} ({m['cores']} cores, torch {m['torch']}, CPU path "
+        f"{m['torch_cpu_capability']}); flags in results.json.",
+        "",
+        "Plots: `scores_vs_cost.png`/`.svg` (score against cumulative cost, bands: 95% CI), "
+        "`scores.png`/`.svg` (final scores), `cost_to_reach.png`/`.svg`.",
+        "",
+    ]
+    return "\n".join(lines)
