@@ -21,7 +21,6 @@ from fastapi import FastAPI
 from fastapi.responses import JSONResponse
 
 from backend.api import routers
-from backend.api.deps import PeopleCache
 from backend.api.errors import BodySizeLimit, install_error_handlers
 from backend.api.routers import auth, exports, labelling, runs
 from backend.api.routers.labelling import API_PREFIX, FrameKeyCache
@@ -83,7 +82,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.policy_store = policy_store(settings.policies_dir)
     app.state.login_throttle = LoginThrottle.from_settings(settings, db)
     app.state.hash_limiter = HashLimiter.from_settings(settings)
-    app.state.people_cache = PeopleCache()
     app.state.frame_keys = FrameKeyCache()
     app.state.storage_full_until = 0.0  # set by errors.storage_full_response
 

@@ -2,7 +2,9 @@
 
 - GET /api/v1/admin/overview: every run with status, tier, round, cost and best score; cost and
   labels by tier; labels, earnings and quality per person; the plots' URLs. The page polls it.
-- GET /api/v1/admin/runs/{run_id}/score-vs-cost.svg, .../cost-over-time.svg: one run's plots.
+- GET /api/v1/admin/runs/{run_id}/score-vs-cost.svg, .../cost-over-time.svg: one run's plots;
+  with the setting LADDER_REFERENCE_RESULTS, the score plot also draws the offline curves of a
+  committed results.json (backend/api/reference.py).
 - GET /api/v1/admin/cost-over-time.svg, /api/v1/admin/labels.svg: all runs together.
 
 Every figure is derived from the cost ledger and the evaluations (never a kept counter). Plot URLs
@@ -13,19 +15,19 @@ when there is something new, and the SVGs can be cached per version.
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from collections.abc import Callable
 from datetime import datetime
 from typing import Annotated
 
+from cachetools import LRUCache
 from fastapi import APIRouter, Depends, Path, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.api import plots
-from backend.api.deps import AdminUser, DatabaseDep
+from backend.api import plots, reference
+from backend.api.deps import AdminUser, DatabaseDep, SettingsDep
 from backend.api.schemas import ErrorOut
 from backend.db import known_answers as ka
 from backend.db.base import utcnow
@@ -266,20 +268,16 @@ class _SvgCache:
     """A few recent plots by (kind, id, data version): polling never redraws unchanged data."""
 
     def __init__(self, size: int = 64):
-        self.size = size
-        self._items: OrderedDict[tuple, bytes] = OrderedDict()
-        self._lock = threading.Lock()
+        self._items: LRUCache[tuple, bytes] = LRUCache(maxsize=size)
+        self._lock = threading.Lock()  # cachetools' caches are not thread-safe
 
     def get(self, key: tuple, draw: Callable[[], bytes]) -> bytes:
         with self._lock:
-            if key in self._items:
-                self._items.move_to_end(key)
-                return self._items[key]
-        svg = draw()
-        with self._lock:
-            self._items[key] = svg
-            while len(self._items) > self.size:
-                self._items.popitem(last=False)
+            svg = self._items.get(key)
+        if svg is None:
+            svg = draw()  # outside the lock: two requests may draw the same plot once each
+            with self._lock:
+                self._items[key] = svg
         return svg
 
 
@@ -324,11 +322,24 @@ def score_vs_cost(
     user: AdminUser,
     db: DatabaseDep,
     cache: SvgCacheDep,
+    settings: SettingsDep,
     run_id: int = Path(ge=1, le=2**31 - 1),
 ) -> Response:
+    offline = reference.load(settings.reference_results)
     with db.session(write=False) as session:
         run = get_run(session, run_id)
-        key = ("score", run_id, _version(session, run_id), run.name)
+        curves, note = (
+            reference.curves_for(offline, [t["tier"] for t in run.tiers], run.strategy)
+            if offline is not None
+            else ([], "")
+        )
+        key = (
+            "score",
+            run_id,
+            _version(session, run_id),
+            run.name,
+            offline.stamp if offline else None,
+        )
         points = [
             plots.ScorePoint(
                 e.policy_version, e.tier, e.round, float(e.cumulative_cost), float(e.score)
@@ -340,7 +351,9 @@ def score_vs_cost(
             )
         ]
         title = f"{run.name}: score against cost"
-    return _svg_response(cache.get(key, lambda: plots.score_vs_cost_svg(title, points)))
+    return _svg_response(
+        cache.get(key, lambda: plots.score_vs_cost_svg(title, points, curves, note))
+    )
 
 
 @router.get(

@@ -86,27 +86,10 @@ def token_principal(connection: Connection, subject: TokenSubject) -> Principal:
     return Principal(person_id, username, role)
 
 
-class PeopleCache:
-    """person id -> Principal for the pages (backend.api.pages.page_user).
-
-    Named for the cache it was; it caches nothing now, so that revoking acts at once. Given a
-    TokenSubject (what security.decode_access_token returns) it checks the token as API
-    requests do; None for anything that does not sign in.
-    """
-
-    def peek(self, person_id: int) -> Principal | None:
-        return None
-
-    def get(self, db: Database, person_id: int) -> Principal | None:
-        with db.connection(write=False) as connection:
-            return self.load(connection, person_id)
-
-    def load(self, connection: Connection, person_id: int) -> Principal | None:
-        subject = (
-            person_id
-            if isinstance(person_id, TokenSubject)
-            else TokenSubject(person_id, float("inf"), 0.0, "")
-        )
+def page_principal(db: Database, subject: TokenSubject) -> Principal | None:
+    """The person a page's verified session token signs in, checked as API requests are
+    (token_principal, never cached, so revoking acts at once); None if it does not count."""
+    with db.connection(write=False) as connection:
         try:
             return token_principal(connection, subject)
         except HTTPException:

@@ -25,7 +25,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
-from backend.api.deps import DatabaseDep, SettingsDep
+from backend.api.deps import DatabaseDep, SettingsDep, page_principal
 from backend.api.security import (
     CSRF_FORM_FIELD,
     SESSION_COOKIE,
@@ -119,7 +119,7 @@ def page_user(request: Request) -> Principal | None:
         person_id = decode_access_token(settings, token)
     except HTTPException:
         return None
-    return request.app.state.people_cache.get(request.app.state.db, person_id)
+    return page_principal(request.app.state.db, person_id)
 
 
 def nav_for(user: Principal) -> list[dict[str, Any]]:

@@ -18,6 +18,7 @@ import hashlib
 import hmac
 import math
 import re
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from typing import TypeVar
 import anyio
 import anyio.to_thread
 import jwt
+from cachetools import TLRUCache
 from fastapi import HTTPException, Request, Response, status
 
 from backend import metrics
@@ -95,11 +97,13 @@ def token_digest(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-# Tokens already verified: token -> subject. A token string is its own signature, so a hit
-# needs only the expiry check; this saves an HMAC and a JSON parse on every request. (Whether
-# the token was revoked since is asked of the database on every request: deps.)
-_verified: dict[tuple[str, str], TokenSubject] = {}
-_VERIFIED_MAX = 10_000
+# Tokens already verified: (secret, token) -> subject, each until its token expires. A token
+# string is its own signature, so a hit saves an HMAC and a JSON parse on every request.
+# (Whether the token was revoked since is asked of the database on every request: deps.)
+_verified: TLRUCache[tuple[str, str], TokenSubject] = TLRUCache(
+    maxsize=10_000, ttu=lambda _key, subject, _now: subject.expires_at, timer=time.time
+)
+_verified_lock = threading.Lock()  # cachetools' caches are not thread-safe
 
 
 def decode_access_token(settings: Settings, token: str) -> TokenSubject:
@@ -108,11 +112,10 @@ def decode_access_token(settings: Settings, token: str) -> TokenSubject:
     Signature and expiry only: revocation (sign-out, password change, disabled account) is
     deps.check_token_current's, on every request."""
     key = (settings.secret, token)  # per secret: two apps in one process never share verdicts
-    hit = _verified.get(key)
+    with _verified_lock:
+        hit = _verified.get(key)
     if hit is not None:
-        if hit.expires_at > time.time():
-            return hit
-        _verified.pop(key, None)
+        return hit
     try:
         claims = jwt.decode(
             token, settings.secret, algorithms=[ALGORITHM], options={"require": ["exp", "sub"]}
@@ -126,9 +129,8 @@ def decode_access_token(settings: Settings, token: str) -> TokenSubject:
         subject = TokenSubject(
             person_id, float(issued_at), float(claims["exp"]), token_digest(token)
         )
-        if len(_verified) >= _VERIFIED_MAX:
-            _verified.clear()
-        _verified[key] = subject
+        with _verified_lock:
+            _verified[key] = subject
         return subject
     except jwt.ExpiredSignatureError:
         raise unauthorized("token expired; sign in again") from None

@@ -8,6 +8,7 @@ import threading
 from collections.abc import Sequence
 from typing import Annotated, Literal
 
+from cachetools import LRUCache
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from sqlalchemy import Connection
 
@@ -359,12 +360,12 @@ class FrameKeyCache:
     """frame id -> content key; frames never change, so this cache is never stale."""
 
     def __init__(self, max_size: int = 200_000):
-        self.max_size = max_size
-        self._keys: dict[int, str] = {}
-        self._lock = threading.Lock()
+        self._keys: LRUCache[int, str] = LRUCache(maxsize=max_size)
+        self._lock = threading.Lock()  # cachetools' caches are not thread-safe
 
     def peek(self, frame_id: int) -> str | None:
-        return self._keys.get(frame_id)
+        with self._lock:
+            return self._keys.get(frame_id)
 
     def load(self, connection: Connection, frame_id: int) -> str:
         """Read the frame's key (NotFound if there is no such frame) and cache it."""
@@ -375,8 +376,6 @@ class FrameKeyCache:
             raise NotFound(f"no frame {frame_id}")
         key = row[0]
         with self._lock:
-            if len(self._keys) >= self.max_size:
-                self._keys.clear()
             self._keys[frame_id] = key
         return key
 
