@@ -81,6 +81,14 @@ class Settings(BaseSettings):
         default="text", description="json: one JSON object a line (ladder serve, ladder worker)"
     )
 
+    # The admin dashboard draws this results.json of `ladder experiment paper` (offline,
+    # simulated supervisors) beside each live run's score-vs-cost plot (backend/api/reference.py).
+    reference_results: Path | None = Field(
+        default=None,
+        description="results.json of ladder experiment paper shown beside live runs, e.g. "
+        "experiments/results/quick/results.json",
+    )
+
     _secret: str | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")

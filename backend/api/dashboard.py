@@ -2,7 +2,9 @@
 
 - GET /api/v1/admin/overview: every run with status, tier, round, cost and best score; cost and
   labels by tier; labels, earnings and quality per person; the plots' URLs. The page polls it.
-- GET /api/v1/admin/runs/{run_id}/score-vs-cost.svg, .../cost-over-time.svg: one run's plots.
+- GET /api/v1/admin/runs/{run_id}/score-vs-cost.svg, .../cost-over-time.svg: one run's plots;
+  with the setting LADDER_REFERENCE_RESULTS, the score plot also draws the offline curves of a
+  committed results.json (backend/api/reference.py).
 - GET /api/v1/admin/cost-over-time.svg, /api/v1/admin/labels.svg: all runs together.
 
 Every figure is derived from the cost ledger and the evaluations (never a kept counter). Plot URLs
@@ -24,8 +26,8 @@ from pydantic import BaseModel, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from backend.api import plots
-from backend.api.deps import AdminUser, DatabaseDep
+from backend.api import plots, reference
+from backend.api.deps import AdminUser, DatabaseDep, SettingsDep
 from backend.api.schemas import ErrorOut
 from backend.db import known_answers as ka
 from backend.db.base import utcnow
@@ -320,11 +322,24 @@ def score_vs_cost(
     user: AdminUser,
     db: DatabaseDep,
     cache: SvgCacheDep,
+    settings: SettingsDep,
     run_id: int = Path(ge=1, le=2**31 - 1),
 ) -> Response:
+    offline = reference.load(settings.reference_results)
     with db.session(write=False) as session:
         run = get_run(session, run_id)
-        key = ("score", run_id, _version(session, run_id), run.name)
+        curves, note = (
+            reference.curves_for(offline, [t["tier"] for t in run.tiers], run.strategy)
+            if offline is not None
+            else ([], "")
+        )
+        key = (
+            "score",
+            run_id,
+            _version(session, run_id),
+            run.name,
+            offline.stamp if offline else None,
+        )
         points = [
             plots.ScorePoint(
                 e.policy_version, e.tier, e.round, float(e.cumulative_cost), float(e.score)
@@ -336,7 +351,9 @@ def score_vs_cost(
             )
         ]
         title = f"{run.name}: score against cost"
-    return _svg_response(cache.get(key, lambda: plots.score_vs_cost_svg(title, points)))
+    return _svg_response(
+        cache.get(key, lambda: plots.score_vs_cost_svg(title, points, curves, note))
+    )
 
 
 @router.get(

@@ -80,14 +80,47 @@ class ScorePoint:
     score: float
 
 
-def score_vs_cost_svg(title: str, points: Sequence[ScorePoint]) -> bytes:
-    """The paper's headline plot: test-set score (0-2) against cumulative supervision cost."""
-    fig = _figure()
+@dataclass(frozen=True)
+class ReferenceCurve:
+    """An offline condition's curve from a results.json of `ladder experiment paper`."""
+
+    name: str
+    costs: tuple[float, ...]
+    scores: tuple[float, ...]
+    lows: tuple[float, ...]
+    highs: tuple[float, ...]
+
+
+REFERENCE_COLOURS = ("#55a868", "#c44e52", "#8172b2", "#937860")
+
+
+def score_vs_cost_svg(
+    title: str,
+    points: Sequence[ScorePoint],
+    reference: Sequence[ReferenceCurve] = (),
+    reference_note: str = "",
+) -> bytes:
+    """The paper's headline plot: test-set score (0-2) against cumulative supervision cost;
+    with `reference`, offline curves (dashed, 95% bands) behind the live run's points."""
+    fig = _figure(7.2 if reference else 6.4)
     ax = fig.add_subplot()
     ax.set_title(plain(title), fontsize=11, loc="left")
-    if not points:
-        _empty(ax, "No policy evaluated yet")
+    if not points and not reference:
+        _empty(
+            ax, "No policy evaluated yet" + (f"\n({plain(reference_note)})" * bool(reference_note))
+        )
         return _svg(fig)
+    for curve, colour in zip(reference, REFERENCE_COLOURS * len(reference), strict=False):
+        ax.fill_between(curve.costs, curve.lows, curve.highs, color=colour, alpha=0.12, lw=0)
+        ax.plot(
+            curve.costs,
+            curve.scores,
+            color=colour,
+            linestyle="--",
+            linewidth=1.2,
+            zorder=1,
+            label=plain(f"offline {curve.name} (simulation)"),
+        )
     xs = [p.cumulative_cost for p in points]
     ys = [p.score for p in points]
     ax.plot(xs, ys, color="#9aa3b2", linewidth=1.2, zorder=1)
@@ -103,9 +136,23 @@ def score_vs_cost_svg(title: str, points: Sequence[ScorePoint]) -> bytes:
                 zorder=2,
                 label=tier_label(tier),
             )
-    ax.set_xlabel("cumulative cost (paper units)")
     ax.set_ylabel("score (mean outcome, 0-2)")
     ax.set_ylim(-0.05, 2.05)
+    if reference:
+        # Offline costs span 0.01 to hundreds: a live run's first rounds stay visible.
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_xlabel("cumulative cost (paper units, symlog)")
+        if reference_note:
+            ax.text(
+                0.0,
+                -0.28,
+                plain(reference_note),
+                transform=ax.transAxes,
+                fontsize=7,
+                color="#5b6475",
+            )
+    else:
+        ax.set_xlabel("cumulative cost (paper units)")
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
     _legend_outside(ax)
