@@ -46,10 +46,7 @@ def frame_store(settings: Settings) -> FrameStore:
 
 def policy_bytes(policy: Policy, version: int, extra: dict[str, Any] | None = None) -> bytes:
     """The policy file (Policy.save's format) as bytes, for the content-addressed policy store."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "policy.pt"
-        policy.save(path, version=version, extra=extra)
-        return path.read_bytes()
+    return policy.to_bytes(version=version, extra=extra)
 
 
 def dataset_bytes(dataset: LabelledDataset) -> bytes:

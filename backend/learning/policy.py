@@ -19,6 +19,7 @@ A policy file records its preset and shape, so `Policy.load` rebuilds the right 
 
 from __future__ import annotations
 
+import io
 from dataclasses import asdict, dataclass, fields
 from enum import StrEnum
 from pathlib import Path
@@ -211,12 +212,11 @@ class Policy(nn.Module):
 
     # -- persistence ---------------------------------------------------------------------------
 
-    def save(self, path: str | Path, *, version: int, extra: dict[str, Any] | None = None) -> Path:
-        """Write the state dict with its metadata (architecture, bounds, version) to `path`."""
+    def to_bytes(self, *, version: int, extra: dict[str, Any] | None = None) -> bytes:
+        """The policy file's bytes: the state dict with its metadata (architecture, bounds,
+        version), as save() writes them and load() reads them."""
         if not isinstance(version, int) or isinstance(version, bool) or version < 0:
             raise ValueError(f"policy version must be a non-negative integer, got {version!r}")
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -226,8 +226,17 @@ class Policy(nn.Module):
             "extra": dict(extra or {}),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
+        return buffer.getvalue()
+
+    def save(self, path: str | Path, *, version: int, extra: dict[str, Any] | None = None) -> Path:
+        """Write the policy file (to_bytes()) to `path`."""
+        data = self.to_bytes(version=version, extra=extra)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        torch.save(payload, tmp)
+        tmp.write_bytes(data)
         tmp.replace(path)  # readers never see a half-written policy
         return path
 

@@ -402,9 +402,6 @@ def seeded_policy(network: Any, seed: int) -> Policy:
     caller's torch generator as it was."""
     import torch
 
-    state = torch.random.get_rng_state()
-    torch.manual_seed(seed)
-    try:
+    with torch.random.fork_rng(devices=[]):  # CPU generator only: the networks start on the CPU
+        torch.manual_seed(seed)
         return build_policy(network)
-    finally:
-        torch.random.set_rng_state(state)

@@ -401,3 +401,24 @@ def test_spatial_softmax_finds_a_peak() -> None:
     maps[0, 1, 4, 0] = 50.0  # bottom left
     points = spatial_softmax(maps, torch.tensor(1.0))
     torch.testing.assert_close(points, torch.tensor([[1.0, -1.0, -1.0, 1.0]]), atol=1e-4, rtol=0)
+
+
+def test_a_policys_bytes_are_the_file_it_saves_and_load_back(policy: PaperPolicy, tmp_path) -> None:
+    data = policy.to_bytes(version=3, extra={"run_id": 7})
+    assert policy.save(tmp_path / "p.pt", version=3, extra={"run_id": 7}).read_bytes() == data
+    (tmp_path / "copy.pt").write_bytes(data)
+    back = Policy.load(tmp_path / "copy.pt")
+    assert back.version == 3 and back.metadata["extra"] == {"run_id": 7}
+    for name, tensor in policy.state_dict().items():
+        assert torch.equal(tensor, back.state_dict()[name])
+
+
+def test_a_seeded_policy_is_reproducible_and_leaves_the_callers_generator_alone() -> None:
+    from backend.learning.spec import seeded_policy
+
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    a, b = seeded_policy("keypoint", 5), seeded_policy("keypoint", 5)
+    assert torch.equal(torch.random.get_rng_state(), before)
+    for name, tensor in a.state_dict().items():
+        assert torch.equal(tensor, b.state_dict()[name])
