@@ -1,4 +1,5 @@
-"""Downloads: a run's dataset (JSON lines or NPZ, streamed) and a policy version's weights."""
+"""Downloads: a run's dataset (JSON lines, NPZ or a LeRobot v3.0 tar, streamed) and a policy
+version's weights."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from backend.api.routers.runs import RunId
 from backend.api.schemas import MAX_ID
 from backend.db.datasets import DatasetQuery, jsonl_chunks, npz_chunks
 from backend.db.errors import NotFound
+from backend.db.lerobot import lerobot_members, tar_chunks
 from backend.db.policies import get_policy_version
 from backend.db.schemas import TierName
 
@@ -23,14 +25,21 @@ router = APIRouter(tags=["exports"])
 @router.get(
     "/runs/{run_id}/dataset",
     response_class=StreamingResponse,
-    summary="The run's labels with frames, streamed: JSON lines (one per label) or NPZ (admin)",
+    summary="The run's labels with frames, streamed: JSON lines (one per label), NPZ, or a "
+    "LeRobot v3.0 dataset as a tar (admin)",
     responses={
         200: {
             "description": "jsonl: {label_id, frame_id, rollout_id, t, tier, labeller, simulated, "
             "control, state, image_url, cost, created_at} per line; npz: arrays images "
             "(N x 250 x 250 x 3 uint8), controls (N x 4 float32), tiers, rollout_ids, t, "
-            "label_ids, frame_ids",
-            "content": {"application/x-ndjson": {}, "application/octet-stream": {}},
+            "label_ids, frame_ids; lerobot: a tar of a LeRobot v3.0 dataset (one episode per "
+            "labelled roll-out: observation.image, observation.state, action = the label, tier, "
+            "labeller, cost, policy_action per frame), loadable by lerobot's LeRobotDataset",
+            "content": {
+                "application/x-ndjson": {},
+                "application/octet-stream": {},
+                "application/x-tar": {},
+            },
         },
         **responses(401, 403, 404, 422, 503),
     },
@@ -41,10 +50,21 @@ def get_dataset(
     db: DatabaseDep,
     store: FrameStoreDep,
     tier: Annotated[TierName | None, Query(description="one tier; all tiers when absent")] = None,
-    format: Annotated[Literal["jsonl", "npz"], Query(description="jsonl or npz")] = "jsonl",
+    format: Annotated[
+        Literal["jsonl", "npz", "lerobot"], Query(description="jsonl, npz or lerobot")
+    ] = "jsonl",
 ) -> StreamingResponse:
     query = DatasetQuery(db, run_id, tier)  # 404 for an unknown run, before streaming starts
     name = f"run{run_id}-{tier or 'all'}"
+    if format == "lerobot":
+        return StreamingResponse(
+            tar_chunks(lerobot_members(query, store), top=f"{name}-lerobot"),
+            media_type="application/x-tar",
+            headers={
+                "Content-Disposition": f'attachment; filename="{name}-lerobot.tar"',
+                "X-Ladder-Rows": str(query.count),
+            },
+        )
     if format == "npz":
         return StreamingResponse(
             npz_chunks(query, store),
