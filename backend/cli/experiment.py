@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
+import signal
 import sys
 import time
 from pathlib import Path
@@ -91,6 +92,17 @@ def write_outputs(out: Path, results: dict) -> None:
     all_plots(results, out)
 
 
+def _stop_on_signals() -> None:
+    """Ctrl-C and SIGTERM stop the run (to be resumed), even where the shell that started this
+    process ignores SIGINT, as a non-interactive shell does for a background job."""
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
 def run_paper(args: argparse.Namespace) -> int:
     from backend.experiments.conditions import preset
     from backend.experiments.results import summarise
@@ -122,6 +134,7 @@ def run_paper(args: argparse.Namespace) -> int:
     tasks = tasks_for(p, seeds, out, args.conditions)  # refuses a folder of other settings
     stopped = False
     started = time.perf_counter()
+    _stop_on_signals()
     if not args.report:
         pool = RayPool(args.ray) if args.ray else LocalPool(min(args.jobs, len(tasks)))
         try:

@@ -30,7 +30,6 @@ import socket
 import sys
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -107,6 +106,8 @@ def check_spec(where: Path, spec: RunSpec) -> None:
 def _resume_point(where: Path) -> tuple[dict | None, list[dict]]:
     """The saved loop state (None: start afresh) and the round results it covers."""
     checkpoint = where / "checkpoint"
+    if not (checkpoint / "state.json").is_file():
+        checkpoint = where / "checkpoint.old"  # stopped while the checkpoint was replaced
     state_path = checkpoint / "state.json"
     if not state_path.is_file():
         return None, []
@@ -141,8 +142,9 @@ def run_seed(task: dict[str, Any]) -> dict[str, Any]:
     state, rounds = _resume_point(where)
     policy = dataset = None
     if state is not None:
-        policy = Policy.load(where / "checkpoint" / "policy.pt")
-        dataset = LabelledDataset.load(where / "checkpoint" / "dataset.npz")
+        saved = where / ("checkpoint" if (where / "checkpoint").is_dir() else "checkpoint.old")
+        policy = Policy.load(saved / "policy.pt")
+        dataset = LabelledDataset.load(saved / "dataset.npz")
     started = time.perf_counter()
     round_started = [started]
     seconds_before = sum(r["seconds"] for r in rounds)
@@ -166,8 +168,13 @@ def run_seed(task: dict[str, Any]) -> dict[str, Any]:
         loop.policy.save(tmp / "policy.pt", version=loop.policy_version)
         loop.dataset.save(tmp / "dataset.npz")
         _write_json(tmp / "state.json", loop.state_dict())
-        shutil.rmtree(where / "checkpoint", ignore_errors=True)
+        # The previous one is kept until the new one is in place (_resume_point reads either).
+        old = where / "checkpoint.old"
+        shutil.rmtree(old, ignore_errors=True)
+        if (where / "checkpoint").is_dir():
+            (where / "checkpoint").replace(old)
         tmp.replace(where / "checkpoint")
+        shutil.rmtree(old, ignore_errors=True)
         rounds.append(entry)
 
     run_offline(
@@ -192,7 +199,8 @@ def run_seed(task: dict[str, Any]) -> dict[str, Any]:
         "machine": machine(),
     }
     _write_json(where / "done.json", result)
-    shutil.rmtree(where / "checkpoint", ignore_errors=True)
+    for saved in ("checkpoint", "checkpoint.old"):
+        shutil.rmtree(where / saved, ignore_errors=True)
     return result
 
 
@@ -243,33 +251,43 @@ def tasks_for(
 
 
 def _init_local() -> None:
+    import signal
+
     import torch
 
     torch.set_num_threads(1)
+    # A stop is the driver's to handle: it terminates the pool. (Ctrl-C reaches the whole
+    # process group; a worker dying of it first would only muddle the driver's stop.)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class LocalPool:
     """Spawned processes (safe with torch; the caller's main module needs a __main__ guard)."""
 
     def __init__(self, jobs: int) -> None:
-        self._pool = ProcessPoolExecutor(
-            max_workers=jobs,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_local,
-        )
+        context = multiprocessing.get_context("spawn")
+        self._pool = context.Pool(jobs, initializer=_init_local)
 
-    def submit(self, task: dict[str, Any]) -> Future:
-        return self._pool.submit(run_seed, task)
+    def submit(self, task: dict[str, Any]) -> Any:
+        return self._pool.apply_async(run_seed, (task,))
 
     def wait(self, handles: list, timeout: float) -> tuple[list, list]:
-        done, pending = wait(handles, timeout=timeout, return_when=FIRST_COMPLETED)
-        return list(done), list(pending)
+        deadline = time.monotonic() + timeout
+        while True:
+            done = [h for h in handles if h.ready()]
+            if done or time.monotonic() >= deadline:
+                return done, [h for h in handles if h not in done]
+            time.sleep(0.2)
 
-    def result(self, handle: Future) -> dict[str, Any]:
-        return handle.result()
+    def result(self, handle: Any) -> dict[str, Any]:
+        return handle.get()
 
     def close(self, cancel: bool = False) -> None:
-        self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
+        if cancel:
+            self._pool.terminate()  # a stop: the workers' unfinished rounds are rerun later
+        else:
+            self._pool.close()
+        self._pool.join()
 
 
 class RayPool:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import signal
 import subprocess
 import time
@@ -30,7 +31,12 @@ CONDITION_KEYS = {
 PLOTS = ["scores_vs_cost", "scores", "cost_to_reach"]
 
 
-def paper(*args: str, timeout: float = 400) -> subprocess.CompletedProcess:
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def paper(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
     return subprocess.run(
         [str(LADDER), "experiment", "paper", "--quiet", *args],
         capture_output=True,
@@ -43,11 +49,11 @@ def paper(*args: str, timeout: float = 400) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 def test_the_smoke_preset_runs_every_condition_and_writes_results_tables_and_plots(tmp_path):
     out = tmp_path / "smoke"
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), _children_cpu()
     result = paper("--preset", "smoke", "--jobs", "2", "--out", str(out))
-    seconds = time.perf_counter() - started
     assert result.returncode == 0, result.stderr
-    print(f"smoke preset: {seconds:.0f} s")  # the budget is 3 minutes on 2 free cores
+    # The budget is 3 minutes on 2 free cores; on shared cores the CPU time says more.
+    print(f"smoke preset: {time.perf_counter() - started:.0f} s, {_children_cpu() - cpu:.0f} CPU s")
 
     results = json.loads((out / "results.json").read_text())
     assert {"preset", "command", "machine", "conditions"} <= set(results)
