@@ -31,18 +31,73 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+from operator import attrgetter
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pymunk
 import pymunk.batch
-from pymunk._chipmunk import lib as _cp  # pymunk's C API, for the hot loop
 
 from backend.sim import camera, limits
 from backend.sim.config import SceneConfig
 from backend.sim.outcome import NO_TOUCH, TOUCH_TOLERANCE, is_enclosed
 from backend.sim.outcome import outcome as judge_outcome
 from backend.sim.shapes import get_shape, polygon_area
+
+# The world's hot loop calls chipmunk's C functions directly: pymunk's wrappers cost more than the
+# physics there. That is pymunk's private API (pymunk._chipmunk.lib, on objects' _body, _space and
+# _shape), so it is used only on the pymunk versions it was checked on; anywhere else, or with
+# LADDER_PYMUNK_PUBLIC=1, the same calls go through pymunk's public attributes (same physics,
+# slower: benchmarks/sim.py).
+PYMUNK_PRIVATE_API_VERSIONS: tuple[str, ...] = ("7.3.1", "7.4.0")
+
+
+def _set(name: str) -> Any:
+    def set_attribute(obj: Any, value: Any) -> None:
+        setattr(obj, name, value)
+
+    return set_attribute
+
+
+_PUBLIC_CHIPMUNK = SimpleNamespace(
+    body=lambda body: body,
+    space=lambda space: space,
+    shape=lambda shape: shape,
+    cpBodyGetVelocity=attrgetter("velocity"),
+    cpBodySetVelocity=_set("velocity"),
+    cpBodyGetAngularVelocity=attrgetter("angular_velocity"),
+    cpBodySetAngularVelocity=_set("angular_velocity"),
+    cpBodySetPosition=_set("position"),
+    cpBodySetAngle=_set("angle"),
+    cpShapeSetFriction=_set("friction"),
+    cpShapeSetFilter=_set("filter"),
+    cpSpaceStep=lambda space, dt: space.step(dt),
+)
+
+
+def _chipmunk() -> SimpleNamespace:
+    """The calls the world makes: chipmunk's own where allowed, else _PUBLIC_CHIPMUNK's."""
+    if (
+        pymunk.version not in PYMUNK_PRIVATE_API_VERSIONS
+        or os.environ.get("LADDER_PYMUNK_PUBLIC") == "1"
+    ):
+        return _PUBLIC_CHIPMUNK
+    try:
+        from pymunk._chipmunk import lib
+    except ImportError:
+        return _PUBLIC_CHIPMUNK
+    return SimpleNamespace(
+        body=attrgetter("_body"),
+        space=attrgetter("_space"),
+        shape=attrgetter("_shape"),
+        **{name: getattr(lib, name) for name in vars(_PUBLIC_CHIPMUNK) if name.startswith("cp")},
+    )
+
+
+_cp = _chipmunk()
+USES_PYMUNK_PRIVATE_API: bool = _cp is not _PUBLIC_CHIPMUNK
 
 DT_CONTROL: float = 0.5  # simulated seconds per control step: slow, quasi-static pushing
 MAX_SUBSTEP_TRAVEL: float = 0.012  # metres any arm or carried point may move in one substep
@@ -104,6 +159,22 @@ _BATCH_FIELDS = (
 )
 
 
+def _batch_columns() -> list[int] | None:
+    """Where pymunk.batch puts [x, y, angle, vx, vy, spin] in a row of _BATCH_FIELDS (7.3.1: in
+    that order; 7.4 writes the angle first): read once from a probe body; None when in order."""
+    space, probe = pymunk.Space(), pymunk.Body(1.0, 1.0)
+    probe.position, probe.angle, probe.velocity, probe.angular_velocity = (1, 2), 3, (4, 5), 6
+    space.add(probe)
+    buf = pymunk.batch.Buffer()
+    pymunk.batch.get_space_bodies(space, _BATCH_FIELDS, buf)
+    row = np.frombuffer(buf.float_buf(), dtype=np.float64).tolist()
+    columns = [row.index(float(v)) for v in range(1, 7)]
+    return None if columns == list(range(6)) else columns
+
+
+_BATCH_COLUMNS = _batch_columns()
+
+
 def _validated_control(control: np.ndarray) -> list[float]:
     c = np.asarray(control, dtype=np.float64)
     if c.shape != (4,):
@@ -120,7 +191,7 @@ def _validated_control(control: np.ndarray) -> list[float]:
 
 
 def _cap_body_speed(c: Any) -> None:
-    """Cap a chipmunk body's speed and spin at MAX_BODY_SPEED and MAX_BODY_SPIN."""
+    """Cap a body's speed and spin (its _cp.body handle) at MAX_BODY_SPEED and MAX_BODY_SPIN."""
     v = _cp.cpBodyGetVelocity(c)
     speed = math.hypot(v.x, v.y)
     if speed > MAX_BODY_SPEED:
@@ -177,10 +248,11 @@ def _table_frame_arm_pose(
 
 def _set_surface(shapes: list[pymunk.Shape], shape_filter: pymunk.ShapeFilter) -> None:
     """Friction, no bounce (chipmunk's default elasticity is 0) and the collision filter, set
-    through chipmunk directly: pymunk's attribute setters cost more than the world's own set-up."""
+    through _cp: pymunk's attribute setters cost more than the world's own set-up."""
     for s in shapes:
-        _cp.cpShapeSetFriction(s._shape, SHAPE_FRICTION)
-        _cp.cpShapeSetFilter(s._shape, shape_filter)
+        c = _cp.shape(s)
+        _cp.cpShapeSetFriction(c, SHAPE_FRICTION)
+        _cp.cpShapeSetFilter(c, shape_filter)
 
 
 def _box(x0: float, x1: float, y0: float, y1: float) -> list[tuple[float, float]]:
@@ -364,7 +436,10 @@ class World:
             buf = pymunk.batch.Buffer()
             pymunk.batch.get_space_bodies(self._space, _BATCH_FIELDS, buf)
             data = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 6)
-            self._dyn = data[self._batch_rows]  # fancy indexing: a copy we own
+            if _BATCH_COLUMNS is None:
+                self._dyn = data[self._batch_rows]  # fancy indexing: a copy we own
+            else:
+                self._dyn = data[np.ix_(self._batch_rows, _BATCH_COLUMNS)]
         return self._dyn
 
     def goal_position(self) -> np.ndarray:
@@ -460,7 +535,7 @@ class World:
             pose = _table_frame_arm_pose(*values)
         angle = values[0] - values[3]
         for k, body in enumerate(self._arm_bodies):
-            c = body._body
+            c = _cp.body(body)
             _cp.cpBodySetPosition(c, pose[2 * k : 2 * k + 2])
             _cp.cpBodySetAngle(c, angle)
             _cp.cpBodySetVelocity(c, _ZERO)
@@ -498,11 +573,12 @@ class World:
         ]
         # In the table's frame the arm turns by Δθ about its base and by -Δφ about the centre.
         omega = (delta_values[0] - delta_values[3]) / DT_CONTROL
-        arm, left, right = (b._body for b in self._arm_bodies)
+        arm, left, right = (_cp.body(b) for b in self._arm_bodies)
         for b in (arm, left, right):
             _cp.cpBodySetAngularVelocity(b, omega)
-        # The hot loop calls chipmunk directly: pymunk's wrappers cost more than the physics here.
-        space, set_velocity, space_step = self._space._space, _cp.cpBodySetVelocity, _cp.cpSpaceStep
+        # The hot loop: chipmunk's own calls where allowed (PYMUNK_PRIVATE_API_VERSIONS).
+        space, step = _cp.space(self._space), _cp.cpSpaceStep
+        set_velocity = _cp.cpBodySetVelocity
         for v in vel:
             # Capping before a substep is what a position_func would do inside it (chipmunk
             # integrates positions first), without a Python callback from C per body.
@@ -511,7 +587,7 @@ class World:
             set_velocity(arm, v[0:2])
             set_velocity(left, v[2:4])
             set_velocity(right, v[4:6])
-            space_step(space, dt)
+            step(space, dt)
         self._dyn = None
 
         self._state = new
@@ -566,7 +642,7 @@ class World:
             x, y = xy[i]
             reach = bounds[i] + slack
             if any(_point_segment_distance(x, y, *axis) < reach for axis in axes):
-                guarded.append(self._bodies[i]._body)
+                guarded.append(_cp.body(self._bodies[i]))
         return guarded
 
     def _cap_speeds(self) -> None:
@@ -580,7 +656,7 @@ class World:
         if not fast.any():
             return
         for i in np.flatnonzero(fast).tolist():
-            _cap_body_speed(self._bodies[i]._body)
+            _cap_body_speed(_cp.body(self._bodies[i]))
         self._dyn = None
 
     def _push_inside(self, body: pymunk.Body, verts: np.ndarray) -> bool:

@@ -42,3 +42,24 @@ def test_the_outcome_is_the_judges_for_goals_all_around_the_gripper(controls):
             assert w.outcome() == expected, (along, side)
             seen.add(expected)
     assert seen == {0, 1, 2}
+
+
+def test_pymunks_public_api_gives_the_private_paths_episode_to_the_bit(monkeypatch):
+    # The hot loop calls chipmunk's C API only on the pymunk versions it was checked on; any
+    # other version takes pymunk's public attributes, which must simulate the same world.
+    from backend.sim import world as world_module
+    from backend.sim.scenes import load_test_set
+
+    rng = np.random.default_rng(7)
+    controls = rng.uniform(-1.0, 1.0, size=(12, 4)) * np.array([0.2, 0.02, 0.01, 0.2])
+
+    def episode() -> list:
+        worlds = [World(config) for config in load_test_set()[:4]]
+        for world in worlds:
+            for c in controls:
+                world.step(c)
+        return [w.snapshot() for w in worlds]
+
+    private = episode()
+    monkeypatch.setattr(world_module, "_cp", world_module._PUBLIC_CHIPMUNK)
+    assert episode() == private
