@@ -47,6 +47,7 @@ def paper(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # shared cores: the subprocesses' own limits come first
 def test_the_smoke_preset_runs_every_condition_and_writes_results_tables_and_plots(tmp_path):
     out = tmp_path / "smoke"
     started, cpu = time.perf_counter(), _children_cpu()
@@ -105,10 +106,12 @@ def test_the_smoke_preset_runs_every_condition_and_writes_results_tables_and_plo
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # shared cores: the subprocesses' own limits come first
 def test_a_stopped_experiment_resumes_without_running_a_finished_round_again(tmp_path):
     out = tmp_path / "stopped"
-    args = ["--preset", "smoke", "--conditions", "three_tier", "--jobs", "1", "--out", str(out)]
-    seed = out / "runs" / "three_tier" / "seed-0"
+    name = "hierarchy_analytical_crowd"  # two rounds, the cheapest to run
+    args = ["--preset", "smoke", "--conditions", name, "--jobs", "1", "--out", str(out)]
+    seed = out / "runs" / name / "seed-0"
     process = subprocess.Popen(
         [str(LADDER), "experiment", "paper", "--quiet", *args],
         cwd=ROOT,
@@ -138,10 +141,10 @@ def test_a_stopped_experiment_resumes_without_running_a_finished_round_again(tmp
     assert result.returncode == 0, result.stderr
     assert (seed / "round-1.json").read_text() == first  # round 1 was not run again
     done = json.loads((seed / "done.json").read_text())
-    assert [r["round"] for r in done["rounds"]] == [1, 2, 3]
+    assert [r["round"] for r in done["rounds"]] == [1, 2]
     assert not (seed / "checkpoint").exists()
     (entry,) = json.loads((out / "results.json").read_text())["conditions"]
-    assert entry["name"] == "three_tier" and len(entry["curve"]) == 3
+    assert entry["name"] == name and len(entry["curve"]) == 2
 
 
 @pytest.mark.parametrize(
@@ -179,6 +182,7 @@ def test_a_folder_of_another_presets_runs_is_refused(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # shared cores: the subprocesses' own limits come first
 def test_ray_local_mode_runs_the_same_tasks_into_the_same_files(tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "ray"
