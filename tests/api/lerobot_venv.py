@@ -19,8 +19,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
-VENV = REPO / "benchmarks" / ".venv-lerobot"
+# Outside the checkout, so that CI's fresh clones reuse it (it is 1.5 GB, minutes to build).
+VENV = Path(
+    os.environ.get("LADDER_LEROBOT_VENV", Path.home() / ".cache" / "ladder" / "venv-lerobot-0.4.4")
+)
 REQUIREMENTS = [
     "torch==2.13.0",  # the project's CPU build (pip finds it on disk); never a CUDA one
     "torchvision==0.28.0",  # the release that goes with torch 2.13
@@ -50,8 +52,8 @@ _tv.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
 def lerobot_python() -> tuple[Path | None, str]:
     """(the venv's python, "") once lerobot is installed there, or (None, why not).
 
-    LADDER_LEROBOT_PYTHON names another interpreter with lerobot to use instead;
-    LADDER_NO_LEROBOT=1 skips (the reason says so)."""
+    LADDER_LEROBOT_VENV puts the venv elsewhere; LADDER_LEROBOT_PYTHON names another
+    interpreter with lerobot to use instead; LADDER_NO_LEROBOT=1 skips (the reason says so)."""
     if os.environ.get("LADDER_NO_LEROBOT"):
         return None, "LADDER_NO_LEROBOT is set"
     given = os.environ.get("LADDER_LEROBOT_PYTHON")
@@ -64,7 +66,7 @@ def lerobot_python() -> tuple[Path | None, str]:
     print(f"creating {VENV} with {LEROBOT} (first use only, a few minutes)", file=sys.stderr)
     pip = [str(python), "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
     steps = [
-        [sys.executable, "-m", "venv", "--clear", str(VENV)],
+        [sys.executable, "-m", "venv", "--clear", str(VENV)],  # also over a broken one
         [*pip, *REQUIREMENTS],
         [*pip, "--no-deps", LEROBOT],
     ]
