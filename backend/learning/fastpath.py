@@ -38,8 +38,12 @@ import torch
 import torch.nn.functional as F
 
 from backend.learning import preprocess
-from backend.learning.policy import PaperArchitecture, PaperPolicy, Policy
+from backend.learning.architecture import PaperArchitecture
 from backend.sim import render
+
+# A policy.PaperPolicy (conv, fc1, fc2 and its PaperArchitecture). This module reads the network
+# but does not import it: the network calls this module (PaperPolicy.act_normalised).
+PaperNet = torch.nn.Module
 
 COMPUTE_DTYPE = torch.bfloat16
 _BF16_ONE = np.uint16(0x3F80)  # the bit pattern of 1.0 in bfloat16
@@ -154,7 +158,7 @@ class FastNet:
     back to the policy with `write_back()`.
     """
 
-    def __init__(self, policy: PaperPolicy, *, own_fc1: bool) -> None:
+    def __init__(self, policy: PaperNet, *, own_fc1: bool) -> None:
         layout = SpaceToDepth.for_architecture(policy.architecture)
         if layout is None:
             raise ValueError("the fast path needs a stride-1 convolution")
@@ -488,10 +492,10 @@ def unavailable_reason() -> str | None:
     )
 
 
-def supports(policy: Policy) -> bool:
+def supports(policy: torch.nn.Module) -> bool:
     """Whether the fast path runs this policy: the paper's stride-1 net, on a capable CPU."""
     return (
-        isinstance(policy, PaperPolicy)
+        isinstance(getattr(policy, "architecture", None), PaperArchitecture)
         and policy.device.type == "cpu"
         and SpaceToDepth.for_architecture(policy.architecture) is not None
         and available()
@@ -501,7 +505,7 @@ def supports(policy: Policy) -> bool:
 _SAMPLE_RUNS, _SAMPLE_RUN = 64, 64  # 4096 values a tensor, in 64 runs of 64 consecutive
 
 
-def _weights_key(policy: PaperPolicy) -> tuple:
+def _weights_key(policy: PaperNet) -> tuple:
     """Identifies the current weights: storage, version counter, and a sample of the values.
 
     The sample catches in-place updates that do not bump the version counter, such as torch's
@@ -520,7 +524,7 @@ def _weights_key(policy: PaperPolicy) -> tuple:
     return tuple(key)
 
 
-def _inference_net(policy: PaperPolicy) -> FastNet:
+def _inference_net(policy: PaperNet) -> FastNet:
     """A FastNet cached on the policy, rebuilt when any parameter changed since."""
     key = _weights_key(policy)
     cached = policy.__dict__.get("_fast_inference")
@@ -532,7 +536,7 @@ def _inference_net(policy: PaperPolicy) -> FastNet:
 
 
 @torch.no_grad()
-def fast_forward(policy: PaperPolicy, x: torch.Tensor) -> torch.Tensor:
+def fast_forward(policy: PaperNet, x: torch.Tensor) -> torch.Tensor:
     """policy(x) for (N, 3, 250, 250) 0/1 input, by the fast path where it applies."""
     if not supports(policy):
         return policy(x)
@@ -540,7 +544,7 @@ def fast_forward(policy: PaperPolicy, x: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def fast_forward_packed(policy: PaperPolicy, packed: np.ndarray) -> torch.Tensor:
+def fast_forward_packed(policy: PaperNet, packed: np.ndarray) -> torch.Tensor:
     """Outputs for (N, 23438) packed frames, unpacking straight to the layout the path uses."""
     if not supports(policy):
         return policy(preprocess.unpack_to_tensor(packed).to(policy.device))
@@ -548,7 +552,7 @@ def fast_forward_packed(policy: PaperPolicy, packed: np.ndarray) -> torch.Tensor
 
 
 @torch.no_grad()
-def fast_act(policy: PaperPolicy, frames: np.ndarray) -> torch.Tensor:
+def fast_act(policy: PaperNet, frames: np.ndarray) -> torch.Tensor:
     """(N, 250, 250, 3) uint8 frames -> (N, 4) normalised controls, as policy(binarised frames).
 
     One frame goes by background subtraction (FastNet.forward_frame: reads a fifth of fc1),

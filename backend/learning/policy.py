@@ -20,10 +20,8 @@ A policy file records its preset and shape, so `Policy.load` rebuilds the right 
 from __future__ import annotations
 
 import io
-from dataclasses import asdict, dataclass, fields
-from enum import StrEnum
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch
@@ -31,7 +29,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from backend.learning import preprocess
-from backend.sim.limits import IMAGE_SIZE, STEP_BOUNDS, denormalise_action
+from backend.learning.architecture import (
+    DEFAULT_NETWORK,
+    Architecture,
+    KeypointArchitecture,
+    Network,
+    PaperArchitecture,
+    architecture_from_dict,
+    architecture_to_dict,
+)
+from backend.sim.limits import STEP_BOUNDS, denormalise_action
 from backend.supervisors.base import Observation
 
 FORMAT = "ladder-policy"
@@ -39,107 +46,9 @@ FORMAT_VERSION = 2  # 2: the architecture names its preset; 1 (paper only) is st
 N_CONTROLS = 4
 
 
-class Network(StrEnum):
-    """The policy networks a run can train (the run setting `network`)."""
-
-    KEYPOINT = "keypoint"
-    PAPER = "paper"
-
-
-DEFAULT_NETWORK = Network.KEYPOINT
-
-
 def device() -> torch.device:
     """CUDA when present, else CPU: where policies are trained and run by default."""
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def _check_positive_ints(arch: Any) -> None:
-    for f in fields(arch):
-        value = getattr(arch, f.name)
-        if f.type in (bool, "bool"):
-            if not isinstance(value, bool):
-                raise ValueError(f"architecture {f.name} must be true or false, got {value!r}")
-        elif not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"architecture {f.name} must be a positive integer, got {value!r}")
-
-
-@dataclass(frozen=True)
-class PaperArchitecture:
-    """The paper's network's shape (it grid-searched these)."""
-
-    conv_channels: int = 5
-    kernel: int = 11
-    hidden: int = 128
-    stride: int = 1
-    image_size: int = IMAGE_SIZE
-    in_channels: int = 3
-
-    network: ClassVar[Network] = Network.PAPER
-
-    def __post_init__(self) -> None:
-        _check_positive_ints(self)
-        if self.kernel > self.image_size:
-            raise ValueError(f"kernel {self.kernel} is larger than the image ({self.image_size})")
-        if self.in_channels != 3:
-            raise ValueError("in_channels must be 3 (the binarised RGB channels)")
-        if self.image_size != IMAGE_SIZE:
-            raise ValueError(f"image_size must be {IMAGE_SIZE} (limits.IMAGE_SIZE)")
-
-    @property
-    def conv_out(self) -> int:
-        """Side of the conv layer's output (240 for the paper's network)."""
-        return (self.image_size - self.kernel) // self.stride + 1
-
-    @property
-    def features(self) -> int:
-        """Inputs of the first fully connected layer (5 * 240 * 240 = 288,000 by default)."""
-        return self.conv_channels * self.conv_out**2
-
-
-@dataclass(frozen=True)
-class KeypointArchitecture:
-    """The keypoint network's shape: trunk width, keypoints, head width, whether it reads state."""
-
-    channels: int = 16  # the trunk's last two conv layers; the first has half
-    keypoints: int = 16
-    hidden: int = 128
-    pool: int = 2  # the binarised frame is average-pooled by this factor first
-    use_state: bool = True
-    small_head: bool = True  # the last layer starts near zero: a new policy holds still
-
-    network: ClassVar[Network] = Network.KEYPOINT
-
-    def __post_init__(self) -> None:
-        _check_positive_ints(self)
-        if self.pool > 8:
-            raise ValueError(f"architecture pool must be at most 8, got {self.pool}")
-
-
-Architecture = PaperArchitecture | KeypointArchitecture
-_ARCHITECTURES: dict[Network, type] = {
-    Network.PAPER: PaperArchitecture,
-    Network.KEYPOINT: KeypointArchitecture,
-}
-
-
-def architecture_from_dict(data: dict[str, Any]) -> Architecture:
-    """An architecture from its saved form: {"network": preset, ...its fields}."""
-    data = dict(data)
-    name = data.pop("network", Network.PAPER.value)  # format 1 files hold the paper's only
-    try:
-        cls = _ARCHITECTURES[Network(name)]
-    except ValueError:
-        known = ", ".join(n.value for n in Network)
-        raise ValueError(f"unknown network {name!r}; this code knows {known}") from None
-    unknown = set(data) - {f.name for f in fields(cls)}
-    if unknown:
-        raise ValueError(f"unknown {name} architecture settings: {', '.join(sorted(unknown))}")
-    return cls(**data)
-
-
-def architecture_to_dict(architecture: Architecture) -> dict[str, Any]:
-    return {"network": architecture.network.value, **asdict(architecture)}
 
 
 def build_policy(
