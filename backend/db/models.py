@@ -1,4 +1,8 @@
-"""The schema: SQLAlchemy 2 models. Changes go through an Alembic revision (`ladder migrate`).
+"""The core tables as SQLAlchemy 2 models; a change goes through an Alembic revision (`ladder
+migrate`).
+
+Not every table is here: known answers (db/known_answers.py), run loops (db/online.py), label
+reviews (db/reviews.py) and login throttling (db/throttle.py) define theirs beside their code.
 
 people ─< assignments >─ label_tasks >─ rollouts >─ runs
                 │                           │

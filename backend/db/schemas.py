@@ -1,7 +1,7 @@
 """What callers hand the services: validated run settings and frames to store.
 
-The API uses RunCreate (the run specification, backend.learning.spec.RunSpec) as its request
-body, so the HTTP contract, the stored run and the algorithm validate in one place.
+RunCreate is backend.learning.spec.RunSpec itself: the POST /runs body, the stored run and the
+algorithm's settings are validated there, not here. FrameIn checks a frame's control and state.
 """
 
 from __future__ import annotations

@@ -13,9 +13,10 @@ Why it is fast (measured on the 2-core Sapphire Rapids box, see benchmarks/train
    rounded to bfloat16 for the matrix products (accumulated in float32 by the hardware), while
    the master weights and the optimizer stay float32 (standard mixed precision). oneDNN runs
    these kernels only with AVX-512 (BW/VL/DQ) or AVX-NE-CONVERT (fastest with AMX-BF16); on
-   an AVX2-only CPU it raises instead. `available()` asks torch and tries each kernel once, and
-   everything falls back to the portable float32 module where it says no or where the setting
-   LADDER_PORTABLE=1 forces it.
+   an AVX2-only CPU it raises instead. `available()` asks torch and tries the bf16 convolution
+   once; where it says no, or the setting LADDER_PORTABLE=1 forces it, callers take the portable
+   float32 module instead. The choice is made up front (`supports`): nothing here catches a
+   kernel's failure and retries on the portable path.
 3. **No input gradient**, one weight layout per layer: the first fully connected layer's weight
    is kept with its columns in the space-to-depth feature order, so no activation transposes.
 4. **One frame by background subtraction** (FrameDelta, used by PaperPolicy.act): fc1 reads only
@@ -457,8 +458,8 @@ def _cpu_runs_bf16_kernels() -> bool:
     """Whether this CPU and torch build run the fast path's oneDNN bf16 kernels.
 
     oneDNN's bf16 convolution needs AVX-512 (BW/VL/DQ) or AVX-NE-CONVERT; on an AVX2-only CPU
-    it raises at the first call. torch's own check is asked first, then one tiny call of each
-    kernel the path uses proves it (a build may report support and still lack a kernel).
+    it raises at the first call. torch's own check is asked first, then one tiny call of the
+    bf16 convolution proves it (a build may report support and still lack the kernel).
     """
     if not torch.backends.mkldnn.is_available():
         return False
