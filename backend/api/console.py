@@ -284,9 +284,11 @@ def _field_of(name: str, info: Any) -> FormField:
     args = [a for a in get_args(annotation) if a is not type(None)] or [annotation]
     base = args[0]
     optional = type(None) in get_args(annotation)
-    default = info.get_default(call_default_factory=True)
+    default = None if info.is_required() else info.get_default(call_default_factory=True)
     label = name.replace("_", " ")
     help_text = info.description or ""
+    if name == "clutter":  # a (lo, hi) pair, typed as "lo-hi"
+        return FormField(name, label, "range", help_text + " (lo-hi)", "-".join(map(str, default)))
     if isinstance(base, type) and issubclass(base, Enum):
         choices = tuple(str(m.value) for m in base)
         return FormField(name, label, "select", help_text, _text(default), choices, optional)
@@ -300,8 +302,6 @@ def _field_of(name: str, info: Any) -> FormField:
         return FormField(name, label, "number", help_text, _text(default), (), optional, "1")
     if base is float:
         return FormField(name, label, "number", help_text, _text(default), (), optional)
-    if name == "clutter":
-        return FormField(name, label, "range", help_text + " (lo-hi)", "-".join(map(str, default)))
     return FormField(name, label, "text", help_text, _text(default), (), optional)
 
 
@@ -684,6 +684,22 @@ def arm_outline(state: list[float]) -> dict[str, Any]:
     }
 
 
+def zoom_box(states: list[list[float]], pad: float = 10.0, least: float = 60.0) -> str:
+    """An SVG viewBox (square, in frame pixels) around the gripper of each state: the arm fills a
+    small part of the frame and a full step of extension is a few pixels, so the review shows
+    this close-up beside the whole frame."""
+    points = []
+    for state in states:
+        g = arm_geometry(np.asarray(state, dtype=np.float64))
+        points.extend(world_to_pixel(np.concatenate([g["palm"], *g["fingers"]])))
+    p = np.asarray(points)
+    lo, hi = p.min(axis=0) - pad, p.max(axis=0) + pad
+    side = max(float((hi - lo).max()), least)
+    centre = (lo + hi) / 2
+    x, y = centre - side / 2
+    return f"{x:.1f} {y:.1f} {side:.1f} {side:.1f}"
+
+
 def _after(state: list[float], control: list[float]) -> list[float]:
     return [s + c for s, c in zip(state, control, strict=True)]
 
@@ -730,6 +746,9 @@ def review_page(
             "policy": arm_outline(_after(it.state, it.policy_control)),
             "label": arm_outline(_after(it.state, it.control)),
             "now": arm_outline(it.state),
+            "zoom": zoom_box(
+                [it.state, _after(it.state, it.policy_control), _after(it.state, it.control)]
+            ),
             "policy_text": describe(it.policy_control),
             "label_text": describe(it.control),
         }

@@ -171,6 +171,43 @@ def test_a_run_is_created_from_the_form_as_the_api_would_create_it(world):
     assert page.status_code == 200 and "from the form" in page.text and "Created." in page.text
 
 
+def rendered_form(html: str) -> dict[str, str]:
+    """The form's fields as a browser would send them untouched: inputs' values and each
+    select's selected option."""
+    fields = dict(
+        re.findall(r'<input type="(?:text|hidden)"[^>]*?name="([^"]+)"\s+value="([^"]*)"', html)
+    )
+    fields.update(
+        re.findall(r'<input type="text"[^>]*?id="[^"]+" name="([^"]+)" value="([^"]*)"', html)
+    )
+    for name, body in re.findall(
+        r'<select id="[^"]+" name="([^"]+)"[^>]*>(.*?)</select>', html, re.S
+    ):
+        chosen = re.search(r'<option value="([^"]*)" selected>', body)
+        fields[name] = chosen[1] if chosen else re.search(r'<option value="([^"]*)"', body)[1]
+    return fields
+
+
+def test_the_form_as_rendered_makes_the_specifications_defaults(world):
+    headers, csrf = admin(world)
+    form = rendered_form(world.client.get("/admin/runs/new").text)
+    assert form["epsilon"] == "0.05" and form["clutter"] and form["warm_start"] == "true"
+    assert form["name"] == "" and form["tier_crowd_demos"] == ""
+    form.update(name="defaults", tier_crowd_demos="2")
+    r = world.client.post("/admin/runs", data=form, follow_redirects=False)
+    assert r.status_code == 303, re.findall(r'class="field-error"[^>]*>([^<]*)<', r.text)
+    run_id = int(re.match(r"/admin/runs/(\d+)", r.headers["location"])[1])
+    rest = world.client.post(
+        "/api/v1/runs",
+        json={"name": "defaults", "tiers": [{"tier": "crowd", "demos": 2}]},
+        headers=headers,
+    ).json()
+    with world.db.session(write=False) as s:
+        a, b = s.get(Run, run_id), s.get(Run, rest["id"])
+        assert a.options == b.options
+        assert (a.epsilon, a.beta, a.seed, a.budget) == (b.epsilon, b.beta, b.seed, b.budget)
+
+
 @pytest.mark.parametrize(
     ("overrides", "field", "message"),
     [
@@ -280,7 +317,7 @@ def test_a_rejected_label_leaves_the_datasets_and_keeps_its_cost_marked(world):
     costs_before = world.client.get(f"/api/v1/runs/{run_id}/costs", headers=headers).json()
     page = world.client.get(f"/admin/review?run={run_id}").text
     assert all(f'data-label-id="{i}"' in page for i in label_ids)
-    assert page.count("<polygon") >= 3 * 4 * len(label_ids)  # the arm drawn thrice a frame
+    assert page.count("<polygon") >= 2 * 3 * 4 * len(label_ids)  # 3 arms, frame and close-up
 
     rejected = label_ids[1]
     r = post(

@@ -32,7 +32,11 @@ function fillRows(body, rows, emptyText, columns) {
 function runRow(run) {
   const tr = document.createElement("tr");
   tr.dataset.runId = run.id;
-  cell(tr, `${run.name} (#${run.id})`);
+  // The name links to the run's own page (its controls, rounds, roll-outs): the console.
+  const link = document.createElement("a");
+  link.href = `/admin/runs/${run.id}`;
+  link.textContent = `${run.name} (#${run.id})`;
+  cell(tr, "").appendChild(link);
   const pill = document.createElement("span");
   pill.className = `status-pill ${run.status}`;
   pill.textContent = run.status.replaceAll("_", " ");
