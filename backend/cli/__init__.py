@@ -1,24 +1,26 @@
 """The `ladder` command line.
 
-Each module in this package adds its commands with `register(subparsers)`, where every leaf
-parser sets `func=callable(args) -> int | None`. Bad input (a ValueError from the domain, or a
-bad flag) prints one line and exits with status 2.
+Each module in COMMANDS adds its commands with `register(subparsers)`, where every leaf parser
+sets `func=callable(args) -> int | None`; a new command module is added to that list. Bad input
+(a ValueError from the domain, or a bad flag) prints one line and exits with status 2.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import pkgutil
 import sys
+
+from backend.cli import bots, dataset, db, experiment, known_answers, sim, train, up, worker
+
+# The subcommands' modules, in the order `ladder --help` lists them.
+COMMANDS = (bots, dataset, db, experiment, known_answers, sim, train, up, worker)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ladder", description=__doc__.splitlines()[0])
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
-        if not module.name.startswith("_"):
-            importlib.import_module(f"{__name__}.{module.name}").register(subparsers)
+    for module in COMMANDS:
+        module.register(subparsers)
     return parser
 
 

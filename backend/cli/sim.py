@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -225,9 +224,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _scene_options(evaluate, defaults=False)
     evaluate.set_defaults(func=cmd_evaluate)
-
-
-if __name__ == "__main__":
-    from backend.cli import main
-
-    sys.exit(main(["sim", *sys.argv[1:]]))
