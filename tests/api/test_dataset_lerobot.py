@@ -326,6 +326,7 @@ print(json.dumps({
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # the first run builds the venv: minutes of pip on a busy machine
 @pytest.mark.parametrize("backend", ["sqlite"], indirect=True)
 def test_lerobots_own_lerobotdataset_loads_the_export(world, tmp_path, monkeypatch):
     python, why = lerobot_python()
