@@ -1,17 +1,13 @@
 """The app factory: `create_app(settings=None) -> FastAPI`.
 
-Refuses to build on an out-of-date schema (SchemaOutOfDate names `ladder migrate`). Includes the
-API routers under /api/v1, and any module in backend/api/routers/ beyond the built-in ones:
-a module defining `register(app)` is called with the app (pages, static files, extra prefixes);
-otherwise its `router` is included under /api/v1. Then backend.api.pages.install(app), when that
-module exists, adds the browser pages. So other parts add routes without editing this file.
+Refuses to build on an out-of-date schema (SchemaOutOfDate names `ladder migrate`). Every route
+is added here, by name: the /api/v1 routers of backend/api/routers/, /docs and /metrics, then the
+browser pages with the JSON endpoints they use (backend.api.pages.install). A new router is added
+to this file.
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
-import pkgutil
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -20,9 +16,18 @@ import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
 
-from backend.api import routers
+from backend.api import pages
 from backend.api.errors import BodySizeLimit, install_error_handlers
-from backend.api.routers import auth, exports, labelling, runs
+from backend.api.routers import (
+    auth,
+    docs,
+    exports,
+    labelling,
+    metrics,
+    run_control,
+    runs,
+    world_snapshots,
+)
 from backend.api.routers.labelling import API_PREFIX, FrameKeyCache
 from backend.api.security import HashLimiter, LoginThrottle
 from backend.db.frames import FrameStore
@@ -32,7 +37,9 @@ from backend.db.session import Database
 from backend.settings import Settings, get_settings
 from backend.storage import check_data_dir_writable, free_bytes
 
-BUILT_IN = (auth, runs, labelling, exports)
+# The /api/v1 routers (API.md), in the order they are matched.
+API_ROUTERS = (auth, runs, labelling, exports)
+MORE_API_ROUTERS = (run_control, world_snapshots)  # after /docs and /metrics, as they always were
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -105,18 +112,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         return {"status": "ok"}
 
-    for module in BUILT_IN:
+    for module in API_ROUTERS:
         app.include_router(module.router, prefix=API_PREFIX)
-    built_in = {m.__name__ for m in BUILT_IN}
-    for info in sorted(pkgutil.iter_modules(routers.__path__), key=lambda m: m.name):
-        name = f"{routers.__name__}.{info.name}"
-        if name in built_in or info.name.startswith("_"):
-            continue
-        module = importlib.import_module(name)
-        if hasattr(module, "register"):
-            module.register(app)
-        elif hasattr(module, "router"):
-            app.include_router(module.router, prefix=API_PREFIX)
-    if importlib.util.find_spec("backend.api.pages") is not None:
-        importlib.import_module("backend.api.pages").install(app)
+    docs.register(app)  # /docs: Swagger UI from local files
+    metrics.register(app)  # /metrics, and the middleware that counts requests
+    for module in MORE_API_ROUTERS:
+        app.include_router(module.router, prefix=API_PREFIX)
+    pages.install(app)  # the pages, the JSON endpoints they use, /static
     return app
