@@ -31,6 +31,9 @@ class Settings(BaseSettings):
     access_token_minutes: float = Field(default=60.0, gt=0, description="bearer/cookie lifetime")
     max_body_bytes: int = Field(default=1_048_576, gt=0, description="larger bodies get 413")
     assignment_lease_seconds: float = Field(default=1800.0, gt=0)
+    # On: crowd and expert people are handed real work only once they have answered every
+    # practice frame of the tutorial (POST /assignments answers 403 until then).
+    require_tutorial: bool = Field(default=False, description="tutorial before real work")
 
     # Failed logins, counted in the database (every server process shares the count): after
     # `login_max_failures` failures of one username from one client IP, or

@@ -39,6 +39,7 @@ from backend.api.security import (
     issue_session_cookie,
     revoke_token,
 )
+from backend.db.history import tutorial_progress
 from backend.db.people import authenticate
 from backend.settings import Settings
 
@@ -65,6 +66,13 @@ NAV_ITEMS: list[dict[str, Any]] = [
         "title": "Label",
         "roles": ("crowd", "expert"),
         "blurb": "Correct a roll-out of the robot, frame by frame.",
+    },
+    {
+        "id": "history",
+        "href": "/history",
+        "title": "My work",
+        "roles": ("crowd", "expert"),
+        "blurb": "The roll-outs you labelled and what you earned.",
     },
     {
         "id": "tutorial",
@@ -380,6 +388,13 @@ def label_page(request: Request) -> Response:
         return to_login(request)
     if user.tier is None:
         return forbidden(request, user, "Labelling is for crowd workers and experts.")
+    settings: Settings = request.app.state.settings
+    tutorial = None  # (answered, total) while the tutorial must come first
+    if settings.require_tutorial:
+        with request.app.state.db.session(write=False) as session:
+            answered, total = tutorial_progress(session, user.id)
+        if not (total > 0 and answered >= total):
+            tutorial = (answered, total)
     t = timings(request)
     return render(
         request,
@@ -389,7 +404,16 @@ def label_page(request: Request) -> Response:
         tier=user.tier,
         poll_ms=t["poll_ms"],
         renew_ms=t["renew_ms"],
+        tutorial_first=tutorial,
     )
+
+
+@router.get("/history", response_class=HTMLResponse)
+def history_page(request: Request) -> Response:
+    user = page_user(request)
+    if user is None:
+        return to_login(request)
+    return render(request, "history.html", user, active="history")
 
 
 @router.get("/tutorial", response_class=HTMLResponse)
@@ -414,10 +438,10 @@ def admin_page(request: Request) -> Response:
 
 def install(app: FastAPI) -> None:
     """Add the pages, the JSON endpoints they need beyond API.md, and /static to `app`."""
-    from backend.api import console, dashboard, lease, tutorial, world
+    from backend.api import console, dashboard, history, lease, tutorial, world
 
     app.include_router(router)
     app.include_router(console.router)  # the admin console's pages
-    for module in (world, tutorial, lease, dashboard):
+    for module in (world, tutorial, lease, dashboard, history):
         app.include_router(module.router, prefix="/api/v1")
     app.mount("/static", StaticFiles(directory=str(FRONTEND_DIR / "static")), name="static")

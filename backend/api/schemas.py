@@ -7,7 +7,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, model_validator
 
 from backend.db.models import ROLES
 from backend.db.people import MAX_PASSWORD_LENGTH, MIN_PASSWORD_LENGTH, USERNAME_PATTERN
@@ -171,6 +171,14 @@ class LabelIn(BaseModel):
         "(|rotation|, |turntable| <= 0.2618 rad, |extension| <= 0.01 m, |gripper| <= 0.005 m)",
         min_length=4,
         max_length=4,
+    )
+    unsure: StrictBool = Field(
+        default=False,
+        description="true: the labeller could not tell what the robot should do on this frame "
+        '("I can\'t tell"). The frame still needs its entry and a valid control, but that '
+        "control is not stored as a label: it is recorded as unsure, left out of datasets and "
+        "training, and not charged (the answer's `labels` and `cost` count only the labels "
+        "stored).",
     )
 
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 import json
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -491,9 +491,11 @@ def take_known_answer_labels(
     assignment_id: str,
     person_id: int,
     labels: Sequence[tuple[int, Sequence[float]]],
+    unsure: Collection[int] = (),
 ) -> list[tuple[int, Sequence[float]]]:
     """Record the answers to this assignment's known-answer frames; return the labels to store
-    and charge (the normal submission).
+    and charge (the normal submission). A frame in `unsure` ("I can't tell") is not judged: it
+    stays unanswered, as a frame not shown would.
 
     A quality frame of the roll-out itself stays among the labels (it is a frame of the roll-out
     like any other). A frame mixed in from elsewhere (assignments from before ka02) is split
@@ -534,6 +536,8 @@ def take_known_answer_labels(
                 {"loc": ["labels", i, "frame_id"], "msg": f"frame {frame_id} is labelled twice"}
             )
         seen[int(frame_id)] = i
+        if int(frame_id) in unsure:
+            continue
         if answered or int(frame_id) in {a[-1] for a in answers}:
             continue  # answered by an earlier (identical) submission, or above
         try:

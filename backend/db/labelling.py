@@ -26,7 +26,7 @@ import hashlib
 import json
 import re
 import uuid
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
@@ -49,6 +49,7 @@ from backend.db.rollouts import get_rollout
 from backend.db.runs import get_run
 from backend.db.schemas import check_control
 from backend.db.session import connection_of, db_time, json_value, run_sql
+from backend.db.unsure import record_unsure
 from backend.sim.limits import STEP_BOUNDS
 from backend.supervisors.tiers import PROGRAMMATIC_TIERS, cost_per_label
 
@@ -418,13 +419,18 @@ def submit_labels(
     person_id: int,
     labels: Sequence[tuple[int, Sequence[float]]],
     *,
+    unsure: Collection[int] = (),
     now: datetime | None = None,
 ) -> Submission:
     """Store one label per frame of the assignment and charge them, all in one transaction.
 
-    labels: (frame_id, control) pairs. NotFound for an unknown assignment; Conflict if it is
-    someone else's, expired, or already submitted with different labels; InvalidInput (a
-    ValueError) if a control is out of bounds or the frames are not exactly the roll-out's.
+    labels: (frame_id, control) pairs. `unsure`: frame ids the person could not tell; they are
+    among `labels` like every frame (and checked alike), but are recorded in unsure_frames
+    instead of being stored or charged as labels (backend/db/unsure.py).
+
+    NotFound for an unknown assignment; Conflict if it is someone else's, expired, or already
+    submitted with different labels; InvalidInput (a ValueError) if a control is out of bounds
+    or the frames are not exactly the roll-out's.
 
     The hot path of labelling, so it runs about ten driver-level statements and no ORM.
     """
@@ -451,6 +457,9 @@ def submit_labels(
     digest = hashlib.sha256(
         ("[" + ", ".join(f"[{f}, {texts[id(c)]}]" for f, c in sorted(checked)) + "]").encode()
     ).hexdigest()  # == submission_digest(checked), without re-encoding every float
+    unsure = {int(f) for f in unsure}
+    if unsure:  # part of what was submitted: the same labels with other flags are another body
+        digest = hashlib.sha256(f"{digest} unsure {sorted(unsure)}".encode()).hexdigest()
     if status == "submitted":
         if digest_before == digest:
             return Submission(assignment_id, count_before or 0, cost_before or 0.0, False)
@@ -466,6 +475,9 @@ def submit_labels(
         for r in run_sql(connection, "SELECT id FROM frames WHERE rollout_id = ?", (rollout_id,))
     }
     _check_frames_match(frame_ids, [f for f, _ in checked])
+    unsure &= frame_ids
+    if unsure:
+        checked = [(f, c) for f, c in checked if f not in unsure]
 
     per_label = tier_cost_per_label(json_value(tiers), tier)
     amount = per_label * len(checked)
@@ -478,7 +490,8 @@ def submit_labels(
         labels=len(checked),
         demos=1,
         amount=amount,
-        reason=f"{len(checked)} {tier} labels of roll-out {rollout_id}",
+        reason=f"{len(checked)} {tier} labels of roll-out {rollout_id}"
+        + (f" ({len(unsure)} frames: can't tell, not charged)" if unsure else ""),
         idempotency_key=f"assignment:{assignment_id}",
         person_id=person_id,
         rollout_id=rollout_id,
@@ -493,6 +506,7 @@ def submit_labels(
             for frame_id, control in checked
         ],
     )  # fmt: skip
+    record_unsure(connection, assignment_id, person_id, unsure, now)
     stamp = db_time(connection, now)
     run_sql(
         connection,

@@ -28,12 +28,22 @@ class Expected:
     def __init__(self, frames: list[dict]):
         self.frames = frames
         self.labels: list[list[float] | None] = [None] * len(frames)
+        self.accepted: set[int] = set()  # frames where 0 said "the robot is right from here"
+
+    def accept(self, i: int) -> None:
+        self.accepted.add(i)
+        self.labels[i] = None
+        self.start(i)
 
     def start(self, i: int) -> list[float]:
         if self.labels[i] is not None:
             return self.labels[i]
-        prev = next((self.labels[j] for j in range(i - 1, -1, -1) if self.labels[j]), None)
+        j = next((j for j in range(i - 1, -1, -1) if self.labels[j]), None)
         pc = self.frames[i]["policy_control"]
+        # The previous frame's action carries over, unless it was "the robot is right".
+        prev = None if j is None or j in self.accepted else self.labels[j]
+        if i in self.accepted:
+            prev = None
         base = prev or [pc[0], pc[1], pc[3]]
         s = state_of(self.frames[i])
         self.labels[i] = [clamp(0, s[0], base[0]), clamp(1, s[1], base[1]), clamp(3, s[3], base[2])]
@@ -41,6 +51,8 @@ class Expected:
 
     def key(self, i: int, key: str, times: int = 1) -> None:
         s = state_of(self.frames[i])
+        self.start(i)
+        self.accepted.discard(i)  # a correction here replaces "the robot is right"
         for _ in range(times):
             r, e, t = self.start(i)
             f = 5 if key.startswith("Shift+") else 1
@@ -140,14 +152,16 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
     expected.labels[0] = page_label(page, 0)
     assert abs(expected.labels[0][1] - e0) > 0.003  # it really moved
 
-    # Mouse: drag sideways round the base: the ghost turns by the angle swept round the base.
+    # Mouse: drag sideways from the palm: the ghost turns by the sideways travel over the palm's
+    # distance from the base (its palm follows the pointer; nearer the base is no coarser).
     ghost = camera.arm_geometry(s0 + np.array([*expected.labels[0][:2], 0, 0]))
     p0 = client_of_world(page, ghost["palm_centre"])
     side = client_of_world(page, ghost["palm_centre"] + 0.03 * ghost["lateral"])
     drag(page, p0, side)
     base = np.asarray(limits.ARM_BASE)
-    a0, a1 = (world_of_client(page, *p) - base for p in (p0, side))
-    swept = math.atan2(a1[1], a1[0]) - math.atan2(a0[1], a0[0])
+    travel = world_of_client(page, *side) - world_of_client(page, *p0)
+    radius = float(np.linalg.norm(ghost["palm_centre"] - base))
+    swept = float(np.dot(travel, ghost["lateral"])) / radius
     expected.labels[0][0] = clamp(0, s0[0], expected.labels[0][0] + swept)
     assert page_label(page, 0) == pytest.approx(expected.labels[0], abs=1e-6)
     expected.labels[0] = page_label(page, 0)
@@ -269,13 +283,8 @@ def test_a_turntable_correction_goes_into_the_labels_turntable_component(page, s
         for key, times in plan.get(i, []):
             for _ in range(times):
                 page.keyboard.press(key)
-            if key == "0":  # the policy's own action again
-                pc, s = frames[i]["policy_control"], state_of(frames[i])
-                expected.labels[i] = [
-                    clamp(0, s[0], pc[0]),
-                    clamp(1, s[1], pc[1]),
-                    clamp(3, s[3], pc[3]),
-                ]
+            if key == "0":  # the policy's own action again, on this frame and the next ones
+                expected.accept(i)
             else:
                 expected.key(i, key, times)
         assert page_label(page, i) == pytest.approx(expected.labels[i], abs=1e-9), f"frame {i + 1}"

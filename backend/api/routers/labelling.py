@@ -33,6 +33,7 @@ from backend.api.security import Principal
 from backend.api.transactions import read_transaction, write_transaction
 from backend.db import known_answers
 from backend.db.errors import NotFound
+from backend.db.history import tutorial_progress
 from backend.db.labelling import (
     Submission,
     open_assignment,
@@ -204,6 +205,16 @@ async def post_assignment(
     ] = None,
 ) -> AssignmentOut | Response:
     tier = _labelling_tier(user, tier)
+    if settings.require_tutorial and user.role != "admin":
+        answered, total = await read_transaction(
+            db, functools.partial(tutorial_progress, person_id=user.id)
+        )
+        if not (total > 0 and answered >= total):
+            raise HTTPException(
+                status.HTTP_403_FORBIDDEN,
+                detail="finish the tutorial first (/tutorial): "
+                f"{answered} of {total or 'its'} practice frames answered",
+            )
 
     # One short write transaction of driver-level SQL: the lease (or the person's own open
     # assignment), the known-answer frames, and the frames read back (a second, read
@@ -328,12 +339,16 @@ async def post_labels(
 ) -> Response:
     body = await json_body(request, LabelsIn)
     labels = [(label.frame_id, label.control) for label in body.labels]
+    unsure = {label.frame_id for label in body.labels if label.unsure}
 
     def submit(connection: Connection) -> tuple[Submission, str]:
         # Answers to the known-answer frames mixed into this assignment are recorded (quality
-        # scores), not stored as labels; the rest is the charged submission.
-        real = known_answers.take_known_answer_labels(connection, assignment_id, user.id, labels)
-        submission = submit_labels(connection, assignment_id, user.id, real)
+        # scores), not stored as labels; the rest is the charged submission, less the frames
+        # the person could not tell (recorded, not stored or charged as labels).
+        real = known_answers.take_known_answer_labels(
+            connection, assignment_id, user.id, labels, unsure
+        )
+        submission = submit_labels(connection, assignment_id, user.id, real, unsure=unsure)
         # For the metrics: an admin labels for the tier the assignment was leased for.
         if user.tier is not None:
             return submission, user.tier

@@ -93,6 +93,12 @@ export class CorrectionControls {
     this.turn.disabled = !on;
   }
 
+  // Whether a key press is one of the correction keys below (0 excepted: the page's own).
+  isCorrectionKey(e) {
+    const key = e.key.length === 1 ? e.key.toLowerCase() : e.key;
+    return ["ArrowLeft", "ArrowRight", "ArrowUp", "ArrowDown", "a", "d", "w", "s", "q", "e"].includes(key);
+  }
+
   // Nudge from a key press; returns true when the key was one of ours.
   handleKey(e) {
     const o = this.overlay;
@@ -124,6 +130,6 @@ export function keyBelongsToFocus(e) {
   if (tag === "textarea" || tag === "select") return true;
   // A focused slider takes its own arrow keys (the native, accessible behaviour); Enter stays ours.
   if (tag === "input") return t.type === "range" ? e.key.startsWith("Arrow") : true;
-  if ((tag === "button" || tag === "a") && (e.key === "Enter" || e.key === " ")) return true;
+  if ((tag === "button" || tag === "a" || tag === "summary") && (e.key === "Enter" || e.key === " ")) return true;
   return false;
 }

@@ -9,6 +9,7 @@
 import { api, ApiError, detailText, setMessage } from "./api.js";
 import { CorrectionControls, keyBelongsToFocus } from "./controls.js";
 import { ArmOverlay } from "./overlay.js";
+import { MODES, attentionReason, fillLabels, nextAttention } from "./timeline.js";
 
 const app = document.getElementById("label-app");
 const $ = (id) => document.getElementById(id);
@@ -32,17 +33,40 @@ const ui = {
   progressText: $("progress-text"),
   submit: $("submit"),
   lease: $("lease"),
+  leaseText: $("lease-text"),
+  countdown: $("countdown"),
   draftNote: $("draft-note"),
   canvas: $("overlay"),
+  timeline: $("timeline"),
+  marksText: $("marks-text"),
+  source: $("frame-source"),
+  play: $("play"),
+  speed: $("speed"),
+  unsure: $("unsure"),
+  mode: $("mode"),
 };
 
 let world = null;
 let overlay = null;
 let controls = null;
-// The work in hand: {assignment, labels: [[dRot, dExt, dTurn] | null], done: [bool], index, rev}.
-// (A draft saved before the turntable correction has [dRot, dExt]: the turn is the policy's.)
-// rev counts the draft's writes, so a tab can tell that another tab wrote after it last read.
+// The work in hand: {assignment, marks, unsure, mode, labels, done, index, rev}. `marks` are
+// what the person said (timeline.js: a correction from a frame on, or "the robot is right from
+// here"); `labels` are every frame's action filled in from them ([dRot, dExt, dTurn]); `done[i]`:
+// the person has moved past frame i (Enter, or playing through it); `unsure[i]`: "I can't tell".
+// (A draft saved before the turntable correction has [dRot, dExt]: the turn is the policy's; one
+// saved before marks has its labels pinned as marks.) rev counts the draft's writes, so a tab can
+// tell that another tab wrote after it last read.
 let work = null;
+let fill = null; // fillLabels' answer for the marks now: labels, their sources, the cut ones
+// Undo and redo: snapshots of {marks, unsure, index} before each change. Nudges of one frame in
+// a row (keys, one drag) are one step.
+let undoStack = [];
+let redoStack = [];
+let lastChange = null;
+// Playing the roll-out (Space): a timer that moves on one frame at a time.
+const SPEEDS = [4, 6, 8, 10, 12, 15, 20]; // frames per second
+let speedIndex = 3;
+let playTimer = null;
 // When the reservation ends, on performance.now()'s monotonic clock: learnt from the server's
 // answers (expires_at against the server's own Date), null until the server has said.
 let leaseDeadline = null;
@@ -65,8 +89,21 @@ function show(section) {
 function validDraft(draft) {
   return Boolean(
     draft && draft.assignment && Array.isArray(draft.labels) && Array.isArray(draft.done) &&
-      draft.labels.length === draft.assignment.frames.length,
+      draft.labels.length === draft.assignment.frames.length &&
+      (draft.marks === undefined || (Array.isArray(draft.marks) && draft.marks.length === draft.labels.length)),
   );
+}
+
+// A draft from before marks (every frame the person moved past was pinned to its label) gets
+// those as marks; either way the labels are filled in afresh from the marks.
+function normalised(draft) {
+  const n = draft.assignment.frames.length;
+  const marks = Array.isArray(draft.marks)
+    ? draft.marks
+    : draft.labels.map((l, i) => (draft.done[i] && l ? { kind: "set", value: l } : null));
+  const unsure = Array.isArray(draft.unsure) && draft.unsure.length === n ? draft.unsure : new Array(n).fill(false);
+  const mode = MODES.includes(draft.mode) ? draft.mode : "carry";
+  return { ...draft, marks, unsure, mode };
 }
 
 function readJson(key) {
@@ -109,7 +146,7 @@ function saveDraft() {
 
 function loadDraft() {
   const draft = readJson(DRAFT_KEY);
-  if (validDraft(draft)) return draft;
+  if (validDraft(draft)) return normalised(draft);
   if (localStorage.getItem(DRAFT_KEY) !== null) {
     console.warn("discarding an unreadable draft");
     localStorage.removeItem(DRAFT_KEY);
@@ -135,12 +172,16 @@ function dropDraft(reason, text) {
 function adoptDraft(stored) {
   const same = work && stored.assignment.assignment_id === work.assignment.assignment_id;
   if (!same) {
-    start(stored, true, { save: false });
+    start(normalised(stored), true, { save: false });
     setMessage(ui.status, `Another tab of this browser took roll-out ${stored.assignment.rollout_id}; this tab shows it too.`, "warn");
     return;
   }
   const index = Math.min(work.index || 0, stored.labels.length - 1);
-  work = { ...stored, index };
+  stopPlaying();
+  work = { ...normalised(stored), index };
+  undoStack = [];
+  redoStack = [];
+  refill();
   showFrame(index, { save: false });
   setMessage(ui.status, "Labels were changed in another tab of this browser; this tab now shows them.", "warn");
 }
@@ -148,6 +189,7 @@ function adoptDraft(stored) {
 function closedElsewhere(closed) {
   if (!work || closed.assignment_id !== work.assignment.assignment_id) return;
   const a = work.assignment;
+  stopPlaying();
   stopLeaseTimers();
   work = null;
   if (closed.reason === "expired") {
@@ -190,7 +232,20 @@ async function requestWork() {
       return;
     }
     learnDeadline(data.expires_at, serverTime);
-    start({ assignment: data, labels: data.frames.map(() => null), done: data.frames.map(() => false), index: 0, rev: 0 }, false);
+    const n = data.frames.length;
+    start(
+      {
+        assignment: data,
+        marks: new Array(n).fill(null),
+        unsure: new Array(n).fill(false),
+        mode: "carry",
+        labels: new Array(n).fill(null),
+        done: new Array(n).fill(false),
+        index: 0,
+        rev: 0,
+      },
+      false,
+    );
     if (data.resumed) {
       // Reserved for this person earlier, elsewhere: the same roll-out again, not a second one.
       setMessage(
@@ -209,7 +264,12 @@ async function requestWork() {
 
 function start(state, resumed, { save = true } = {}) {
   const sameLease = work && work.assignment.assignment_id === state.assignment.assignment_id;
+  stopPlaying();
   work = state;
+  undoStack = [];
+  redoStack = [];
+  lastChange = null;
+  refill();
   if (!sameLease && resumed) leaseDeadline = null; // until the server says again
   const frames = work.assignment.frames;
   images = frames.map((f) => {
@@ -242,12 +302,18 @@ function policyCorrection(frame) {
   return [pc[0], pc[1], pc[3]];
 }
 
-// A frame's correction: the one given, else the previous frame's (the starting value the paper's
-// interface uses), else the policy's own control.
-function startingCorrection(i) {
-  if (work.labels[i]) return work.labels[i];
-  for (let j = i - 1; j >= 0; j -= 1) if (work.labels[j]) return work.labels[j];
-  return policyCorrection(work.assignment.frames[i]);
+// A correction [rotation, extension, turntable] held inside frame i's own bounds.
+function clampAt(i, [dr, de, dt]) {
+  const s = work.assignment.frames[i].state;
+  const g = overlay.geom;
+  if (dt === undefined) dt = work.assignment.frames[i].policy_control[3];
+  return [g.clamp(0, s.rotation, dr), g.clamp(1, s.extension, de), g.clamp(3, s.turntable, dt)];
+}
+
+// Every frame's action from the marks (timeline.js).
+function refill() {
+  fill = fillLabels(work.marks, work.assignment.frames.map(policyCorrection), clampAt, work.mode);
+  work.labels = fill.labels.map((l) => [...l]);
 }
 
 function showFrame(i, { save = true } = {}) {
@@ -258,17 +324,113 @@ function showFrame(i, { save = true } = {}) {
     image: images[i],
     state: frame.state,
     policyControl: frame.policy_control,
-    correction: startingCorrection(i),
+    correction: work.labels[i],
   });
-  // The starting value (clamped to this frame's bounds) is this frame's label until changed.
-  work.labels[i] = [...overlay.correction];
   controls.update(overlay.correction);
-  ui.counter.textContent = `Frame ${i + 1} of ${frames.length}${work.done[i] ? " ✓" : ""}`;
+  showFrameStatus();
   ui.scrub.value = String(i);
   ui.scrub.setAttribute("aria-valuetext", `frame ${i + 1} of ${frames.length}`);
   $("prev").disabled = i === 0;
   updateProgress();
   if (save) saveDraft();
+}
+
+// The counter, and what this frame's action is: the person's, carried, blended or the robot's.
+function showFrameStatus() {
+  const i = work.index;
+  const n = work.assignment.frames.length;
+  ui.counter.textContent = `Frame ${i + 1} of ${n}${work.done[i] ? " ✓" : ""}`;
+  const words = {
+    set: "yours, set on this frame",
+    accept: "the robot's own action (accepted from here)",
+    robot: "the robot's own action",
+    carry: "yours, carried over from an earlier frame",
+    blend: "blended between your marks before and after",
+  };
+  let text = `Action: ${words[fill.source[i]]}`;
+  if (fill.clamped[i]) text += ", cut to this frame's bounds";
+  if (work.unsure[i]) text += ". Marked “I can't tell”.";
+  ui.source.textContent = text;
+  ui.unsure.setAttribute("aria-pressed", String(Boolean(work.unsure[i])));
+  ui.mode.textContent = work.mode === "blend" ? "Between marks: blend" : "Between marks: carry";
+  ui.mode.setAttribute("aria-pressed", String(work.mode === "blend"));
+  drawTimeline();
+  showCue();
+}
+
+// The action of this step, readable: extension in millimetres and rotation in degrees, each a
+// bar across its per-step bound with what this frame's limits allow and the robot's own action.
+function showCue() {
+  const g = overlay.geom;
+  const rows = [
+    ["extension", 1, overlay.correction[1], 1000, "mm"],
+    ["rotation", 0, overlay.correction[0], 180 / Math.PI, "°"],
+  ];
+  for (const [name, index, value, scale, unit] of rows) {
+    const row = document.querySelector(`[data-cue=${name}]`);
+    const b = g.bounds[index];
+    const at = (v) => `${(((v + b) / (2 * b)) * 100).toFixed(2)}%`;
+    const [lo, hi] = g.range(index, overlay.state[world.control_names[index]]);
+    const shown = value * scale;
+    row.querySelector("[data-cue-value]").textContent =
+      `${shown >= 0 ? "+" : "−"}${Math.abs(shown).toFixed(1)}${unit === "°" ? "°" : " mm"}`;
+    const allowed = row.querySelector(".cue-allowed");
+    allowed.style.left = at(lo);
+    allowed.style.width = `${((hi - lo) / (2 * b)) * 100}%`;
+    row.querySelector(".cue-zero").style.left = at(0);
+    const set = row.querySelector(".cue-set");
+    set.style.left = at(Math.min(0, value));
+    set.style.width = `${(Math.abs(value) / (2 * b)) * 100}%`;
+    row.querySelector(".cue-robot").style.left = at(overlay.policyControl[index]);
+  }
+}
+
+// The roll-out at a glance: one cell per frame (seen or not, the person's marks, the frame shown).
+function drawTimeline() {
+  const c = ui.timeline;
+  const n = work.assignment.frames.length;
+  const dpr = window.devicePixelRatio || 1;
+  const w = Math.max(1, Math.round(c.clientWidth * dpr));
+  const h = Math.max(1, Math.round(c.clientHeight * dpr));
+  if (c.width !== w || c.height !== h) {
+    c.width = w;
+    c.height = h;
+  }
+  const ctx = c.getContext("2d");
+  ctx.clearRect(0, 0, w, h);
+  const cell = w / n;
+  for (let i = 0; i < n; i += 1) {
+    const x = i * cell;
+    ctx.fillStyle = work.done[i] ? "#c9d6ea" : "#eef1f6";
+    ctx.fillRect(x, 0, Math.max(1, cell - (cell > 3 ? 1 : 0)), h);
+    const src = fill.source[i];
+    if (src === "carry" || src === "blend") {
+      ctx.fillStyle = "rgba(232, 62, 140, 0.35)";
+      ctx.fillRect(x, h * 0.55, cell, h * 0.45);
+    }
+    const m = work.marks[i];
+    if (m) {
+      ctx.fillStyle = m.kind === "set" ? "#e83e8c" : "#1e7d3c";
+      ctx.fillRect(x, h * 0.3, Math.max(2, cell * 0.6), h * 0.7);
+    }
+    if (fill.clamped[i]) {
+      ctx.fillStyle = "#e0a800";
+      ctx.fillRect(x, 0, cell, h * 0.25);
+    }
+    if (work.unsure[i]) {
+      ctx.fillStyle = "#9a5b00";
+      ctx.fillRect(x, 0, cell, h * 0.5);
+    }
+  }
+  ctx.strokeStyle = "#1d2330";
+  ctx.lineWidth = Math.max(2, dpr * 2);
+  ctx.strokeRect(work.index * cell + 1, 1, Math.max(2, cell - 2), h - 2);
+  const sets = work.marks.filter((m) => m && m.kind === "set").length;
+  const accepts = work.marks.filter((m) => m && m.kind === "accept").length;
+  const unsure = work.unsure.filter(Boolean).length;
+  ui.marksText.textContent =
+    `${sets} action${sets === 1 ? "" : "s"} set, ${accepts} “robot is right”` +
+    `${unsure ? `, ${unsure} “can't tell”` : ""}`;
 }
 
 // What the status line said about the roll-out as it was (resumed with k labelled, an earlier
@@ -287,31 +449,256 @@ function updateProgress() {
   ui.submit.textContent = k < n ? `Submit all labels (${n - k} to go)` : "Submit all labels";
 }
 
+// --- marks and undo -----------------------------------------------------------------------------
+
+function snapshot() {
+  return { marks: work.marks.map((m) => (m ? { ...m } : null)), unsure: [...work.unsure], index: work.index };
+}
+
+// Remember the state before a change; `tag` names changes that are one step with the one before
+// (nudges of the same frame).
+function remember(tag = null) {
+  if (tag && tag === lastChange) return;
+  undoStack.push(snapshot());
+  if (undoStack.length > 500) undoStack.shift();
+  redoStack = [];
+  lastChange = tag;
+}
+
+function restore(from, to) {
+  if (!work || !from.length) return;
+  stopPlaying();
+  to.push(snapshot());
+  const s = from.pop();
+  work.marks = s.marks;
+  work.unsure = s.unsure;
+  lastChange = null;
+  refill();
+  showFrame(Math.min(s.index, work.assignment.frames.length - 1));
+}
+
+function undo() {
+  if (!undoStack.length) {
+    setMessage(ui.status, "Nothing to undo.", "");
+    return;
+  }
+  restore(undoStack, redoStack);
+  setMessage(ui.status, `Undone (frame ${work.index + 1}).`, "");
+}
+
+function redo() {
+  if (!redoStack.length) return;
+  restore(redoStack, undoStack);
+  setMessage(ui.status, `Redone (frame ${work.index + 1}).`, "");
+}
+
+// The person corrected this frame (a key, a drag, a slider): a "set" mark here; the frames after
+// it up to the next mark follow.
+function corrected(c, source) {
+  if (!work) return;
+  const i = work.index;
+  remember(`${source === "drag" ? "drag" : "nudge"}:${i}`);
+  work.marks[i] = { kind: "set", value: [...c] };
+  refill();
+  controls.update(overlay.correction);
+  showFrameStatus();
+  saveDraft();
+}
+
+// "The robot's own action is right from this frame on."
+function accept() {
+  if (!work) return;
+  stopPlaying();
+  clearNotice();
+  remember();
+  work.marks[work.index] = { kind: "accept" };
+  work.done[work.index] = true; // judged: the robot is right here
+  refill();
+  showFrame(work.index);
+}
+
+function toggleUnsure() {
+  if (!work) return;
+  stopPlaying();
+  remember();
+  work.unsure[work.index] = !work.unsure[work.index];
+  work.done[work.index] = true; // looked at, even if it could not be told
+  setMessage(
+    ui.status,
+    work.unsure[work.index]
+      ? `Frame ${work.index + 1}: “I can't tell”. It is sent as such: not used for training, not paid as a label.`
+      : `Frame ${work.index + 1}: no longer marked “I can't tell”.`,
+    "",
+  );
+  showFrame(work.index);
+}
+
+function toggleMode() {
+  if (!work) return;
+  remember();
+  work.mode = work.mode === "blend" ? "carry" : "blend";
+  refill();
+  showFrame(work.index);
+  setMessage(
+    ui.status,
+    work.mode === "blend"
+      ? "Frames between two actions you set now blend from one to the next."
+      : "Frames after an action you set now keep it until your next mark.",
+    "",
+  );
+}
+
+// The zoomed view (overlay.js), remembered in this browser.
+const ZOOM_KEY = "ladder.label-zoom.v1";
+
+function toggleZoom() {
+  setZoom(!overlay.zoom);
+}
+
+function setZoom(on) {
+  overlay.setZoom(on);
+  const button = $("zoom");
+  button.setAttribute("aria-pressed", String(on));
+  button.textContent = on ? "Whole frame" : "Zoom on the arm";
+  try {
+    localStorage.setItem(ZOOM_KEY, on ? "1" : "0");
+  } catch (err) {
+    // Not remembered: it is only a preference.
+  }
+}
+
+// --- moving through the roll-out ----------------------------------------------------------------
+
 function next() {
   if (!work) return;
+  stopPlaying();
   const n = work.assignment.frames.length;
   clearNotice();
-  work.labels[work.index] = [...overlay.correction];
+  lastChange = null;
+  // Enter pins this frame's action as shown (the next frame starts from it, as the paper's page).
+  if (!work.marks[work.index]) {
+    work.marks[work.index] = { kind: "set", value: [...work.labels[work.index]] };
+    refill();
+  }
   work.done[work.index] = true;
   if (work.index < n - 1) {
     showFrame(work.index + 1);
   } else {
     showFrame(work.index);
-    const missing = work.done.indexOf(false);
-    if (missing >= 0) {
-      setMessage(ui.status, `Frame ${missing + 1} is not labelled yet.`, "warn");
-      showFrame(missing);
-    } else {
+    finishedOrMissing();
+  }
+}
+
+// At the end: the first frame not yet seen, or the submit button. Playing to the end does not
+// move the focus there (a Space meant to pause would press Submit): Enter does.
+function finishedOrMissing({ focusSubmit = true } = {}) {
+  const missing = work.done.indexOf(false);
+  if (missing >= 0) {
+    setMessage(ui.status, `Frame ${missing + 1} is not labelled yet.`, "warn");
+    showFrame(missing);
+  } else {
+    if (focusSubmit) {
       setMessage(ui.status, "Every frame is labelled. Check any frame with the slider, then submit.", "ok");
       ui.submit.focus();
+    } else {
+      setMessage(ui.status, "Every frame is labelled. Press Enter to go to Submit (or check any frame first).", "ok");
     }
   }
 }
 
 function previous() {
   if (!work || work.index === 0) return;
+  stopPlaying();
   clearNotice();
+  lastChange = null;
   showFrame(work.index - 1);
+}
+
+// One frame back or on, without pinning anything (after stopping a little late); a frame
+// stepped past counts as seen, as one played past does.
+function step(delta) {
+  if (!work) return;
+  stopPlaying();
+  lastChange = null;
+  const j = work.index + delta;
+  if (j < 0 || j >= work.assignment.frames.length) return;
+  clearNotice();
+  if (delta > 0) work.done[work.index] = true;
+  showFrame(j);
+}
+
+function jumpToAttention() {
+  if (!work) return;
+  stopPlaying();
+  lastChange = null;
+  work.done[work.index] = true; // the frame on screen has been seen
+  const j = nextAttention(work.index, work.done, fill, work.unsure);
+  if (j < 0) {
+    setMessage(ui.status, "No frame needs attention: every frame is labelled. Submit when you are happy.", "ok");
+    ui.submit.focus();
+    return;
+  }
+  setMessage(ui.status, `Frame ${j + 1}: ${attentionReason(j, work.done, fill, work.unsure)}.`, "");
+  showFrame(j);
+}
+
+function playing() {
+  return playTimer !== null;
+}
+
+function showPlayState() {
+  ui.play.textContent = playing() ? "❚❚ Pause" : "▶ Play";
+  ui.play.setAttribute("aria-pressed", String(playing()));
+  ui.speed.textContent = `${SPEEDS[speedIndex]} frames/s`;
+}
+
+// Play from the frame shown: each frame played past counts as seen with its filled-in action.
+function play() {
+  if (!work || playing()) return;
+  const n = work.assignment.frames.length;
+  clearNotice();
+  lastChange = null;
+  if (work.index >= n - 1) {
+    work.done[work.index] = true;
+    showFrame(work.index);
+    finishedOrMissing({ focusSubmit: false });
+    return;
+  }
+  const tick = () => {
+    if (!work) return stopPlaying();
+    work.done[work.index] = true;
+    if (work.index >= n - 1) {
+      stopPlaying();
+      showFrame(work.index);
+      finishedOrMissing({ focusSubmit: false });
+      return;
+    }
+    showFrame(work.index + 1, { save: false });
+  };
+  playTimer = setInterval(tick, 1000 / SPEEDS[speedIndex]);
+  showPlayState();
+}
+
+function stopPlaying() {
+  if (!playing()) return;
+  clearInterval(playTimer);
+  playTimer = null;
+  showPlayState();
+  if (work) saveDraft();
+}
+
+function togglePlay() {
+  if (playing()) stopPlaying();
+  else play();
+}
+
+function changeSpeed(delta) {
+  speedIndex = Math.max(0, Math.min(SPEEDS.length - 1, speedIndex + delta));
+  if (playing()) {
+    stopPlaying();
+    play();
+  }
+  showPlayState();
 }
 
 // --- lease --------------------------------------------------------------------------------------
@@ -358,24 +745,40 @@ function expiryTick() {
   }
 }
 
+function showCountdown(left) {
+  const c = ui.countdown;
+  if (left === null) {
+    c.textContent = "";
+    c.className = "countdown";
+    return;
+  }
+  const s = Math.max(0, Math.ceil(left / 1000));
+  const text = `${Math.floor(s / 60)}:${String(s % 60).padStart(2, "0")}`;
+  c.textContent = text;
+  c.setAttribute("aria-label", `time left on your reservation: ${text}`);
+  c.className = `countdown${s <= 300 ? " soon" : ""}`;
+}
+
+// The countdown (mm:ss by the server's clock, as last learnt) and a sentence about the lease.
 function showLease() {
   const left = leaseLeftMs();
   ui.lease.className = "lease";
+  showCountdown(left);
   if (renewError) {
     const time = left === null ? "" : ` It is reserved for another ${formatLeft(left)} by the server's clock as last seen.`;
-    ui.lease.textContent = `Could not reach the server to renew the reservation (${renewError}); retrying. Your draft is kept.${time}`;
+    ui.leaseText.textContent = `Could not reach the server to renew the reservation (${renewError}); retrying. Your draft is kept.${time}`;
     ui.lease.className = "lease message warn";
     return;
   }
   if (left === null) {
-    ui.lease.textContent = "Checking your reservation with the server…";
+    ui.leaseText.textContent = "Checking your reservation with the server…";
   } else if (renewalsOver) {
-    ui.lease.textContent = `This roll-out cannot be reserved any longer: submit within ${formatLeft(left)}.`;
+    ui.leaseText.textContent = `This roll-out cannot be reserved any longer: submit within ${formatLeft(left)}.`;
     ui.lease.className = "lease message warn";
   } else if (left > 0) {
-    ui.lease.textContent = `Reserved for you for another ${formatLeft(left)}; renewed while this page is open.`;
+    ui.leaseText.textContent = `Reserved for you for another ${formatLeft(left)}; renewed while this page is open.`;
   } else {
-    ui.lease.textContent = "Your reservation's time is up by the server's clock; checking with the server. Your draft is kept.";
+    ui.leaseText.textContent = "Your reservation's time is up by the server's clock; checking with the server. Your draft is kept.";
   }
 }
 
@@ -411,6 +814,7 @@ async function renewLease() {
 function leaseExpired() {
   if (!work) return;
   const a = work.assignment;
+  stopPlaying();
   stopLeaseTimers();
   overlay.enabled = false;
   controls.setEnabled(false);
@@ -464,6 +868,7 @@ async function release() {
     return;
   }
   if (!work || work.assignment.assignment_id !== a.assignment_id) return;
+  stopPlaying();
   stopLeaseTimers();
   overlay.enabled = false;
   controls.setEnabled(false);
@@ -485,12 +890,17 @@ async function submit() {
     setMessage(ui.status, "Label every frame before submitting.", "warn");
     return;
   }
+  stopPlaying();
   submitting = true;
   updateProgress();
   // The person's rotation, extension and turntable; the gripper is the policy's own.
+  // A frame marked "I can't tell" still sends its filled-in action, flagged: the server records
+  // it as unsure, and neither stores nor pays it as a label.
   const labels = frames.map((f, i) => {
     const [dr, de, dt = f.policy_control[3]] = work.labels[i];
-    return { frame_id: f.frame_id, control: [dr, de, f.policy_control[2], dt] };
+    const label = { frame_id: f.frame_id, control: [dr, de, f.policy_control[2], dt] };
+    if (work.unsure[i]) label.unsure = true;
+    return label;
   });
   try {
     const { status, data } = await api("POST", `/assignments/${encodeURIComponent(work.assignment.assignment_id)}/labels`, { labels }, {
@@ -512,7 +922,10 @@ async function submit() {
     const a = work.assignment;
     // Every frame shown was labelled; data.labels counts only those stored as labels (frames
     // mixed in to measure quality are not), so the person is told the frames they labelled.
-    const text = `Submitted your labels for all ${frames.length} frames of roll-out ${a.rollout_id} (cost ${Number(data.cost).toFixed(3)}).`;
+    const unsure = work.unsure.filter(Boolean).length;
+    const text =
+      `Submitted your labels for all ${frames.length} frames of roll-out ${a.rollout_id} (cost ${Number(data.cost).toFixed(3)})` +
+      (unsure ? `; ${unsure} marked “I can't tell”, not paid as labels.` : ".");
     dropDraft("submitted", text);
     work = null;
     $("done-text").textContent = text;
@@ -529,14 +942,55 @@ async function submit() {
 
 // --- wiring -------------------------------------------------------------------------------------
 
+// The page's keys beyond the action controls' own (controls.js): see the list on the page.
+const PAGE_KEYS = {
+  " ": togglePlay,
+  ",": () => step(-1),
+  ".": () => step(1),
+  "<": () => step(-1),
+  ">": () => step(1),
+  "0": accept,
+  n: jumpToAttention,
+  x: toggleUnsure,
+  i: toggleMode,
+  v: toggleZoom,
+  z: undo,
+  "-": () => changeSpeed(-1),
+  "+": () => changeSpeed(1),
+  "=": () => changeSpeed(1),
+};
+
 function onKey(e) {
-  if (!work || keyBelongsToFocus(e) || e.ctrlKey || e.metaKey || e.altKey) return;
+  if (!work || keyBelongsToFocus(e) || e.altKey) return;
+  const key = e.key.length === 1 ? e.key.toLowerCase() : e.key;
+  if (e.ctrlKey || e.metaKey) {
+    // Ctrl+Z / Cmd+Z undo, with Shift (or Ctrl+Y) redo; every other chord is the browser's.
+    if (key === "z" || key === "y") {
+      e.preventDefault();
+      if (key === "y" || e.shiftKey) redo();
+      else undo();
+    }
+    return;
+  }
   if (e.key === "Enter") {
     e.preventDefault();
     if (e.shiftKey) previous();
     else next();
     return;
   }
+  if (key === "z" && e.shiftKey) {
+    e.preventDefault();
+    redo();
+    return;
+  }
+  const action = PAGE_KEYS[key];
+  if (action) {
+    e.preventDefault();
+    action();
+    return;
+  }
+  // A correction while playing stops there first: the key applies to the frame on screen.
+  if (playing() && controls.isCorrectionKey(e)) stopPlaying();
   if (controls.handleKey(e)) e.preventDefault();
 }
 
@@ -548,22 +1002,48 @@ async function main() {
     return;
   }
   overlay = new ArmOverlay(ui.canvas, world, {
-    onChange: (c) => {
-      if (!work) return;
-      work.labels[work.index] = [...c];
-      controls.update(c);
-      saveDraft();
-    },
+    onChange: (c, source) => corrected(c, source),
+  });
+  // A new drag is a new step to undo, and stops the playing.
+  ui.canvas.addEventListener("pointerdown", () => {
+    lastChange = null;
+    stopPlaying();
+  });
+  ui.timeline.addEventListener("click", (e) => {
+    if (!work) return;
+    const rect = ui.timeline.getBoundingClientRect();
+    const n = work.assignment.frames.length;
+    const j = Math.min(n - 1, Math.max(0, Math.floor(((e.clientX - rect.left) / rect.width) * n)));
+    stopPlaying();
+    clearNotice();
+    showFrame(j);
   });
   controls = new CorrectionControls($("controls"), overlay, world);
+  for (const el of document.querySelectorAll("#cue [data-bound]")) {
+    el.textContent = document.querySelector(`#controls [data-bound=${el.dataset.bound}]`).textContent;
+  }
   $("next").addEventListener("click", next);
   $("prev").addEventListener("click", previous);
   ui.scrub.addEventListener("input", () => {
     if (!work) return;
+    stopPlaying();
     clearNotice();
     showFrame(Number(ui.scrub.value));
   });
   ui.submit.addEventListener("click", submit);
+  ui.play.addEventListener("click", togglePlay);
+  $("slower").addEventListener("click", () => changeSpeed(-1));
+  $("faster").addEventListener("click", () => changeSpeed(1));
+  $("accept").addEventListener("click", accept);
+  $("attention").addEventListener("click", jumpToAttention);
+  $("undo").addEventListener("click", undo);
+  $("redo").addEventListener("click", redo);
+  ui.unsure.addEventListener("click", toggleUnsure);
+  ui.mode.addEventListener("click", toggleMode);
+  $("zoom").addEventListener("click", toggleZoom);
+  setZoom(localStorage.getItem(ZOOM_KEY) === "1");
+  window.addEventListener("resize", () => work && drawTimeline());
+  showPlayState();
   $("new-work").addEventListener("click", requestWork);
   $("next-rollout").addEventListener("click", requestWork);
   $("after-release").addEventListener("click", requestWork);
@@ -572,7 +1052,16 @@ async function main() {
   $("return-no").addEventListener("click", keepLabelling);
   document.addEventListener("keydown", onKey);
   window.addEventListener("storage", onStorage);
-  window.ladder = { overlay, world, get work() { return work; } };
+  window.ladder = {
+    overlay,
+    world,
+    get work() {
+      return work;
+    },
+    get playing() {
+      return playing();
+    },
+  };
 
   // A draft is resumed whatever this computer's clock says: the first renewal asks the server
   // whether its reservation still holds.

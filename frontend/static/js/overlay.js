@@ -22,6 +22,14 @@ const TURN = 3; // index in the state and the control; the correction's third co
 // the palm by this fraction of the pointer's travel, so it can be set precisely. Rotation is
 // direct (the ghost follows the pointer round the base): its bound spans tens of pixels.
 export const EXTENSION_DRAG_GAIN = 0.2;
+// Shift while dragging: this fraction of the pointer's travel, for the finest settings.
+export const FINE_DRAG_GAIN = 0.2;
+// The zoomed view: between ZOOM_MIN_PX and ZOOM_MAX_PX frame pixels across (about 9x to 2.5x
+// on a 500 px canvas), with this margin round the arm's palm and the goal.
+const ZOOM_MIN_PX = 56;
+const ZOOM_MARGIN_PX = 22;
+const ZOOM_MAX_PX = 100;
+const GOALS = new WeakMap(); // image -> the goal's pixel (or null)
 
 export class ArmOverlay {
   constructor(canvas, world, { onChange = () => {} } = {}) {
@@ -35,6 +43,9 @@ export class ArmOverlay {
     this.expert = null;
     this.drag = null;
     this.enabled = true;
+    this.zoom = false;
+    this.view = null;
+    this.dragView = null;
     const dpr = window.devicePixelRatio || 1;
     this.dpr = dpr;
     canvas.width = Math.round(canvas.clientWidth * dpr) || 500 * dpr;
@@ -106,12 +117,15 @@ export class ArmOverlay {
 
   draw() {
     const { ctx, canvas, geom } = this;
-    const k = canvas.width / geom.size;
+    if (this.dragView) this.view = this.dragView;
+    else this.view = this.zoom && this.state ? this.zoomView() : { x0: -0.5, y0: -0.5, size: geom.size };
+    const k = this.pxScale();
     ctx.setTransform(1, 0, 0, 1, 0, 0);
     ctx.clearRect(0, 0, canvas.width, canvas.height);
     ctx.fillStyle = "#222";
     ctx.fillRect(0, 0, canvas.width, canvas.height);
-    ctx.setTransform(k, 0, 0, k, 0, 0);
+    // The view's corner (x0, y0) is in pixel-centre coordinates (-0.5: the frame's edge).
+    ctx.setTransform(k, 0, 0, k, -(this.view.x0 + 0.5) * k, -(this.view.y0 + 0.5) * k);
     if (this.image && this.image.complete && this.image.naturalWidth) {
       ctx.imageSmoothingEnabled = false; // show the frame's real pixels, only larger
       ctx.drawImage(this.image, 0, 0, geom.size, geom.size);
@@ -131,6 +145,99 @@ export class ArmOverlay {
       this.polygon(geom.tableMark(expertState.turntable), COLOURS.expert, null, (1 / k) * 3, [4 / k, 3 / k]);
     }
     this.drawHandle();
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    if (this.zoom) this.drawInset();
+  }
+
+  // Canvas pixels per image pixel in the view shown.
+  pxScale() {
+    const size = this.view ? this.view.size : this.geom.size;
+    return this.canvas.width / size;
+  }
+
+  // --- zoom ------------------------------------------------------------------------------------
+
+  // Where the yellow goal is in the frame (image pixels), found in the frame's own pixels once
+  // per image (the assignment does not say where it is); null if it is not in view.
+  goalPixel() {
+    const img = this.image;
+    if (!img || !img.complete || !img.naturalWidth) return null;
+    if (GOALS.has(img)) return GOALS.get(img);
+    let found = null;
+    try {
+      const n = this.geom.size;
+      const c = document.createElement("canvas");
+      c.width = n;
+      c.height = n;
+      const cx = c.getContext("2d", { willReadFrequently: true });
+      cx.drawImage(img, 0, 0, n, n);
+      const d = cx.getImageData(0, 0, n, n).data;
+      let su = 0;
+      let sv = 0;
+      let count = 0;
+      for (let i = 0; i < n * n; i += 1) {
+        // The goal's colour (render.GOAL, 240 210 40): red and green high, blue low.
+        if (d[4 * i] > 170 && d[4 * i + 1] > 150 && d[4 * i + 2] < 110) {
+          su += i % n;
+          sv += Math.floor(i / n);
+          count += 1;
+        }
+      }
+      if (count >= 4) found = [su / count, sv / count];
+    } catch (err) {
+      found = null; // an unreadable image: zoom on the arm alone
+    }
+    GOALS.set(img, found);
+    return found;
+  }
+
+  // The square of the frame to show, in image pixels: the arm's palm (as it is and corrected)
+  // and the goal if near, with a margin, inside the frame.
+  zoomView() {
+    const g = this.geom;
+    const pts = [g.toPixel(g.arm(this.state).palmCentre), g.toPixel(g.arm(this.ghostState()).palmCentre)];
+    const goal = this.goalPixel();
+    // The goal too when it is near enough to keep the zoom at least 2.5x; else the palm alone
+    // (the inset shows where the goal is).
+    if (goal) {
+      const far = pts.some((p) => Math.max(Math.abs(p[0] - goal[0]), Math.abs(p[1] - goal[1])) + 2 * ZOOM_MARGIN_PX > ZOOM_MAX_PX);
+      if (!far) pts.push(goal);
+    }
+    const us = pts.map((p) => p[0]);
+    const vs = pts.map((p) => p[1]);
+    const cu = (Math.min(...us) + Math.max(...us)) / 2;
+    const cv = (Math.min(...vs) + Math.max(...vs)) / 2;
+    const span = Math.max(Math.max(...us) - Math.min(...us), Math.max(...vs) - Math.min(...vs));
+    const size = Math.min(ZOOM_MAX_PX, Math.max(ZOOM_MIN_PX, span + 2 * ZOOM_MARGIN_PX));
+    const lo = -0.5;
+    const hi = g.size - 0.5 - size;
+    return {
+      x0: Math.min(hi, Math.max(lo, cu - size / 2)),
+      y0: Math.min(hi, Math.max(lo, cv - size / 2)),
+      size,
+    };
+  }
+
+  setZoom(on) {
+    this.zoom = Boolean(on);
+    this.draw();
+  }
+
+  // The whole frame, small, in the top-left corner, with the zoomed square outlined.
+  drawInset() {
+    const { ctx, canvas, geom } = this;
+    const w = Math.round(canvas.width * 0.28);
+    const pad = Math.round(canvas.width * 0.015);
+    ctx.fillStyle = "#111";
+    ctx.fillRect(pad - 2, pad - 2, w + 4, w + 4);
+    if (this.image && this.image.complete && this.image.naturalWidth) {
+      ctx.imageSmoothingEnabled = true;
+      ctx.drawImage(this.image, pad, pad, w, w);
+    }
+    const s = w / geom.size;
+    ctx.strokeStyle = "#fff";
+    ctx.lineWidth = Math.max(1, canvas.width / 300);
+    ctx.strokeRect(pad + (this.view.x0 + 0.5) * s, pad + (this.view.y0 + 0.5) * s, this.view.size * s, this.view.size * s);
   }
 
   polygon(points, stroke, fill, width, dash = []) {
@@ -164,7 +271,7 @@ export class ArmOverlay {
   // and the arc of the rim the mark may sweep this step.
   drawTable() {
     const { geom, state } = this;
-    const k = this.canvas.width / geom.size;
+    const k = this.pxScale();
     const ghost = this.ghostState();
     const r = geom.g.table_mark.outer + 0.006;
     const [lo, hi] = geom.range(TURN, state.turntable);
@@ -179,7 +286,7 @@ export class ArmOverlay {
   // A step's reach as a dashed arc: `at(angle)` is the world point of each angle in [from, to].
   boundsArc(from, to, n, at) {
     const { ctx, geom } = this;
-    const k = this.canvas.width / geom.size;
+    const k = this.pxScale();
     ctx.beginPath();
     for (let i = 0; i <= n; i += 1) {
       const [u, v] = geom.toPixel(at(from + ((to - from) * i) / n));
@@ -195,7 +302,7 @@ export class ArmOverlay {
 
   drawBounds() {
     const { ctx, geom, state } = this;
-    const k = this.canvas.width / geom.size;
+    const k = this.pxScale();
     const ghost = this.ghostState();
     const base = geom.g.arm_base;
     // Rotation: the arc the palm may sweep this step, at the ghost's extension.
@@ -243,7 +350,7 @@ export class ArmOverlay {
 
   drawHandle() {
     const { ctx, geom } = this;
-    const k = this.canvas.width / geom.size;
+    const k = this.pxScale();
     const [u, v] = geom.toPixel(geom.arm(this.ghostState()).palmCentre);
     ctx.beginPath();
     ctx.arc(u, v, 6 / k, 0, Math.PI * 2);
@@ -257,9 +364,10 @@ export class ArmOverlay {
   // Pointer position in image pixel coordinates (integers at pixel centres).
   eventPixel(e) {
     const rect = this.canvas.getBoundingClientRect();
+    const v = this.view || { x0: -0.5, y0: -0.5, size: this.geom.size };
     return [
-      ((e.clientX - rect.left) / rect.width) * this.geom.size - 0.5,
-      ((e.clientY - rect.top) / rect.height) * this.geom.size - 0.5,
+      v.x0 + ((e.clientX - rect.left) / rect.width) * v.size,
+      v.y0 + ((e.clientY - rect.top) / rect.height) * v.size,
     ];
   }
 
@@ -267,28 +375,41 @@ export class ArmOverlay {
   clientPoint(xy) {
     const rect = this.canvas.getBoundingClientRect();
     const [u, v] = this.geom.toPixel(xy);
-    return [rect.left + ((u + 0.5) / this.geom.size) * rect.width, rect.top + ((v + 0.5) / this.geom.size) * rect.height];
+    const w = this.view || { x0: -0.5, y0: -0.5, size: this.geom.size };
+    return [rect.left + ((u - w.x0) / w.size) * rect.width, rect.top + ((v - w.y0) / w.size) * rect.height];
   }
 
   pointerDown(e) {
     if (!this.enabled || !this.state || e.button !== 0) return;
     this.canvas.setPointerCapture(e.pointerId);
-    this.drag = { start: this.geom.toWorld(this.eventPixel(e)), from: [...this.correction], mode: null };
+    // The view is held still for the drag (a zoomed view would otherwise follow the ghost and
+    // move the ground under the pointer).
+    this.dragView = this.view;
+    const p = this.geom.toWorld(this.eventPixel(e));
+    this.drag = { start: p, last: p, moved: [0, 0], from: [...this.correction], mode: null };
     e.preventDefault();
   }
 
   pointerMove(e) {
     if (!this.drag) return;
     const g = this.geom;
+    if (this.dragView) this.view = this.dragView;
     const p = g.toWorld(this.eventPixel(e));
-    const s = this.drag.start;
-    const m = [p[0] - s[0], p[1] - s[1]];
+    // The pointer's travel, accumulated step by step so Shift (fine) can come and go mid-drag.
+    const f = e.shiftKey ? FINE_DRAG_GAIN : 1;
+    const l = this.drag.last;
+    this.drag.moved = [this.drag.moved[0] + f * (p[0] - l[0]), this.drag.moved[1] + f * (p[1] - l[1])];
+    this.drag.last = p;
+    const m = this.drag.moved;
     const ghost = g.apply(this.state, [this.drag.from[0], this.drag.from[1], 0, 0]);
     const d = Geometry.direction(ghost.rotation);
+    const n = [-d[1], d[0]]; // which way a larger rotation moves a point of the arm
     if (!this.drag.mode) {
-      if (Math.hypot(m[0], m[1]) < 3 * g.mpp) return; // not yet a drag
-      const along = Math.abs(m[0] * d[0] + m[1] * d[1]);
-      const across = Math.abs(m[0] * -d[1] + m[1] * d[0]);
+      const raw = [p[0] - this.drag.start[0], p[1] - this.drag.start[1]];
+      // Not yet a drag: under 3 frame pixels of the whole view (fewer when zoomed).
+      if (Math.hypot(raw[0], raw[1]) < (3 * g.mpp * this.view.size) / g.size) return;
+      const along = Math.abs(raw[0] * d[0] + raw[1] * d[1]);
+      const across = Math.abs(raw[0] * n[0] + raw[1] * n[1]);
       this.drag.mode = along >= across ? "extension" : "rotation";
       this.canvas.classList.add(`drag-${this.drag.mode}`);
     }
@@ -296,13 +417,14 @@ export class ArmOverlay {
     if (this.drag.mode === "extension") {
       next[EXT] = this.drag.from[EXT] + EXTENSION_DRAG_GAIN * (m[0] * d[0] + m[1] * d[1]);
     } else {
+      // Sideways travel over a radius of at least the palm's: the ghost's palm follows the
+      // pointer where the drag starts at or beyond it, and a drag near the base is no coarser
+      // (an angle round the base would be: a pixel there is many degrees).
       const b = g.g.arm_base;
-      const a0 = Math.atan2(s[1] - b[1], s[0] - b[0]);
-      const a1 = Math.atan2(p[1] - b[1], p[0] - b[0]);
-      let da = a1 - a0;
-      if (da > Math.PI) da -= 2 * Math.PI;
-      if (da < -Math.PI) da += 2 * Math.PI;
-      next[ROT] = this.drag.from[ROT] + da;
+      const s = this.drag.start;
+      const palm = g.arm(ghost).palmCentre;
+      const radius = Math.max(Math.hypot(s[0] - b[0], s[1] - b[1]), Math.hypot(palm[0] - b[0], palm[1] - b[1]));
+      next[ROT] = this.drag.from[ROT] + (m[0] * n[0] + m[1] * n[1]) / radius;
     }
     this.setCorrection(next, "drag");
   }
@@ -312,5 +434,7 @@ export class ArmOverlay {
     if (this.canvas.hasPointerCapture(e.pointerId)) this.canvas.releasePointerCapture(e.pointerId);
     this.canvas.classList.remove("drag-rotation", "drag-extension");
     this.drag = null;
+    this.dragView = null;
+    this.draw();
   }
 }

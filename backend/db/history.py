@@ -1,0 +1,93 @@
+"""A person's own record: the roll-outs they submitted, what they were paid, and how far they
+are through the tutorial. Reads only; every figure is derived from the assignments, the cost
+ledger (the source of truth for money) and the known-answer responses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+
+from sqlalchemy import Connection, func, select
+from sqlalchemy.orm import Session
+
+from backend.db.models import Assignment, CostEntry, Run
+from backend.db.session import connection_of, run_sql
+from backend.db.unsure import UnsureFrame, unsure_counts
+
+
+@dataclass(frozen=True)
+class SubmittedRollout:
+    assignment_id: str
+    run_id: int
+    run_name: str
+    rollout_id: int
+    tier: str
+    submitted_at: datetime
+    labels: int  # stored and charged
+    unsure: int  # frames marked "I can't tell": neither stored nor charged
+    cost: float
+
+
+@dataclass(frozen=True)
+class Record:
+    submissions: list[SubmittedRollout]  # newest first, at most `limit`
+    rollouts: int  # all submitted, not only those listed
+    labels: int
+    unsure: int
+    earned: float  # the ledger's charges for this person's work
+
+
+def record_of(session: Session, person_id: int, limit: int = 100) -> Record:
+    rows = session.execute(
+        select(
+            Assignment.id,
+            Assignment.run_id,
+            Run.name,
+            Assignment.rollout_id,
+            Assignment.tier,
+            Assignment.submitted_at,
+            Assignment.labels_count,
+            Assignment.cost,
+        )
+        .join(Run, Run.id == Assignment.run_id)
+        .where(Assignment.person_id == person_id, Assignment.status == "submitted")
+        .order_by(Assignment.submitted_at.desc(), Assignment.id)
+        .limit(limit)
+    ).all()
+    unsure = unsure_counts(session, [r[0] for r in rows])
+    submissions = [
+        SubmittedRollout(a, run, name, rollout, tier, at, n or 0, unsure.get(a, 0), cost or 0.0)
+        for a, run, name, rollout, tier, at, n, cost in rows
+    ]
+    count, labels = session.execute(
+        select(func.count(), func.coalesce(func.sum(Assignment.labels_count), 0)).where(
+            Assignment.person_id == person_id, Assignment.status == "submitted"
+        )
+    ).one()
+    unsure_total = session.scalar(
+        select(func.count()).select_from(UnsureFrame).where(UnsureFrame.person_id == person_id)
+    )
+    earned = session.scalar(
+        select(func.coalesce(func.sum(CostEntry.amount), 0.0)).where(
+            CostEntry.person_id == person_id
+        )
+    )
+    return Record(submissions, int(count), int(labels), int(unsure_total or 0), float(earned))
+
+
+def tutorial_progress(session: Session | Connection, person_id: int) -> tuple[int, int]:
+    """(practice frames this person has answered in the tutorial, practice frames there are).
+    Takes a Connection too (the async handing-out of work reads it in a read transaction)."""
+    row = run_sql(
+        connection_of(session),
+        "SELECT (SELECT COUNT(DISTINCT known_answer_id) FROM known_answer_responses"
+        "  WHERE person_id = ? AND context = 'tutorial'),"
+        " (SELECT COUNT(*) FROM known_answers WHERE purpose = 'practice')",
+        (person_id,),
+    ).fetchone()
+    return int(row[0] or 0), int(row[1] or 0)
+
+
+def tutorial_finished(session: Session, person_id: int) -> bool:
+    answered, total = tutorial_progress(session, person_id)
+    return total > 0 and answered >= total

@@ -1,0 +1,63 @@
+"""Frames a person could not judge ("I can't tell"): recorded per assignment, never labels.
+
+A submission may flag a frame `unsure` (API: `LabelIn.unsure`). The frame is still one of the
+assignment's frames (every frame is in the body exactly once, with a valid control), but its
+control is not stored as a label: so it is in no dataset and no training set, and it is not
+charged (the submission's ledger entry counts and prices only the labels stored). A row here
+says who could not tell on which frame of which assignment: for the person's own history, and
+for whoever wants to know which frames are hard to judge. Rows are written once, with the
+submission, in its transaction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Sequence
+from datetime import datetime
+
+from sqlalchemy import Connection, ForeignKey, Index, func, select
+from sqlalchemy.orm import Mapped, Session, mapped_column
+
+from backend.db.base import Base, utcnow
+from backend.db.session import connection_of, db_time, run_sql
+
+
+class UnsureFrame(Base):
+    __tablename__ = "unsure_frames"
+    __table_args__ = (Index("ix_unsure_frames_person_id", "person_id"),)
+
+    assignment_id: Mapped[str] = mapped_column(ForeignKey("assignments.id"), primary_key=True)
+    frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), primary_key=True)
+    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+def record_unsure(
+    session: Session | Connection,
+    assignment_id: str,
+    person_id: int,
+    frame_ids: Collection[int],
+    now: datetime,
+) -> None:
+    """One row per frame the person could not tell (in the submission's transaction)."""
+    if not frame_ids:
+        return
+    connection = connection_of(session)
+    stamp = db_time(connection, now)
+    run_sql(
+        connection,
+        "INSERT INTO unsure_frames (assignment_id, frame_id, person_id, created_at)"
+        " VALUES (?, ?, ?, ?)",
+        [(assignment_id, int(f), person_id, stamp) for f in sorted(frame_ids)],
+    )
+
+
+def unsure_counts(session: Session, assignment_ids: Sequence[str]) -> dict[str, int]:
+    """assignment id -> frames marked "I can't tell" in its submission (absent: none)."""
+    if not assignment_ids:
+        return {}
+    rows = session.execute(
+        select(UnsureFrame.assignment_id, func.count())
+        .where(UnsureFrame.assignment_id.in_(list(assignment_ids)))
+        .group_by(UnsureFrame.assignment_id)
+    )
+    return {a: int(n) for a, n in rows}
