@@ -147,7 +147,8 @@ def main() -> None:
                 mb = statistics.median(r["bytes"] for r in results) / 1e6
                 peak = statistics.median(r["peak_mb"] for r in results)
                 rate = f"{labels / seconds:9,.0f}" if mode != "baseline" else f"{'-':>9}"
-                print(f"{labels:>7} {mode:<12} {seconds:8.2f} {rate} {mb:8.1f} {peak:8.0f}")
+                row = f"{labels:>7} {mode:<12} {seconds:8.2f} {rate} {mb:8.1f} {peak:8.0f}"
+                print(row, flush=True)
 
 
 if __name__ == "__main__":
