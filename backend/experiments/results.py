@@ -110,7 +110,8 @@ def cost_to_reach(
         e_costs, e_scores = _mean_curve(expert["_per_seed"], theirs)
         c, s = _mean_curve(entry["_per_seed"], mine)
         replicates.append(first_cost_reaching(c, s, float(e_scores[-1])) / float(e_costs[-1]))
-    lo, hi = np.quantile(np.asarray(replicates), [0.025, 0.975])
+    # No interpolation: a quantile among "not reached" (inf) replicates is inf, not nan.
+    lo, hi = np.quantile(np.asarray(replicates), [0.025, 0.975], method="inverted_cdf")
     reference = expert["cost_mean"]
 
     def finite(x: float) -> float | None:  # JSON has no infinity: null means "not reached"
