@@ -7,6 +7,7 @@ Figure per call, no pyplot state) is safe to use from the server's request threa
 from __future__ import annotations
 
 import io
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
@@ -58,10 +59,17 @@ def _svg(fig: Figure) -> bytes:
     return buffer.getvalue()
 
 
-def _legend_outside(ax) -> None:
-    """The legend beside the plot, where it can cover no point or line."""
+def _legend_outside(ax, title: str = "") -> None:
+    """The legend beside the plot, where it can cover no point or line; a title, wrapped."""
     ax.legend(
-        loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0, fontsize=8, frameon=False
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0,
+        fontsize=8,
+        frameon=False,
+        title=textwrap.fill(plain(title), 44) if title else None,
+        title_fontsize=7,
+        alignment="left",
     )
 
 
@@ -85,6 +93,7 @@ class ReferenceCurve:
     """An offline condition's curve from a results.json of `ladder experiment paper`."""
 
     name: str
+    seeds: int
     costs: tuple[float, ...]
     scores: tuple[float, ...]
     lows: tuple[float, ...]
@@ -119,7 +128,7 @@ def score_vs_cost_svg(
             linestyle="--",
             linewidth=1.2,
             zorder=1,
-            label=plain(f"offline {curve.name} (simulation)"),
+            label=plain(f"offline {curve.name} (simulation, {curve.seeds} seeds)"),
         )
     xs = [p.cumulative_cost for p in points]
     ys = [p.score for p in points]
@@ -142,20 +151,11 @@ def score_vs_cost_svg(
         # Offline costs span 0.01 to hundreds: a live run's first rounds stay visible.
         ax.set_xscale("symlog", linthresh=0.1)
         ax.set_xlabel("cumulative cost (paper units, symlog)")
-        if reference_note:
-            ax.text(
-                0.0,
-                -0.28,
-                plain(reference_note),
-                transform=ax.transAxes,
-                fontsize=7,
-                color="#5b6475",
-            )
     else:
         ax.set_xlabel("cumulative cost (paper units)")
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
-    _legend_outside(ax)
+    _legend_outside(ax, title=reference_note)
     return _svg(fig)
 
 

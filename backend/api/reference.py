@@ -24,7 +24,7 @@ from backend.experiments.conditions import EXPERT_ONLY
 log = logging.getLogger("ladder.api")
 
 STAND_IN = {"crowd": "sim_crowd", "expert": "sim_expert"}  # a human tier's simulated stand-in
-MOST_CURVES = 3
+MOST_CURVES = 2  # the run's own hierarchy's best match, and expert_only
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,7 @@ def _curve(condition: dict[str, Any]) -> ReferenceCurve:
         raise ValueError(f"condition {condition.get('name')!r} has no curve")
     return ReferenceCurve(
         name=str(condition["name"]),
+        seeds=len(condition.get("seeds", [])),
         costs=tuple(float(p["cost"]) for p in points),
         scores=tuple(float(p["score_mean"]) for p in points),
         lows=tuple(float(p["score_ci95"][0]) for p in points),
@@ -101,10 +102,8 @@ def curves_for(
     names = [c["name"] for c in same[: MOST_CURVES - 1]]
     if EXPERT_ONLY in reference.curves and EXPERT_ONLY not in names:
         names.append(EXPERT_ONLY)
-    seeds = {c["name"]: len(c.get("seeds", [])) for c in reference.conditions}
     note = (
-        f"dashed: offline SIMULATION results (simulated supervisors), preset {reference.preset}, "
-        + ", ".join(f"{n} {seeds.get(n, 0)} seeds" for n in names)
-        + "; bands 95% CI"
+        f"dashed: offline SIMULATION results (simulated supervisors), preset "
+        f"{reference.preset}; bands: 95% CI"
     )
     return [reference.curves[n] for n in names], note

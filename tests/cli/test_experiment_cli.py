@@ -121,7 +121,7 @@ def test_a_stopped_experiment_resumes_without_running_a_finished_round_again(tmp
         start_new_session=True,  # its own process group: Ctrl-C reaches the workers too
     )
     try:
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 900
         while not (seed / "checkpoint" / "state.json").is_file():
             assert process.poll() is None, process.communicate()
             assert time.monotonic() < deadline

@@ -73,10 +73,10 @@ def test_a_live_run_is_drawn_beside_the_offline_curves_of_its_hierarchy(tmp_path
     with client_with(tmp_path, path) as client:
         svg = plot(client, [{"tier": "analytical", "demos": 10}, {"tier": "expert", "demos": 6}])
     # People's expert tier is matched to its simulated stand-in's offline condition.
-    assert "offline hierarchy_analytical_expert (simulation)" in svg
-    assert "offline expert_only (simulation)" in svg  # the paper's reference, always
+    assert "offline hierarchy_analytical_expert (simulation, 3 seeds)" in svg
+    assert "offline expert_only (simulation, 3 seeds)" in svg  # the paper's reference, always
     assert "crowd_only" not in svg
-    assert "offline SIMULATION results (simulated supervisors), preset quick" in svg
+    assert "offline SIMULATION results" in svg and "preset quick" in svg
     assert "No policy evaluated yet" not in svg  # the offline curves are there to see
 
 
@@ -97,4 +97,4 @@ def test_an_unreadable_or_changed_results_file_never_fails_the_plot(tmp_path):
         os.utime(path, ns=(1, 10**18))
         admin = token(client, "ad")
         r = client.get("/api/v1/admin/runs/1/score-vs-cost.svg", headers=admin)
-        assert "offline crowd_only (simulation)" in r.text
+        assert "offline crowd_only (simulation, 3 seeds)" in r.text
