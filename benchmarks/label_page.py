@@ -155,7 +155,7 @@ def wrong_stretches(n: int, stops: int, rng: np.random.Generator) -> list[tuple[
         return out
     slot = n // stops
     for k in range(stops):
-        length = int(rng.integers(4, 16))
+        length = int(rng.integers(4, max(5, min(16, slot - 1))))  # within its slot
         first = k * slot + int(rng.integers(1, max(2, slot - length)))
         end = first + length
         if end > n - 6:  # too near the end to stop for: it runs to the end
