@@ -548,7 +548,9 @@ def _timeline(run: Any, scores: list, state: dict, first: Any, last: Any) -> lis
     if last is not None and last != first:
         events.append({"at": last, "what": "latest label charged"})
     events.sort(key=lambda e: e["at"])
-    events.append({"at": run.updated_at, "what": f"now {run.status.replace('_', ' ')}"})
+    # The run row's last change may predate the latest charge (charges do not touch it).
+    latest = max(run.updated_at, events[-1]["at"])
+    events.append({"at": latest, "what": f"now {run.status.replace('_', ' ')}"})
     return events
 
 
