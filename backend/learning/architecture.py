@@ -76,6 +76,10 @@ class KeypointArchitecture:
     pool: int = 2  # the binarised frame is average-pooled by this factor first
     use_state: bool = True
     small_head: bool = True  # the last layer starts near zero: a new policy holds still
+    # Independently initialised copies trained side by side; the policy acts by their median
+    # (experiments/architecture: a median of 3 scored 1.45 against one network's 1.25 on
+    # validation, at 1.6-2.3x the training time; not the default).
+    members: int = 1
 
     network: ClassVar[Network] = Network.KEYPOINT
 
@@ -83,6 +87,8 @@ class KeypointArchitecture:
         _check_positive_ints(self)
         if self.pool > 8:
             raise ValueError(f"architecture pool must be at most 8, got {self.pool}")
+        if self.members > 16:
+            raise ValueError(f"architecture members must be at most 16, got {self.members}")
 
 
 Architecture = PaperArchitecture | KeypointArchitecture
@@ -105,6 +111,14 @@ def architecture_from_dict(data: dict[str, Any]) -> Architecture:
     if unknown:
         raise ValueError(f"unknown {name} architecture settings: {', '.join(sorted(unknown))}")
     return cls(**data)
+
+
+def saved_architecture(data: dict[str, Any]) -> Architecture:
+    """A policy file's architecture: as architecture_from_dict, but a keypoint network saved
+    before ensembles (no "members") is the one network it was."""
+    if data.get("network") == Network.KEYPOINT.value:
+        data = {"members": 1, **data}
+    return architecture_from_dict(data)
 
 
 def architecture_to_dict(architecture: Architecture) -> dict[str, Any]:

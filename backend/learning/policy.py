@@ -37,6 +37,7 @@ from backend.learning.architecture import (
     PaperArchitecture,
     architecture_from_dict,
     architecture_to_dict,
+    saved_architecture,
 )
 from backend.sim.limits import STEP_BOUNDS, denormalise_action
 from backend.supervisors.base import Observation
@@ -176,7 +177,7 @@ class Policy(nn.Module):
                 f"which differ from limits.STEP_BOUNDS {STEP_BOUNDS.tolist()}"
             )
         try:
-            policy = build_policy(architecture_from_dict(payload["architecture"]))
+            policy = build_policy(saved_architecture(payload["architecture"]))
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
         policy.load_state_dict(payload["state_dict"])
@@ -239,31 +240,45 @@ def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tens
 
 
 class KeypointPolicy(Policy):
-    """Conv trunk -> spatial-softmax keypoints (+ the arm's state) -> MLP -> tanh."""
+    """Conv trunk -> spatial-softmax keypoints (+ the arm's state) -> MLP -> tanh.
+
+    With `members` M > 1 it holds M such networks as one (grouped convolutions, a grouped head),
+    each initialised independently and trained on the same batches; it acts by the median of
+    their controls (forward_members gives each one's, for training).
+    """
 
     def __init__(self, architecture: KeypointArchitecture | None = None) -> None:
         super().__init__()
         self.architecture = architecture or KeypointArchitecture()
         a = self.architecture
-        c = a.channels
+        m, c, half = a.members, a.channels, a.channels // 2 or 1
         self.trunk = nn.Sequential(
-            nn.Conv2d(3, c // 2 or 1, 5, stride=2, padding=2),
+            nn.Conv2d(3, m * half, 5, stride=2, padding=2),  # each output channel its own
             nn.ReLU(),
-            nn.Conv2d(c // 2 or 1, c, 3, stride=2, padding=1),
+            nn.Conv2d(m * half, m * c, 3, stride=2, padding=1, groups=m),
             nn.ReLU(),
-            nn.Conv2d(c, c, 3, padding=1),
+            nn.Conv2d(m * c, m * c, 3, padding=1, groups=m),
             nn.ReLU(),
-            nn.Conv2d(c, a.keypoints, 1),
+            nn.Conv2d(m * c, m * a.keypoints, 1, groups=m),
         )
-        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.log_temperature = nn.Parameter(torch.zeros(() if m == 1 else (m, 1)))
         inputs = 2 * a.keypoints + (preprocess.STATE_FEATURES if a.use_state else 0)
-        self.head = nn.Sequential(
-            nn.Linear(inputs, a.hidden),
-            nn.ReLU(),
-            nn.Linear(a.hidden, a.hidden),
-            nn.ReLU(),
-            nn.Linear(a.hidden, N_CONTROLS),
-        )
+        if m == 1:
+            self.head = nn.Sequential(
+                nn.Linear(inputs, a.hidden),
+                nn.ReLU(),
+                nn.Linear(a.hidden, a.hidden),
+                nn.ReLU(),
+                nn.Linear(a.hidden, N_CONTROLS),
+            )
+        else:  # M heads at once: 1x1 grouped convolutions over (N, M * features, 1)
+            self.head = nn.Sequential(
+                nn.Conv1d(m * inputs, m * a.hidden, 1, groups=m),
+                nn.ReLU(),
+                nn.Conv1d(m * a.hidden, m * a.hidden, 1, groups=m),
+                nn.ReLU(),
+                nn.Conv1d(m * a.hidden, m * N_CONTROLS, 1, groups=m),
+            )
         if a.small_head:
             # A new policy holds still (tanh(0) = 0): the gripper, which people leave at the
             # policy's own control, stays as it starts instead of drifting with random weights.
@@ -282,12 +297,26 @@ class KeypointPolicy(Policy):
 
     def forward_pooled(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
         """forward() on the already average-pooled input (N, 3, 250 // pool, 250 // pool)."""
-        points = spatial_softmax(self.trunk(x), self.log_temperature.exp())
+        out = self.forward_members(x, state)
+        return out[:, 0] if out.shape[1] == 1 else out.median(dim=1).values
+
+    def forward_members(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Each member's normalised control (N, M, 4) for the average-pooled input."""
+        a = self.architecture
+        m, n = a.members, x.shape[0]
+        temperature = self.log_temperature.exp()
+        if m > 1:
+            temperature = temperature.repeat_interleave(a.keypoints, dim=0)  # (M * K, 1)
+        points = spatial_softmax(self.trunk(x), temperature)  # (N, 2 * M * K): xs, then ys
+        points = points.view(n, 2, m, a.keypoints).transpose(1, 2).reshape(n, m, -1)
         if self.uses_state:
             if state is None:
                 raise ValueError("this keypoint network reads the robot's state: pass state")
-            points = torch.cat([points, state.to(points.dtype)], dim=1)
-        return torch.tanh(self.head(points))
+            state = state.to(points.dtype)[:, None, :].expand(n, m, state.shape[-1])
+            points = torch.cat([points, state], dim=2)
+        if m == 1:
+            return torch.tanh(self.head(points))
+        return torch.tanh(self.head(points.reshape(n, -1, 1)).view(n, m, N_CONTROLS))
 
     def pooled_input(self, counts: np.ndarray) -> torch.Tensor:
         """preprocess.pool_binary counts (N, 3, s, s) uint8 -> forward_pooled's float input."""

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from backend.learning.policy import DEFAULT_NETWORK, Network, build_policy
+from backend.learning.policy import DEFAULT_NETWORK, KeypointArchitecture, Network, build_policy
 from backend.learning.training import DEFAULT_LR, LOSSES, OPTIMIZERS, TrainingConfig
 from backend.sim.scenes import TEST_P_IN_CORRIDOR, TEST_SET, TRAINING_CLUTTER
 from backend.sim.seeds import MAX_SEED
@@ -176,6 +176,13 @@ class RunSpec(BaseModel):
 
     # -- the policy and its training ---------------------------------------------------------------
     network: Network = Field(default=DEFAULT_NETWORK, description="the policy's network")
+    members: int | None = Field(
+        default=None,
+        ge=1,
+        le=16,
+        description="the keypoint network's independently initialised copies, acting by their "
+        f"median (default: {KeypointArchitecture.members}); the paper's network has one",
+    )
     epochs: float = Field(
         default=_TRAINING.epochs,
         gt=0,
@@ -319,6 +326,16 @@ class RunSpec(BaseModel):
             )
         return clutter
 
+    @field_validator("members")
+    @classmethod
+    def _members_of_the_keypoint_network(
+        cls, members: int | None, info: ValidationInfo
+    ) -> int | None:
+        network = info.data.get("network")
+        if members not in (None, 1) and network is not None and network != Network.KEYPOINT:
+            raise ValueError(f"members > 1 needs the keypoint network, not {network.value!r}")
+        return members
+
     @field_validator("max_iterations")
     @classmethod
     def _iteration_bounds(cls, most: int, info: ValidationInfo) -> int:
@@ -378,7 +395,9 @@ class RunSpec(BaseModel):
         """The run's untrained policy (version 0): its network, initialised from the run's seed
         without disturbing the caller's torch generator."""
 
-        return seeded_policy(self.network, self.seed)
+        keypoint = self.network == Network.KEYPOINT and self.members is not None
+        settings = {"members": self.members} if keypoint else {}
+        return seeded_policy(self.network, self.seed, **settings)
 
     def supervisor(self, tier: str, seed: int | None = None) -> Supervisor:
         """A fresh supervisor of a programmatic tier with this run's settings for it, reseeded
@@ -397,11 +416,11 @@ class RunSpec(BaseModel):
         )
 
 
-def seeded_policy(network: Any, seed: int) -> Policy:
-    """build_policy(network) (a preset or an architecture) initialised from `seed`, leaving the
-    caller's torch generator as it was."""
+def seeded_policy(network: Any, seed: int, **settings: Any) -> Policy:
+    """build_policy(network, **settings) (a preset or an architecture) initialised from `seed`,
+    leaving the caller's torch generator as it was."""
     import torch
 
     with torch.random.fork_rng(devices=[]):  # CPU generator only: the networks start on the CPU
         torch.manual_seed(seed)
-        return build_policy(network)
+        return build_policy(network, **settings)

@@ -165,11 +165,17 @@ class LossWeights:
         self.absolute = config.loss == "l1"
 
     def loss(self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
-        """The batch's weighted loss (differentiable: the portable path backpropagates it)."""
+        """The batch's weighted loss (differentiable: the portable path backpropagates it).
+
+        outputs (N, 4), or (N, M, 4) for an ensemble's members: then the mean of the members'
+        losses, so each member learns from its own error alone.
+        """
         w = self.frame[idx].to(outputs.device)
-        diff = outputs - labels
+        diff = outputs - (labels[:, None] if outputs.ndim == 3 else labels)
         error = diff.abs() if self.absolute else diff * diff
-        per_frame = (error * self.component.to(outputs.device)).sum(1)
+        per_frame = (error * self.component.to(outputs.device)).sum(-1)
+        if per_frame.ndim == 2:
+            per_frame = per_frame.mean(1)
         return (per_frame * w).sum() / w.sum().clamp_min(1e-12)
 
     def grad(self, outputs: torch.Tensor, labels: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
@@ -255,7 +261,7 @@ def _train_portable(
         idx = sampler.next()
         s = states[idx].to(dev) if states is not None else None
         if pooled:
-            out = policy.forward_pooled(policy.pooled_input(frames[idx]), s)
+            out = policy.forward_members(policy.pooled_input(frames[idx]), s)
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
         loss = weights.loss(out, labels[idx].to(dev), idx)

@@ -44,7 +44,7 @@ DATA_SEED = 1000  # the demonstrations' scenes: training shapes, seed 1000, 1001
 TIER = "sim_expert"
 
 # One change from the base at a time (the paper's grid search varied one axis at a time too).
-BASE_NET: dict[str, Any] = {"network": "keypoint", "channels": 32}  # the first pass's base
+BASE_NET: dict[str, Any] = {"network": "keypoint", "channels": 32, "members": 1}  # first base
 BASE_TRAIN: dict[str, Any] = {"hold_weight": 1.0}
 CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "keypoint": ({}, {}),
@@ -72,6 +72,16 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "keypoint, 16 channels, l1 loss": ({"channels": 16}, {"loss": "l1"}),
     "keypoint, 16 channels, hold weight 0.3, pool 4": (
         {"channels": 16, "pool": 4},
+        {"hold_weight": 0.3},
+    ),
+    # Fourth pass: the winner's seed-to-seed spread is wide (0.75-1.60 on validation), so the
+    # median of 3 independently initialised copies, and full resolution.
+    "keypoint, 16 channels, hold weight 0.3, median of 3": (
+        {"channels": 16, "members": 3},
+        {"hold_weight": 0.3},
+    ),
+    "keypoint, 16 channels, hold weight 0.3, pool 1": (
+        {"channels": 16, "pool": 1},
         {"hold_weight": 0.3},
     ),
     # The paper's net on the portable path: fixed 300 batches (its 37M parameters make epochs
@@ -130,7 +140,7 @@ def cmd_search(args: argparse.Namespace) -> None:
             if (name, seed) in done:
                 continue
             net, training = CANDIDATES[name]
-            net = {**BASE_NET, **net}
+            net = net if net.get("network") == "paper" else {**BASE_NET, **net}
             config = TrainingConfig(**{**BASE_TRAIN, **training, "seed": seed, "progress": False})
             torch.manual_seed(seed)
             policy = build_policy(**net)
@@ -176,7 +186,7 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "scores": [r["score"] for r in mine],
                 "mean": float(np.mean([r["score"] for r in mine])),
                 "ci95": [lo, hi],
-                "train_seconds": float(np.median([r["train_seconds"] for r in mine])),
+                "train_seconds": float(np.nanmedian([r["train_seconds"] for r in mine])),
                 "iterations": mine[0]["iterations"],
             }
         )

@@ -67,7 +67,7 @@ def run_seed(seed: int, rollouts: int, jobs: int) -> dict:
     full = LabelledDataset.load(DEMOS)
     demos = full.subset(full.rollout_ids < 20)
     torch.manual_seed(seed)
-    policy = build_policy("keypoint")
+    policy = build_policy("keypoint", members=1)
     t0 = time.perf_counter()
     train(policy, demos, TrainingConfig(seed=seed, progress=False))
     scores = {"bc": evaluate(PolicyController(policy), VALIDATION_SET, processes=jobs).outcomes}
@@ -95,7 +95,7 @@ def run_seed(seed: int, rollouts: int, jobs: int) -> dict:
             retrained = pickle.loads(payload)
         else:
             torch.manual_seed(seed + 1)
-            retrained = build_policy("keypoint")
+            retrained = build_policy("keypoint", members=1)
         train(retrained, aggregate, TrainingConfig(seed=seed + 1, progress=False))
         scores[name] = evaluate(
             PolicyController(retrained), VALIDATION_SET, processes=jobs

@@ -3,7 +3,8 @@
 Conditions (each a RunSpec run by backend.learning.dagger.run_offline, the same loop the worker
 drives; the network and training settings are RunSpec's defaults unless a condition says):
 
-- `bc_sim_expert_20`: behaviour cloning, 20 sim_expert demonstrations (one round at β = 1).
+- `bc_sim_expert_20`: behaviour cloning, 20 sim_expert demonstrations (one round at β = 1),
+  one keypoint network; `bc_sim_expert_20_median3`: the same with the median of 3.
 - `dagger_sim_expert_20`: DAgger from sim_expert with the same 20 labelled roll-outs: a first
   round of demonstrations, then rounds of the policy's own roll-outs labelled by sim_expert
   (β 0.5: each step of those roll-outs executes the expert's control with probability 0.5, the
@@ -51,17 +52,25 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "bc_sim_expert_20": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
+        "members": 1,
+    },
+    "bc_sim_expert_20_median3": {  # the same, with the median of 3 keypoint networks
+        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        "rollouts_per_round": 20,
+        "members": 3,
     },
     "dagger_sim_expert_20": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 5,
         "beta": 0.5,  # the best of the DAgger-defaults study on the validation set
         "epsilon": 0.0,  # run every round: the comparison is at the same number of labels
+        "members": 1,
     },
     "analytical_only": {
         "tiers": [{"tier": "analytical", "demos": 30}],
         "rollouts_per_round": 10,
         "epsilon": 0.0,
+        "members": 1,
     },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
@@ -74,7 +83,7 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 }
 
 
-_DAGGER_20 = {"tiers": [{"tier": "sim_expert", "demos": 20}], "epsilon": 0.0}
+_DAGGER_20 = {"tiers": [{"tier": "sim_expert", "demos": 20}], "epsilon": 0.0, "members": 1}
 DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
     "5 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 5},
     "10 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 10},

@@ -69,6 +69,8 @@ def test_missing_optional_settings_take_defaults(world):
         {"rollouts_per_round": 0},
         {"name": ""},
         {"options": {"lr": float("nan")}},
+        {"options": {"members": 0}},
+        {"options": {"network": "paper", "members": 3}},  # an ensemble is of keypoint networks
         {"colour": "red"},
     ],
 )

@@ -422,3 +422,39 @@ def test_a_seeded_policy_is_reproducible_and_leaves_the_callers_generator_alone(
     assert torch.equal(torch.random.get_rng_state(), before)
     for name, tensor in a.state_dict().items():
         assert torch.equal(tensor, b.state_dict()[name])
+
+
+def test_an_ensemble_acts_by_the_median_of_its_independent_members(tmp_path) -> None:
+    p = keypoint_policy(seed=4, members=3)
+    frames, states = _frames(4, seed=12), _states(4, seed=12)
+    x = preprocess.pool_binary(preprocess.binarise(frames), p.architecture.pool)
+    s = preprocess.state_features(states)
+    with torch.no_grad():
+        members = p.forward_members(p.pooled_input(x), s)  # (4, 3, 4)
+        acted = p.act_normalised(frames, states)
+    assert members.shape == (4, 3, 4)
+    torch.testing.assert_close(acted, members.median(dim=1).values)
+    # independently initialised: the members disagree
+    assert (members[:, 0] - members[:, 1]).abs().max() > 1e-3
+    # ... and each is a network of its own: changing one member's head moves only its output
+    with torch.no_grad():
+        p.head[-1].bias[4:8] += 0.5  # member 1's controls
+        moved = p.forward_members(p.pooled_input(x), s)
+    torch.testing.assert_close(moved[:, [0, 2]], members[:, [0, 2]])
+    assert (moved[:, 1] - members[:, 1]).abs().min() > 1e-4
+    path = p.save(tmp_path / "ensemble.pt", version=1)
+    back = Policy.load(path)
+    assert back.architecture.members == 3
+    np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
+
+
+def test_a_one_member_file_from_before_ensembles_still_loads(tmp_path) -> None:
+    p = keypoint_policy(seed=5, members=1)
+    path = p.save(tmp_path / "old.pt", version=1)
+    payload = torch.load(path, weights_only=False)
+    del payload["architecture"]["members"]  # as files were written before ensembles
+    torch.save(payload, path)
+    back = Policy.load(path)
+    assert back.architecture.members == 1
+    frames, states = _frames(2, seed=13), _states(2, seed=13)
+    np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))

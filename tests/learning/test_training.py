@@ -500,3 +500,18 @@ def test_papers_network_fast_gradients_equal_autograd() -> None:
     for name, r in ref.items():
         f, r = fast[name].double(), r.double()
         assert float((f * r).sum() / (f.norm() * r.norm())) > 0.999, name
+
+
+def test_each_member_of_an_ensemble_learns_from_its_own_error() -> None:
+    ds = dataset(64, state_term=True)
+    policy = keypoint_policy(members=3)
+    before = mean_loss(policy, ds)
+    cfg = TrainingConfig(iterations=60, batch_size=16, lr=0.01, progress=False)
+    train(policy, ds, cfg)
+    assert mean_loss(policy, ds) < 0.1 * before
+    frames = policy.pooled_input(ds.pooled(policy.architecture.pool)[:32])
+    with torch.no_grad():
+        members = policy.forward_members(frames, preprocess.state_features(ds.states[:32]))
+    labels = torch.from_numpy(ds.controls[:32])
+    for m in range(3):  # not only their median: every member fits the labels
+        assert ((members[:, m] - labels) ** 2).sum(1).mean() < 0.2 * before, m
