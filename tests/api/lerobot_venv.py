@@ -71,7 +71,10 @@ def lerobot_python() -> tuple[Path | None, str]:
         [*pip, "--no-deps", LEROBOT],
     ]
     for step in steps:
-        done = subprocess.run(step, capture_output=True, text=True, timeout=1800)
+        try:  # bounded: a slow package index must not hold the suite for half an hour
+            done = subprocess.run(step, capture_output=True, text=True, timeout=600)
+        except subprocess.TimeoutExpired:
+            return None, f"installing lerobot into {VENV} took over 10 minutes: {step[-1]}"
         if done.returncode != 0:
             tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["?"]
             return None, f"could not install lerobot into {VENV}: {tail[0]}"
