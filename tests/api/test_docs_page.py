@@ -29,4 +29,6 @@ def test_the_labels_body_is_documented_inline(app):
     schema = body["content"]["application/json"]["schema"]
     assert body["required"] and "$ref" not in str(schema)
     label = schema["properties"]["labels"]["items"]
-    assert set(label["properties"]) == {"frame_id", "control"}
+    # API.md's two fields, plus the optional "I can't tell" flag (recorded, not charged)
+    assert set(label["properties"]) == {"frame_id", "control", "unsure"}
+    assert set(label["required"]) == {"frame_id", "control"}
