@@ -24,7 +24,7 @@ def test_sign_in_shows_the_pages_of_each_role_and_sign_out_ends_the_session(page
     page.get_by_label("Password").fill(PASSWORD)
     page.get_by_role("button", name="Sign in").click()
     page.wait_for_url(re.compile(r"/label$"))
-    assert nav_titles(page) == ["Label", "Tutorial"]
+    assert nav_titles(page) == ["Label", "My work", "Tutorial"]
     assert page.locator("#whoami").inner_text() == crowd
 
     session = next(c for c in page.context.cookies() if c["name"] == "ladder_session")
@@ -48,7 +48,7 @@ def test_admins_see_the_dashboard_and_crowd_workers_may_not(page, server, data):
     admin = data.person("admin")
     sign_in(page, server, admin)
     assert page.url.endswith("/admin")
-    assert nav_titles(page) == ["Tutorial", "Dashboard", "API docs"]
+    assert nav_titles(page) == ["Tutorial", "Dashboard", "People", "Review", "API docs"]
     page.goto(server.url("/"))
     screenshot(page, "home-admin")
 
