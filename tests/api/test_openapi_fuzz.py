@@ -40,15 +40,20 @@ def api_schema(app, seeded):
 
 
 schema = schemathesis.from_pytest_fixture("api_schema")
-
-
-@schema.parametrize()
-@settings(
+# Applied outside schemathesis's parametrize as well as inside: its per-operation subtests take
+# their health checks from the outer settings (the labels body, with its optional `unsure`,
+# failed filter_too_much with the inner ones alone).
+SETTINGS = settings(
     max_examples=MAX_EXAMPLES,
     deadline=None,
     suppress_health_check=list(HealthCheck),
     derandomize=True,
 )
+
+
+@SETTINGS
+@schema.parametrize()
+@SETTINGS
 def test_no_generated_request_gets_a_server_error(case, seeded):
     response = case.call_asgi(headers=seeded)
     case.validate_response(response, checks=(not_a_server_error,))
