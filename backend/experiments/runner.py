@@ -21,6 +21,7 @@ of a half-finished seed needs DIR visible to the cluster's nodes).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -50,16 +51,13 @@ def machine() -> dict[str, Any]:
     import torch
 
     model, flags = platform.processor() or platform.machine(), []
-    try:
-        with open("/proc/cpuinfo") as info:
-            for line in info:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name" and model in ("", platform.machine()):
-                    model = value.strip()
-                elif key.strip() in ("flags", "Features") and not flags:
-                    flags = value.split()
-    except OSError:  # not Linux: the model from platform, no flags
-        pass
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as info:  # not Linux: no flags
+        for line in info:
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and model in ("", platform.machine()):
+                model = value.strip()
+            elif key.strip() in ("flags", "Features") and not flags:
+                flags = value.split()
     return {
         "host": socket.gethostname(),
         "cpu": model,
