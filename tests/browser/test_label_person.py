@@ -55,7 +55,9 @@ def test_the_instructions_open_from_the_keyboard_with_their_pictures(page, serve
 def test_the_countdown_shows_the_reservation_by_the_servers_clock(page, server, data):
     crowd = data.person("crowd")
     data.rollout(data.run(), 3, "crowd", seed=62)
-    open_label_page(page, server, crowd)
+    # The page renews the lease as it opens: read the countdown after that answer restarts it.
+    with page.expect_response(lambda r: r.url.endswith("/renew")):
+        open_label_page(page, server, crowd)
     countdown = page.locator("#countdown")
     for _ in range(100):
         if countdown.inner_text():
