@@ -49,12 +49,13 @@ class Demo:
     outcome: int
 
 
-def _one_demo(job: tuple[str, SceneConfig, int]) -> Demo:
-    tier, config, seed = job
+def _one_demo(job: tuple[str, SceneConfig, int, float]) -> Demo:
+    tier, config, seed, noise = job
     supervisor = make_supervisor(tier)
-    r = rollout(supervisor, config, seed=seed, supervisor=supervisor)
+    r = rollout(supervisor, config, seed=seed, supervisor=supervisor, action_noise=noise)
     packed = preprocess.pack_frames(preprocess.binarise(r.frames))
-    return Demo(packed, r.states, r.executed_controls, r.outcome)
+    # The label is what the tier asked for; under action noise the robot executed something else.
+    return Demo(packed, r.states, r.policy_controls, r.outcome)
 
 
 def collect_demos(
@@ -64,10 +65,11 @@ def collect_demos(
     seed: int = 0,
     processes: int = 2,
     progress: bool = True,
+    noise: float = 0.0,
 ) -> tuple[LabelledDataset, list[int]]:
     """`tier` demonstrates from each configuration (episode seed `seed + i`); the labelled
-    frames (roll-out id i) and each demonstration's outcome."""
-    jobs = [(tier, config, seed + i) for i, config in enumerate(configs)]
+    frames (roll-out id i) and each demonstration's outcome. `noise`: rollout's action_noise."""
+    jobs = [(tier, config, seed + i, noise) for i, config in enumerate(configs)]
     bar = tqdm(total=len(jobs), desc=f"{tier} demos", file=sys.stderr, disable=not progress)
     if processes <= 1:
         demos = []

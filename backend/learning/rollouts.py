@@ -39,6 +39,10 @@ from backend.sim.world import World
 from backend.supervisors.base import Observation, as_label
 from backend.supervisors.evaluate import make_env
 
+# Perturbed by `action_noise`: rotation, extension and the turntable; a dropped grasp is not a
+# small error a learner makes.
+NOISY_JOINTS = np.array([1.0, 1.0, 0.0, 1.0])
+
 
 @runtime_checkable
 class Controller(Protocol):
@@ -105,6 +109,7 @@ def rollout(
     keep_worlds: bool = False,
     steps: int = T,
     env: gymnasium.Env | None = None,
+    action_noise: float = 0.0,
 ) -> Rollout:
     """Run `controller` for `steps` steps from `config` in the gym env (a new one unless given).
 
@@ -114,7 +119,14 @@ def rollout(
     the frame; the simulated tiers read the world and copy it before planning on it).
     The env is reset with `seed`, and so are controllers and supervisors with a `reset(seed=)`
     (the simulated tiers), so an episode is a function of its configuration and seed.
+
+    `action_noise` > 0 perturbs what is executed (not what is recorded as the controllers'
+    controls) by Gaussian noise of that standard deviation in the env's [-1, 1] action units, on
+    every joint but the gripper: demonstrations so perturbed (DART, Laskey et al. 2017) show the
+    supervisor recovering from the small errors a learner will make, at the same labels' cost.
     """
+    if not 0.0 <= action_noise <= 2.0:
+        raise ValueError(f"action_noise must be in [0, 2], got {action_noise}")
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta must be in [0, 1], got {beta}")
     if beta > 0.0 and supervisor is None:
@@ -131,6 +143,7 @@ def rollout(
             reset_for_episode(supervisor, seed)
         rng = np.random.default_rng(seed)
         mixed = rng.random(steps) < beta if beta > 0.0 else np.zeros(steps, dtype=bool)
+        noise = rng.normal(0.0, action_noise, (steps, 4)) * NOISY_JOINTS if action_noise else None
         frames = np.empty((steps, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
         states = np.empty((steps, 4), dtype=np.float64)
         own = np.empty((steps, 4), dtype=np.float64)
@@ -155,7 +168,8 @@ def rollout(
                 labels[t] = as_label(supervisor, checked_control(control, "supervisor"), own[t])
             # The env's action is the control scaled to [-1, 1] in float32; record what the
             # world was given.
-            action = np.clip(normalise_control(labels[t] if mixed[t] else own[t]), -1, 1)
+            action = normalise_control(labels[t] if mixed[t] else own[t])
+            action = np.clip(action if noise is None else action + noise[t], -1, 1)
             action = action.astype(np.float32)
             executed[t] = denormalise_action(action.astype(np.float64))
             obs, _, _, _, info = env.step(action)

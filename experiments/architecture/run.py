@@ -87,7 +87,26 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     # The paper's net on the portable path: fixed 300 batches (its 37M parameters make epochs
     # unaffordable on 2 AVX2 cores); its fan-in-scaled Adam rate (experiments/learning).
     "paper": ({"network": "paper"}, {"iterations": 300, "lr": 6.25e-5}),
+    # Fifth pass: the winner on demonstrations with perturbed execution (DART; `run.py data
+    # --noise S`): the same 20 scenes and labels' count, the expert recovering from small errors.
+    "keypoint, 16 channels, hold weight 0.3, DART noise 0.2": (
+        {"channels": 16},
+        {"hold_weight": 0.3},
+    ),
+    "keypoint, 16 channels, hold weight 0.3, DART noise 0.4": (
+        {"channels": 16},
+        {"hold_weight": 0.3},
+    ),
 }
+# The demonstrations a candidate trains on, where not the unperturbed ones (`run.py data --noise`).
+CANDIDATE_NOISE = {
+    "keypoint, 16 channels, hold weight 0.3, DART noise 0.2": 0.2,
+    "keypoint, 16 channels, hold weight 0.3, DART noise 0.4": 0.4,
+}
+
+
+def _data_name(noise: float) -> str:
+    return TIER if not noise else f"{TIER}-noise{noise:g}"
 
 
 def _results_path(part: int, parts: int) -> Path:
@@ -119,16 +138,31 @@ def cmd_data(args: argparse.Namespace) -> None:
     DATA.mkdir(exist_ok=True)
     configs = demo_configs(args.demos, DATA_SEED)
     t0 = time.perf_counter()
-    dataset, outcomes = collect_demos(TIER, configs, seed=DATA_SEED, processes=args.jobs)
-    dataset.save(DATA / f"{TIER}.npz")
-    meta = {"demos": args.demos, "outcomes": outcomes, "seconds": time.perf_counter() - t0}
-    (DATA / f"{TIER}.json").write_text(json.dumps(meta) + "\n")
+    dataset, outcomes = collect_demos(
+        TIER, configs, seed=DATA_SEED, processes=args.jobs, noise=args.noise
+    )
+    name = _data_name(args.noise)
+    dataset.save(DATA / f"{name}.npz")
+    meta = {
+        "demos": args.demos,
+        "noise": args.noise,
+        "outcomes": outcomes,
+        "seconds": time.perf_counter() - t0,
+    }
+    (DATA / f"{name}.json").write_text(json.dumps(meta) + "\n")
     print(f"{args.demos} demos, mean outcome {np.mean(outcomes):.2f}, {meta['seconds']:.0f} s")
 
 
 def cmd_search(args: argparse.Namespace) -> None:
-    full = LabelledDataset.load(DATA / f"{TIER}.npz")
-    dataset = full.subset(full.rollout_ids < SEARCH_DEMOS)
+    datasets: dict[float, LabelledDataset] = {}
+
+    def dataset_of(name: str) -> LabelledDataset:
+        noise = CANDIDATE_NOISE.get(name, 0.0)
+        if noise not in datasets:
+            full = LabelledDataset.load(DATA / f"{_data_name(noise)}.npz")
+            datasets[noise] = full.subset(full.rollout_ids < SEARCH_DEMOS)
+        return datasets[noise]
+
     part, parts = (int(x) for x in args.part.split("/"))
     path = _results_path(part, parts)
     results = _load_results(path)
@@ -145,7 +179,7 @@ def cmd_search(args: argparse.Namespace) -> None:
             torch.manual_seed(seed)
             policy = build_policy(**net)
             t0 = time.perf_counter()
-            losses = train(policy, dataset, config)
+            losses = train(policy, dataset_of(name), config)
             seconds = time.perf_counter() - t0
             result = evaluate(PolicyController(policy), VALIDATION_SET, processes=args.jobs)
             run = {
@@ -254,6 +288,7 @@ def main() -> None:
     p = sub.add_parser("data")
     p.add_argument("--demos", type=int, default=40)
     p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--noise", type=float, default=0.0, help="DART: rollout's action_noise")
     p = sub.add_parser("search")
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--first-seed", type=int, default=0, help="start at seed i instead of 0")

@@ -69,3 +69,24 @@ def test_the_analytical_tier_keeps_its_own_gripper_control():
         ClosingPolicy(), TEST_SET[0], seed=1, supervisor=AnalyticalSupervisor(), steps=STEPS
     )
     assert np.all(done.supervisor_controls[:, 2] == STEP_BOUNDS[2])  # it opens the gripper
+
+
+def test_action_noise_perturbs_what_is_executed_not_the_labels():
+    """DART demonstrations: the tier's own controls are the labels; the robot executes them
+    perturbed on every joint but the gripper, and the same seed perturbs the same way."""
+    analytical = AnalyticalSupervisor()
+    clean = rollout(analytical, TEST_SET[3], seed=4, supervisor=analytical, steps=STEPS)
+    noisy = rollout(
+        analytical, TEST_SET[3], seed=4, supervisor=analytical, steps=STEPS, action_noise=0.3
+    )
+    again = rollout(
+        analytical, TEST_SET[3], seed=4, supervisor=analytical, steps=STEPS, action_noise=0.3
+    )
+    np.testing.assert_array_equal(noisy.supervisor_controls, noisy.policy_controls)
+    np.testing.assert_array_equal(noisy.executed_controls, again.executed_controls)
+    moved = np.abs(noisy.executed_controls - noisy.policy_controls) > 1e-6
+    assert moved[:, [0, 1, 3]].any() and not moved[:, 2].any()
+    assert not np.array_equal(noisy.states, clean.states)  # the world went where it was pushed
+    np.testing.assert_allclose(clean.executed_controls, clean.policy_controls, atol=1e-6)
+    with pytest.raises(ValueError, match="action_noise"):
+        rollout(analytical, TEST_SET[3], seed=4, steps=1, action_noise=-0.1)
