@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import io
+import tarfile
 import uuid
 
 import pytest
@@ -146,6 +147,11 @@ def test_the_run_page_shows_its_progress_and_is_paused_budgeted_and_cancelled_by
         )
     jsonl = page.locator("#dataset-jsonl").get_attribute("href")
     assert len(page.request.get(server.url(jsonl)).text().splitlines()) == 24
+    # The LeRobot export is a link of the run's page too: a tar of a LeRobot v3.0 dataset.
+    lerobot = page.request.get(server.url(page.locator("#dataset-lerobot").get_attribute("href")))
+    assert lerobot.ok and lerobot.headers["content-type"] == "application/x-tar"
+    with tarfile.open(fileobj=io.BytesIO(lerobot.body())) as tar:
+        assert any(name.endswith("meta/info.json") for name in tar.getnames())
     timeline, plots = (
         page.locator("#timeline").bounding_box(),
         page.locator(".plots").bounding_box(),
