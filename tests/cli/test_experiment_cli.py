@@ -37,13 +37,24 @@ def _children_cpu() -> float:
 
 
 def paper(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [str(LADDER), "experiment", "paper", "--quiet", *args],
-        capture_output=True,
-        text=True,
+    """`ladder experiment paper ARGS`; past the timeout its whole process group is killed (the
+    roll-out pool's workers with it), then TimeoutExpired is raised."""
+    command = [str(LADDER), "experiment", "paper", "--quiet", *args]
+    process = subprocess.Popen(
+        command,
         cwd=ROOT,
-        timeout=timeout,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
     )
+    try:
+        out, err = process.communicate(timeout=timeout)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.communicate()
+    return subprocess.CompletedProcess(command, process.returncode, out, err)
 
 
 @pytest.mark.slow
