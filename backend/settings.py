@@ -92,6 +92,22 @@ class Settings(BaseSettings):
         "experiments/results/quick/results.json",
     )
 
+    # Crowd marketplaces (backend/db/marketplaces.py, docs/marketplaces.md). The page's public
+    # https address, for the ExternalQuestion and the Prolific study URL (ladder marketplace);
+    # origins besides MTurk's own that turkSubmitTo may name (a local stand-in of MTurk, for
+    # tests and rehearsals: comma-separated, e.g. http://127.0.0.1:9000); the Prolific completion
+    # code of runs that set none of their own; money per cost unit in the payment files.
+    public_url: str | None = Field(default=None, description="e.g. https://ladder.example.org")
+    mturk_submit_origins: str = Field(
+        default="", description="extra turkSubmitTo origins allowed (a local stand-in of MTurk)"
+    )
+    prolific_completion_code: str | None = Field(
+        default=None, pattern=r"^[A-Za-z0-9_-]{1,64}$", description="the default completion code"
+    )
+    marketplace_pay_rate: float = Field(
+        default=1.0, ge=0, le=1e6, allow_inf_nan=False, description="money per cost unit"
+    )
+
     _secret: str | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
@@ -111,6 +127,13 @@ class Settings(BaseSettings):
         if self.database_url:
             return self.database_url
         return f"sqlite:///{self.data_dir / 'ladder.db'}"
+
+    @property
+    def extra_submit_origins(self) -> tuple[str, ...]:
+        """The origins of mturk_submit_origins, lower-case, without a trailing slash."""
+        return tuple(
+            o.strip().rstrip("/").lower() for o in self.mturk_submit_origins.split(",") if o.strip()
+        )
 
     @property
     def metrics_folder(self) -> Path:

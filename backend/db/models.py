@@ -246,6 +246,7 @@ class Label(Base):
     __table_args__ = (
         UniqueConstraint("frame_id", "tier", "assignment_id"),
         Index("ix_labels_run_id_tier", "run_id", "tier"),
+        Index("ix_labels_ledger_entry_id", "ledger_entry_id"),  # a charge's labels
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
