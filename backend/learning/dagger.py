@@ -134,8 +134,10 @@ class RoundRecord:
     round: int
     global_round: int
     demos: int  # demonstrations (labelled roll-outs) this round
-    labels: int  # labels this tier gave this round (one per frame)
-    loss: float  # the policy's mean loss against the tier on this round's states, before training
+    labels: int  # labels of this tier trained on this round (one per frame kept)
+    # The policy's mean loss against the tier on this round's states, before training; None
+    # when the round kept no label to measure it on.
+    loss: float | None
     cost: float  # this round's charge: demos x the tier's cost per demo
     cumulative_cost: float
     policy_version: int  # the version trained this round
@@ -144,13 +146,18 @@ class RoundRecord:
     train_loss: float | None  # the last training iteration's loss
     rollout_outcome: float  # mean outcome of this round's roll-outs (training configurations)
     advance: str | None  # why the run moved up a tier after this round, if it did
+    # Frames whose labels were left out (a reviewer rejected them, or the person could not tell).
+    left_out: int = 0
+    # False: the round kept no label, so the policy was not retrained (and its version not bumped).
+    trained: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> RoundRecord:
-        return cls(**{f.name: data[f.name] for f in fields(cls)})
+        """From to_dict(); a record stored before a field existed takes that field's default."""
+        return cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data})
 
 
 # --- the loop ----------------------------------------------------------------------------------
@@ -279,10 +286,18 @@ class HierarchicalDAgger:
         plan: RoundPlan,
         rollouts: Sequence[Rollout],
         labels_per_rollout: Sequence[np.ndarray],
+        kept: Sequence[np.ndarray] | None = None,
     ) -> RoundRecord:
         """Take a planned round's roll-outs (frames and the policy's own controls are used) and
         the tier's labels for every frame of each, in the plan's order; update the dataset,
-        retrain the policy in place, and account for the round."""
+        retrain the policy in place, and account for the round.
+
+        `kept`: per roll-out, which frames' labels count (a boolean per frame; default all). A
+        frame left out (its label rejected by a reviewer, or the person could not tell) is in
+        neither the ε test nor the dataset; its label's value is ignored. A round that keeps no
+        frame at all is still a round (its demonstrations were paid for), but there is nothing
+        to measure or learn: the policy is not retrained and its version stays (trained False).
+        """
         self._check_current(plan)
         if len(rollouts) != plan.demos or len(labels_per_rollout) != plan.demos:
             raise ValueError(
@@ -294,14 +309,21 @@ class HierarchicalDAgger:
         frames, states, labels, own, rollout_ids, ts = _stack_round(
             plan, rollouts, labels_per_rollout
         )
+        keep = _kept_frames(plan, rollouts, kept)
+        left_out = int((~keep).sum())
+        if left_out:
+            frames, states, labels = frames[keep], states[keep], labels[keep]
+            own, rollout_ids, ts = own[keep], rollout_ids[keep], ts[keep]
+        trained = bool(keep.any())
 
         # The ε test: the current policy against this tier on the states it visited this round.
-        loss = float(mean_loss(self.policy, frames, labels, states))
+        loss = float(mean_loss(self.policy, frames, labels, states)) if trained else None
 
         # Update the dataset. Moving up already restarted it under transfer and transfer_agree.
-        self.dataset.add(frames, labels, states=states, tier=tier, rollout_id=rollout_ids, t=ts)
+        if trained:
+            self.dataset.add(frames, labels, states=states, tier=tier, rollout_id=rollout_ids, t=ts)
         agreed = 0
-        if cfg.strategy == Strategy.transfer_agree and plan.tier_index > 0:
+        if trained and cfg.strategy == Strategy.transfer_agree and plan.tier_index > 0:
             # Where the new tier agrees with the policy (which carries the tiers below), the
             # policy's own control is added as a label too. The dataset knows only real tiers,
             # so these rows carry the new tier's name; they follow the round's own labels.
@@ -321,13 +343,17 @@ class HierarchicalDAgger:
                 )
 
         # Retrain, from the current weights or (warm_start=False) from a fresh initialisation.
-        if not cfg.warm_start:
-            fresh = seeded_policy(
-                self.policy.architecture, derive_seed(cfg.seed, plan.global_round, 1)
+        train_losses: list[float] = []
+        if trained:
+            if not cfg.warm_start:
+                fresh = seeded_policy(
+                    self.policy.architecture, derive_seed(cfg.seed, plan.global_round, 1)
+                )
+                self.policy.load_state_dict(fresh.state_dict())
+            train_losses = train(
+                self.policy, self.dataset, self._training_config(plan.global_round)
             )
-            self.policy.load_state_dict(fresh.state_dict())
-        train_losses = train(self.policy, self.dataset, self._training_config(plan.global_round))
-        p.policy_version += 1
+            p.policy_version += 1
 
         # Charge the demonstrations.
         cost = plan.demos * spec.cost
@@ -337,8 +363,8 @@ class HierarchicalDAgger:
         p.global_round += 1
         p.next_rollout_id += plan.demos
 
-        # Move up a tier?
-        if loss <= cfg.epsilon:
+        # Move up a tier? (A round with no label to measure cannot show convergence.)
+        if loss is not None and loss <= cfg.epsilon:
             advance = CONVERGED
         elif p.demos_used[plan.tier_index] >= spec.demos:
             advance = DEMOS_EXHAUSTED
@@ -362,6 +388,8 @@ class HierarchicalDAgger:
             train_loss=float(train_losses[-1]) if len(train_losses) else None,
             rollout_outcome=float(np.mean([r.outcome for r in rollouts])),
             advance=advance,
+            left_out=left_out,
+            trained=trained,
         )
         self.history.append(record)
         if advance is not None:
@@ -443,6 +471,25 @@ class HierarchicalDAgger:
         loop = cls(RunSpec.model_validate(state["config"]), policy, dataset)
         loop.load_state_dict(state)
         return loop
+
+
+def _kept_frames(
+    plan: RoundPlan, rollouts: Sequence[Rollout], kept: Sequence[np.ndarray] | None
+) -> np.ndarray:
+    """complete_round's `kept` masks checked and stacked (all True when None)."""
+    if kept is None:
+        return np.ones(sum(len(r) for r in rollouts), dtype=bool)
+    if len(kept) != len(rollouts):
+        raise ValueError(f"{len(kept)} kept masks for {len(rollouts)} roll-outs")
+    masks = []
+    for spec, done, mask in zip(plan.rollouts, rollouts, kept, strict=True):
+        mask = np.asarray(mask)
+        if mask.dtype != bool or mask.shape != (len(done),):
+            raise ValueError(
+                f"kept frames of roll-out {spec.rollout_id} must be {len(done)} booleans"
+            )
+        masks.append(mask)
+    return np.concatenate(masks)
 
 
 def _stack_round(

@@ -28,6 +28,7 @@ import torch
 from backend.learning.rollouts import Controller, rollout
 from backend.sim.config import SceneConfig
 from backend.sim.limits import T
+from backend.sim.outcome import Outcome
 from backend.sim.scenes import TEST_SET
 from backend.supervisors.evaluate import make_env
 
@@ -137,7 +138,7 @@ def score_confidence_interval(
     values = np.asarray(outcomes, dtype=np.float64)
     if values.ndim != 1 or values.size == 0:
         raise ValueError("score_confidence_interval needs a non-empty list of outcomes")
-    if not np.all(np.isin(values, (0, 1, 2))):
+    if not np.all(np.isin(values, tuple(Outcome))):
         raise ValueError("outcomes must be 0, 1 or 2")
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")

@@ -23,19 +23,17 @@ from backend.sim.scenes import TEST_P_IN_CORRIDOR, TEST_SET, TRAINING_CLUTTER
 from backend.sim.seeds import MAX_SEED
 from backend.sim.shapes import SHAPE_SETS
 from backend.supervisors.agreement import EPSILON_TILDE
-from backend.supervisors.tiers import COST_PER_DEMO, HUMAN_TIERS, PROGRAMMATIC_TIERS, TIERS
+from backend.supervisors.tiers import (
+    COST_PER_DEMO,
+    HUMAN_TIERS,
+    PROGRAMMATIC_TIERS,
+    TIERS,
+    Tier,
+)
 
 if TYPE_CHECKING:
     from backend.learning.policy import Policy
     from backend.supervisors.base import Supervisor
-
-
-class Tier(StrEnum):
-    analytical = "analytical"
-    sim_crowd = "sim_crowd"
-    sim_expert = "sim_expert"
-    crowd = "crowd"
-    expert = "expert"
 
 
 class Strategy(StrEnum):
@@ -58,7 +56,6 @@ class Loss(StrEnum):
 
 ShapeSet = StrEnum("ShapeSet", {name: name for name in SHAPE_SETS})  # type: ignore[misc]
 # The enums name what the layers below define; they must not drift apart.
-assert [t.value for t in Tier] == list(TIERS)
 assert {o.value for o in Optimizer} == set(OPTIMIZERS)
 assert {x.value for x in Loss} == set(LOSSES)
 

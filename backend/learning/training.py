@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from backend.learning import fastpath, preprocess
@@ -65,6 +66,9 @@ class TrainingConfig:
     rotation_weight: float = 1.0
     hold_weight: float = 0.3  # experiments/architecture: 0.3 ranked above 1 on validation
     loss: str = "l2"  # one of LOSSES
+    # Random shifts of each training frame by up to this many pixels of the network's input
+    # (the keypoint network's pooled frame), edges repeated (DrQ's augmentation): 0 is none.
+    shift: int = 0
     seed: int = 0
     progress: bool = True
     path: str = "fast"  # "fast" or "portable" (see module doc)
@@ -97,6 +101,8 @@ class TrainingConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not _is_int(self.shift) or not 0 <= self.shift <= 16:
+            raise ValueError(f"shift must be an integer in 0-16, got {self.shift!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"unknown loss {self.loss!r}; expected one of {', '.join(LOSSES)}")
         if not _is_int(self.seed):
@@ -149,9 +155,32 @@ class BatchSampler:
         return np.sort(idx)  # sorted rows gather faster from the packed array
 
 
+def random_shift(x: torch.Tensor, pixels: int, generator: torch.Generator) -> torch.Tensor:
+    """Each image of (N, C, H, W) moved by its own random offset of up to `pixels` each way,
+    the edge pixels repeated into the gap."""
+    if pixels == 0:
+        return x
+    n, _, h, w = x.shape
+    padded = F.pad(x, (pixels,) * 4, mode="replicate")
+    offsets = torch.randint(0, 2 * pixels + 1, (n, 2), generator=generator).tolist()
+    return torch.stack([padded[k, :, i : i + h, j : j + w] for k, (i, j) in enumerate(offsets)])
+
+
 def surrogate_loss(outputs: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     """Mean over the batch of the summed squared error over the 4 normalised controls."""
     return ((outputs - labels) ** 2).sum(dim=1).mean()
+
+
+def two_hot_cross_entropy(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of logits (..., B) over B levels evenly spaced in [-1, 1] against labels
+    (...) in [-1, 1], each split between its two nearest levels in proportion to nearness."""
+    bins = logits.shape[-1]
+    u = ((labels.clamp(-1.0, 1.0) + 1.0) * (0.5 * (bins - 1))).expand(logits.shape[:-1])
+    lo = u.floor().clamp(max=bins - 2)
+    frac = (u - lo).unsqueeze(-1)
+    log_p = logits.log_softmax(-1)
+    lo = lo.long().unsqueeze(-1)
+    return -((1.0 - frac) * log_p.gather(-1, lo) + frac * log_p.gather(-1, lo + 1)).squeeze(-1)
 
 
 class LossWeights:
@@ -168,11 +197,16 @@ class LossWeights:
         """The batch's weighted loss (differentiable: the portable path backpropagates it).
 
         outputs (N, 4), or (N, M, 4) for an ensemble's members: then the mean of the members'
-        losses, so each member learns from its own error alone.
+        losses, so each member learns from its own error alone; or binned controls' logits
+        (N, M, 4, B): then the error is the cross-entropy against the label's two nearest levels
+        (weighted so that their mean is the label), in place of the squared error.
         """
         w = self.frame[idx].to(outputs.device)
-        diff = outputs - (labels[:, None] if outputs.ndim == 3 else labels)
-        error = diff.abs() if self.absolute else diff * diff
+        if outputs.ndim == 4:
+            error = two_hot_cross_entropy(outputs, labels[:, None])
+        else:
+            diff = outputs - (labels[:, None] if outputs.ndim == 3 else labels)
+            error = diff.abs() if self.absolute else diff * diff
         per_frame = (error * self.component.to(outputs.device)).sum(-1)
         if per_frame.ndim == 2:
             per_frame = per_frame.mean(1)
@@ -257,11 +291,13 @@ def _train_portable(
     states = preprocess.state_features(dataset.states) if policy.uses_state else None
     pooled = isinstance(policy, KeypointPolicy)
     frames = dataset.pooled(policy.architecture.pool) if pooled else dataset.packed
+    shifts = torch.Generator().manual_seed(config.seed)
     for i in range(iterations):
         idx = sampler.next()
         s = states[idx].to(dev) if states is not None else None
         if pooled:
-            out = policy.forward_members(policy.pooled_input(frames[idx]), s)
+            x = policy.pooled_input(frames[idx])
+            out = policy.forward_raw(random_shift(x, config.shift, shifts), s)
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
         loss = weights.loss(out, labels[idx].to(dev), idx)

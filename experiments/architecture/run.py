@@ -97,6 +97,25 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16},
         {"hold_weight": 0.3},
     ),
+    # Sixth pass: each control classified into B levels and acted on by the likeliest (its
+    # neighbours refine it), instead of regressed: the expert turns either way round.
+    "keypoint, 16 channels, hold weight 0.3, 5 bins": (
+        {"channels": 16, "bins": 5},
+        {"hold_weight": 0.3},
+    ),
+    "keypoint, 16 channels, hold weight 0.3, 11 bins": (
+        {"channels": 16, "bins": 11},
+        {"hold_weight": 0.3},
+    ),
+    # Seventh pass: random shifts of the training frames (DrQ), for scenes of other shapes.
+    "keypoint, 16 channels, hold weight 0.3, shift 2": (
+        {"channels": 16},
+        {"hold_weight": 0.3, "shift": 2},
+    ),
+    "keypoint, 16 channels, hold weight 0.3, shift 4": (
+        {"channels": 16},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
 }
 # The demonstrations a candidate trains on, where not the unperturbed ones (`run.py data --noise`).
 CANDIDATE_NOISE = {

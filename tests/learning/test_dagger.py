@@ -312,6 +312,61 @@ def test_labels_of_the_wrong_shape_or_out_of_bounds_are_refused():
     assert loop.history == [] and loop.policy_version == 0
 
 
+def test_frames_left_out_keep_their_steps_and_a_round_with_none_kept_does_not_retrain():
+    """Labels rejected in review (or frames 'I can't tell') are left out by a `kept` mask: the
+    dataset keeps the other frames at their own steps; a round that keeps none is accounted for
+    (paid, counted against the tier's demonstrations) but trains nothing and bumps no version."""
+    loop = HierarchicalDAgger(
+        config(tiers=[("analytical", 1), ("crowd", 2)], strategy="aggregate"), tiny_policy()
+    )
+    analytical = AnalyticalSupervisor()
+
+    def roll(plan):
+        return [
+            rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
+            for s in plan.rollouts
+        ]
+
+    plan = loop.plan_round()
+    done = roll(plan)
+    keep = np.ones(T, dtype=bool)
+    keep[[3, 50]] = False
+    with pytest.raises(ValueError, match="must be 100 booleans"):
+        loop.complete_round(plan, done, [r.supervisor_controls for r in done], [keep[:-1]])
+    record = loop.complete_round(plan, done, [r.supervisor_controls for r in done], [keep])
+    assert (record.labels, record.left_out, record.trained) == (T - 2, 2, True)
+    assert 3 not in loop.dataset.ts and 50 not in loop.dataset.ts and T - 1 in loop.dataset.ts
+    weights = {k: v.clone() for k, v in loop.policy.state_dict().items()}
+    size, version, spent = len(loop.dataset), loop.policy_version, loop.cumulative_cost
+
+    plan = loop.plan_round()  # the crowd's first round: every label rejected
+    done = roll(plan)
+    record = loop.complete_round(
+        plan, done, [crowd_labels(r) for r in done], [np.zeros(T, dtype=bool)]
+    )
+    assert (record.labels, record.left_out, record.trained) == (0, T, False)
+    assert record.loss is None and record.train_loss is None and record.advance is None
+    assert record.policy_version == version == loop.policy_version
+    assert len(loop.dataset) == size
+    assert all(torch.equal(weights[k], v) for k, v in loop.policy.state_dict().items())
+    assert loop.cumulative_cost == pytest.approx(spent + COST_PER_DEMO["crowd"])
+    assert loop.demos_used == {"analytical": 1, "crowd": 1}
+    # The state survives JSON, and a history stored before these fields existed still loads.
+    state = json.loads(json.dumps(loop.state_dict()))
+    for entry in state["history"]:
+        del entry["left_out"], entry["trained"]
+    again = HierarchicalDAgger(loop.config, tiny_policy(), loop.dataset)
+    again.load_state_dict(state)
+    assert [(r.left_out, r.trained) for r in again.history] == [(0, True), (0, True)]
+
+    plan = loop.plan_round()  # the next round plans from the same policy and trains again
+    assert plan.policy_version == version
+    done = roll(plan)
+    record = loop.complete_round(plan, done, [crowd_labels(r) for r in done])
+    assert record.trained and record.policy_version == version + 1
+    assert record.advance == DEMOS_EXHAUSTED and loop.done
+
+
 def test_a_run_persisted_between_rounds_continues_exactly_as_an_uninterrupted_one(tmp_path):
     settings = config(tiers=[("analytical", 1), ("crowd", 2)])
     straight = HierarchicalDAgger(settings, tiny_policy())
