@@ -23,7 +23,7 @@ COPY backend ./backend
 COPY worker ./worker
 COPY frontend ./frontend
 # An editable install: migrations and templates are found beside the code (backend/db/migrate.py,
-# backend/api/pages.py look next to the package).
+# backend/api/pages/rendering.py look next to the package).
 RUN pip install --no-deps -e .
 
 USER ladder

@@ -1,9 +1,9 @@
 """The app factory: `create_app(settings=None) -> FastAPI`.
 
 Refuses to build on an out-of-date schema (SchemaOutOfDate names `ladder migrate`). Every route
-is added here, by name: the /api/v1 routers of backend/api/routers/, /docs and /metrics, then the
-browser pages with the JSON endpoints they use (backend.api.pages.install). A new router is added
-to this file.
+is added here, by name: the /api/v1 routers of backend/api/routers/, /docs and /metrics, the
+browser pages of backend/api/pages/, the /api/v1 routers the pages use, and /static. A new router
+is added to this file.
 """
 
 from __future__ import annotations
@@ -15,17 +15,24 @@ from contextlib import asynccontextmanager
 import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 
-from backend.api import pages
 from backend.api.errors import BodySizeLimit, install_error_handlers
+from backend.api.pages import console, site
+from backend.api.pages.rendering import FRONTEND_DIR
 from backend.api.routers import (
     auth,
+    dashboard,
     docs,
     exports,
+    history,
     labelling,
+    lease,
     metrics,
     run_control,
     runs,
+    tutorial,
+    world,
     world_snapshots,
 )
 from backend.api.routers.labelling import API_PREFIX, FrameKeyCache
@@ -40,6 +47,8 @@ from backend.storage import check_data_dir_writable, free_bytes
 # The /api/v1 routers (API.md), in the order they are matched.
 API_ROUTERS = (auth, runs, labelling, exports)
 MORE_API_ROUTERS = (run_control, world_snapshots)  # after /docs and /metrics, as they always were
+PAGES = (site, console)  # the browser pages (not in the OpenAPI document)
+PAGE_API_ROUTERS = (world, tutorial, lease, dashboard, history)  # /api/v1 beyond API.md, for pages
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -118,5 +127,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics.register(app)  # /metrics, and the middleware that counts requests
     for module in MORE_API_ROUTERS:
         app.include_router(module.router, prefix=API_PREFIX)
-    pages.install(app)  # the pages, the JSON endpoints they use, /static
+    for module in PAGES:
+        app.include_router(module.router)
+    for module in PAGE_API_ROUTERS:
+        app.include_router(module.router, prefix=API_PREFIX)
+    app.mount("/static", StaticFiles(directory=str(FRONTEND_DIR / "static")), name="static")
     return app

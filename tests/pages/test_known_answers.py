@@ -10,7 +10,7 @@ import pytest
 from pages_support import build_known_answers, person, queued_rollout
 from sqlalchemy import select
 
-from backend.api.dashboard import build_overview
+from backend.api.routers.dashboard import build_overview
 from backend.db import known_answers as ka
 from backend.db.errors import InvalidInput
 from backend.db.labelling import claim_assignment, submit_labels

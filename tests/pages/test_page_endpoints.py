@@ -212,7 +212,7 @@ def test_repeated_wrong_passwords_on_the_form_are_locked_out(app_client):
 def test_renewals_stop_after_the_longest_hold(app_client):
     from datetime import timedelta
 
-    from backend.api.lease import MAX_HOLD_LEASES, renew_assignment
+    from backend.api.routers.lease import MAX_HOLD_LEASES, renew_assignment
     from backend.db.errors import Conflict
     from backend.db.models import Assignment
 

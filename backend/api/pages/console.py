@@ -25,7 +25,7 @@ from pydantic import ValidationError
 from sqlalchemy import case, func, select
 
 from backend.api.deps import DatabaseDep, FrameStoreDep, SettingsDep
-from backend.api.pages import forbidden, page_user, render, secure_headers, to_login
+from backend.api.pages.rendering import forbidden, page_user, render, secure_headers, to_login
 from backend.api.security import CSRF_FORM_FIELD, Principal, check_csrf
 from backend.db.errors import Conflict, NotFound
 from backend.db.known_answers import (

@@ -1,31 +1,30 @@
-"""The HTML pages: sign-in, sign-out, the start page, labelling, tutorial and admin dashboard.
-
-Pages are Jinja2 templates (autoescaped) with plain JavaScript that calls the same /api/v1 REST
-API every client uses, authenticated by the session cookie (security.issue_session_cookie) with
-the page's CSRF token in X-CSRF-Token. Forms carry the token in a hidden `csrf_token` field.
+"""The pages outside the admin console: sign-in, sign-out, the start page, labelling, the person's
+history, the tutorial and the admin dashboard (backend.api.pages.rendering renders them).
 
 The sign-in form cannot use the session's CSRF token (there is no session yet), so it uses a
 double-submit token: a random nonce in a short-lived cookie and its HMAC in the form.
-
-`install(app)` adds these routes, the JSON routers the pages need, and /static.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-import os
 import secrets
-from pathlib import Path
-from typing import Annotated, Any
-from urllib.parse import quote
+from typing import Annotated
 
-from fastapi import APIRouter, FastAPI, Form, HTTPException, Request, status
+from fastapi import APIRouter, Form, HTTPException, Request, status
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
-from fastapi.staticfiles import StaticFiles
-from fastapi.templating import Jinja2Templates
 
-from backend.api.deps import DatabaseDep, SettingsDep, page_principal
+from backend.api.deps import DatabaseDep, SettingsDep
+from backend.api.pages.rendering import (
+    forbidden,
+    page_user,
+    render,
+    secure_headers,
+    templates,
+    timings,
+    to_login,
+)
 from backend.api.security import (
     CSRF_FORM_FIELD,
     SESSION_COOKIE,
@@ -34,7 +33,6 @@ from backend.api.security import (
     check_csrf,
     clear_session_cookie,
     client_ip,
-    csrf_token_for,
     decode_access_token,
     issue_session_cookie,
     revoke_token,
@@ -43,162 +41,10 @@ from backend.db.history import tutorial_progress
 from backend.db.people import authenticate
 from backend.settings import Settings
 
-FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
-templates = Jinja2Templates(directory=str(FRONTEND_DIR / "templates"))
-
 LOGIN_CSRF_COOKIE = "ladder_login_csrf"
 LOGIN_CSRF_MAX_AGE = 3600
-# How often the labelling page asks for work when there is none, renews its lease, and the
-# dashboard refreshes, in milliseconds; each can be set by an environment variable
-# (LADDER_PAGE_POLL_MS, LADDER_PAGE_RENEW_MS, LADDER_PAGE_REFRESH_MS), e.g. for tests.
-DEFAULT_TIMINGS = {"poll_ms": 10_000, "renew_ms": 60_000, "refresh_ms": 5_000}
-
-# Pages are same-origin only: nothing from elsewhere, no inline script, no framing.
-CONTENT_SECURITY_POLICY = (
-    "default-src 'self'; img-src 'self' data:; script-src 'self'; style-src 'self'; "
-    "object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
-)
-
-NAV_ITEMS: list[dict[str, Any]] = [
-    {
-        "id": "label",
-        "href": "/label",
-        "title": "Label",
-        "roles": ("crowd", "expert"),
-        "blurb": "Correct a roll-out of the robot, frame by frame.",
-    },
-    {
-        "id": "history",
-        "href": "/history",
-        "title": "My work",
-        "roles": ("crowd", "expert"),
-        "blurb": "The roll-outs you labelled and what you earned.",
-    },
-    {
-        "id": "tutorial",
-        "href": "/tutorial",
-        "title": "Tutorial",
-        "roles": ("crowd", "expert", "admin"),
-        "blurb": "Practise on a virtual robot and on frames with known answers.",
-    },
-    {
-        "id": "admin",
-        "href": "/admin",
-        "title": "Dashboard",
-        "roles": ("admin",),
-        "blurb": "Runs, costs by tier, labels per person, score against cost.",
-    },
-    {
-        "id": "people",
-        "href": "/admin/people",
-        "title": "People",
-        "roles": ("admin",),
-        "blurb": "Add people, disable or enable them, set their passwords.",
-    },
-    {
-        "id": "review",
-        "href": "/admin/review",
-        "title": "Review",
-        "roles": ("admin",),
-        "blurb": "Approve or reject people's labels, drawn over their frames.",
-    },
-    {
-        "id": "docs",
-        "href": "/docs",
-        "title": "API docs",
-        "roles": ("admin",),
-        "blurb": "The REST API's OpenAPI documentation.",
-    },
-]
 
 router = APIRouter(include_in_schema=False)
-
-
-# --- who is signed in -------------------------------------------------------------------------
-
-
-def page_user(request: Request) -> Principal | None:
-    """The person signed in by the session cookie, or None (pages redirect instead of 401)."""
-    token = request.cookies.get(SESSION_COOKIE)
-    if not token:
-        return None
-    settings: Settings = request.app.state.settings
-    try:
-        person_id = decode_access_token(settings, token)
-    except HTTPException:
-        return None
-    return page_principal(request.app.state.db, person_id)
-
-
-def nav_for(user: Principal) -> list[dict[str, Any]]:
-    return [item for item in NAV_ITEMS if user.role in item["roles"]]
-
-
-def timings(request: Request) -> dict[str, int]:
-    out = dict(DEFAULT_TIMINGS)
-    for name in out:
-        value = os.environ.get(f"LADDER_PAGE_{name.upper()}")
-        if value:
-            try:
-                out[name] = max(100, int(value))
-            except ValueError:
-                raise ValueError(
-                    f"LADDER_PAGE_{name.upper()} must be milliseconds, got {value!r}"
-                ) from None
-    return out
-
-
-def render(
-    request: Request,
-    template: str,
-    user: Principal | None,
-    *,
-    active: str = "",
-    status_code: int = 200,
-    **context: Any,
-) -> HTMLResponse:
-    token = request.cookies.get(SESSION_COOKIE)
-    csrf = csrf_token_for(request.app.state.settings, token) if user and token else ""
-    response = templates.TemplateResponse(
-        request,
-        template,
-        {
-            "user": user,
-            "nav": nav_for(user) if user else [],
-            "active": active,
-            "csrf_token": csrf,
-            **context,
-        },
-        status_code=status_code,
-    )
-    secure_headers(response)
-    return response
-
-
-def secure_headers(response: Response) -> Response:
-    response.headers["Content-Security-Policy"] = CONTENT_SECURITY_POLICY
-    response.headers["X-Content-Type-Options"] = "nosniff"
-    response.headers["Referrer-Policy"] = "same-origin"
-    response.headers["Cache-Control"] = "no-store"
-    return response
-
-
-def to_login(request: Request) -> RedirectResponse:
-    target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
-    # A session cookie that no longer signs in: the session ended (expired, signed out elsewhere).
-    notice = "&notice=session-ended" if request.cookies.get(SESSION_COOKIE) else ""
-    return RedirectResponse(f"/login?next={quote(target)}{notice}", status.HTTP_303_SEE_OTHER)
-
-
-def forbidden(request: Request, user: Principal, what: str) -> HTMLResponse:
-    return render(
-        request,
-        "error.html",
-        user,
-        status_code=status.HTTP_403_FORBIDDEN,
-        title="Not for your role",
-        message=f"{what} You are signed in as {user.role}.",
-    )
 
 
 def safe_next(target: str | None, user_role: str | None = None) -> str:
@@ -434,14 +280,3 @@ def admin_page(request: Request) -> Response:
     return render(
         request, "admin.html", user, active="admin", refresh_ms=timings(request)["refresh_ms"]
     )
-
-
-def install(app: FastAPI) -> None:
-    """Add the pages, the JSON endpoints they need beyond API.md, and /static to `app`."""
-    from backend.api import console, dashboard, history, lease, tutorial, world
-
-    app.include_router(router)
-    app.include_router(console.router)  # the admin console's pages
-    for module in (world, tutorial, lease, dashboard, history):
-        app.include_router(module.router, prefix="/api/v1")
-    app.mount("/static", StaticFiles(directory=str(FRONTEND_DIR / "static")), name="static")
