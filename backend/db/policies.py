@@ -14,6 +14,7 @@ from backend.db.frames import BlobStore
 from backend.db.ledger import total_cost
 from backend.db.models import Evaluation, PolicyVersion
 from backend.db.runs import get_run
+from backend.sim.outcome import Outcome
 from backend.supervisors.tiers import validate_tier
 
 
@@ -102,7 +103,7 @@ def add_evaluation(
     outcomes = [int(o) for o in outcomes]
     if not outcomes:
         raise ValueError("an evaluation needs at least one outcome")
-    bad = [o for o in outcomes if o not in (0, 1, 2)]
+    bad = [o for o in outcomes if o not in tuple(Outcome)]
     if bad:
         raise ValueError(f"outcomes are 0, 1 or 2; got {bad[:5]}")
     if session.scalars(

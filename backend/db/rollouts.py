@@ -15,6 +15,7 @@ from backend.db.models import Frame, LabelTask, Rollout
 from backend.db.runs import get_run
 from backend.db.schemas import FrameIn, check_vector4
 from backend.db.session import connection_of, run_sql
+from backend.sim.outcome import Outcome
 from backend.supervisors.tiers import HUMAN_TIERS, validate_tier
 
 
@@ -43,7 +44,7 @@ def create_rollout(
         raise ValueError(f"round must be >= 0, got {round}")
     if not frames:
         raise ValueError("a roll-out needs at least one frame")
-    if outcome is not None and outcome not in (0, 1, 2):
+    if outcome is not None and outcome not in tuple(Outcome):
         raise ValueError(f"outcome is 0, 1 or 2, got {outcome!r}")
     rows = []
     for t, frame in enumerate(frames):

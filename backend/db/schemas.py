@@ -12,8 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from backend.learning.spec import RunSpec, Strategy, Tier, TierSetting
+from backend.learning.spec import RunSpec, Strategy, TierSetting
 from backend.sim.limits import CONTROL_NAMES, STEP_BOUNDS
+from backend.supervisors.tiers import Tier
 
 # The run specification is the learning loop's own (backend.learning.spec); these names are the
 # ones the database and the API use for it.

@@ -12,13 +12,22 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from enum import IntEnum
 
 import numpy as np
 
 from backend.sim import camera
 from backend.sim.geometry import convex_distance
 
-NO_TOUCH, TOUCH, ENCLOSED = 0, 1, 2
+
+class Outcome(IntEnum):
+    """An episode's score out of 2, as in the paper (stored and sent as the number)."""
+
+    NO_TOUCH = 0
+    TOUCH = 1
+    ENCLOSED = 2
+
+
 # Contacts in the physics settle a little apart or a little into each other: allow that much.
 TOUCH_TOLERANCE: float = 0.003  # metres
 # A disc gripped tight is squeezed into the fingers by up to this much in total.
@@ -85,7 +94,7 @@ def outcome(
     goal_radius: float,
     state: np.ndarray,
     clutter_parts: Sequence[np.ndarray] = (),
-) -> int:
+) -> Outcome:
     """0 = gripper does not touch the goal, 1 = touches but does not enclose it (or clutter is
     caught between the fingers with it), 2 = enclosed. clutter_parts: world-frame convex parts."""
     if goal_radius <= 0 or not np.isfinite(goal_radius):
@@ -94,7 +103,7 @@ def outcome(
     if state.shape != (4,):
         raise ValueError(f"state must have shape (4,), got {state.shape}")
     if is_enclosed(goal_xy, goal_radius, state):
-        return TOUCH if clutter_in_grasp(state, clutter_parts) else ENCLOSED
+        return Outcome.TOUCH if clutter_in_grasp(state, clutter_parts) else Outcome.ENCLOSED
     if gripper_distance(goal_xy, state) <= goal_radius + TOUCH_TOLERANCE:
-        return TOUCH
-    return NO_TOUCH
+        return Outcome.TOUCH
+    return Outcome.NO_TOUCH

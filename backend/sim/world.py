@@ -42,7 +42,7 @@ import pymunk.batch
 
 from backend.sim import camera, limits
 from backend.sim.config import SceneConfig
-from backend.sim.outcome import NO_TOUCH, TOUCH_TOLERANCE, is_enclosed
+from backend.sim.outcome import TOUCH_TOLERANCE, Outcome, is_enclosed
 from backend.sim.outcome import outcome as judge_outcome
 from backend.sim.shapes import get_shape, polygon_area
 
@@ -489,11 +489,11 @@ class World:
         verts, sizes = self.clutter_world_vertices()
         return np.split(verts, np.cumsum(sizes)[:-1]) if len(sizes) else []
 
-    def outcome(self) -> int:
+    def outcome(self) -> Outcome:
         """0/1/2 for the current state (see backend.sim.outcome)."""
         goal = self.goal_position()
         if self._goal_clear_of_gripper(goal):
-            return NO_TOUCH
+            return Outcome.NO_TOUCH
         # Clutter only matters once the goal is between the fingers: skip the polygons otherwise.
         enclosed = is_enclosed(goal, self.goal_radius, self._state)
         clutter = self.clutter_polygons() if enclosed else ()

@@ -46,7 +46,7 @@ import numpy as np
 
 from backend.sim import camera, limits
 from backend.sim.config import SceneConfig
-from backend.sim.outcome import ENCLOSED, is_enclosed
+from backend.sim.outcome import Outcome, is_enclosed
 from backend.sim.shapes import get_shape
 from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
@@ -264,7 +264,7 @@ def approach_control(world: World, state: np.ndarray, plan: Approach) -> np.ndar
     control = np.zeros(4)
     # A clean grasp is held whatever table angle the plan meant to turn to: on a policy's
     # roll-out the policy may have reached it another way, and undoing it would teach letting go.
-    if is_enclosed(goal, world.goal_radius, state) and world.outcome() == ENCLOSED:
+    if is_enclosed(goal, world.goal_radius, state) and world.outcome() == Outcome.ENCLOSED:
         return control
     d_turn = plan.turntable - turntable
     if abs(d_turn) > TURN_TOLERANCE:

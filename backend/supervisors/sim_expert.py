@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from backend.sim import camera, limits
-from backend.sim.outcome import ENCLOSED, is_enclosed
+from backend.sim.outcome import Outcome, is_enclosed
 from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.base import Observation
 from backend.supervisors.sim_crowd import (
@@ -95,7 +95,7 @@ def rollout_score(
     """
     state = world.state
     outcome = world.outcome()
-    clean = outcome == ENCLOSED
+    clean = outcome == Outcome.ENCLOSED
     clutter = 0.0 if clean else clutter_between_fingers(world, state)
     centre = camera.arm_geometry(state)["gripper_centre"]
     distance = float(np.linalg.norm(world.goal_position() - centre))
@@ -183,7 +183,7 @@ class SimExpertSupervisor:
                 first_enclosed = k if first_enclosed is None else first_enclosed
                 # The feedback law holds still once the goal is enclosed, so a clean grasp
                 # stays as it is: no need to simulate the rest of the horizon.
-                if model.outcome() == ENCLOSED:
+                if model.outcome() == Outcome.ENCLOSED:
                     break
         score, outcome, clean = rollout_score(model, first_enclosed, steps)
         # Tie-break toward the conventional approach (the crowd's by-eye choice): among plans

@@ -8,7 +8,7 @@ import pytest
 
 from backend.sim import camera, limits
 from backend.sim.config import PlacedObject, SceneConfig
-from backend.sim.outcome import ENCLOSED
+from backend.sim.outcome import Outcome
 from backend.sim.scenes import load_test_set, sample_scene
 from backend.sim.shapes import get_shape
 from backend.sim.world import World
@@ -127,13 +127,13 @@ def test_friction_stops_a_pushed_object():
 
 def test_the_fingers_can_enclose_the_goal():
     w = World(_scene(goal=(0.0, -0.06)))
-    while w.outcome() != ENCLOSED and w.t < 40:
+    while w.outcome() != Outcome.ENCLOSED and w.t < 40:
         w.step(EXTEND)
-    assert w.outcome() == ENCLOSED
+    assert w.outcome() == Outcome.ENCLOSED
     # it stays enclosed while the arm carries it on
     for _ in range(5):
         w.step(np.array([limits.STEP_BOUNDS[0] / 5, 0.0, 0.0, 0.0]))
-    assert w.outcome() == ENCLOSED
+    assert w.outcome() == Outcome.ENCLOSED
 
 
 def test_clutter_polygons_are_the_shapes_parts_placed_in_the_world():

@@ -63,10 +63,10 @@ from backend.db.reviews import (
 )
 from backend.db.rollouts import frames_of
 from backend.db.runs import create_run, get_run, list_runs
-from backend.learning.spec import RunSpec, Tier
+from backend.learning.spec import RunSpec
 from backend.sim.camera import arm_geometry, world_to_pixel
 from backend.sim.limits import CONTROL_NAMES
-from backend.supervisors.tiers import COST_PER_DEMO, SIMULATED_TIERS, TIERS
+from backend.supervisors.tiers import COST_PER_DEMO, SIMULATED_TIERS, TIERS, Tier
 
 router = APIRouter(include_in_schema=False)
 
