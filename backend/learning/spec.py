@@ -242,6 +242,13 @@ class RunSpec(BaseModel):
         default=Loss(_TRAINING.loss),
         description="the training loss per control: l2 (squared error) or l1 (absolute error)",
     )
+    shift: int = Field(
+        default=_TRAINING.shift,
+        ge=0,
+        le=16,
+        description="training frames shifted at random by up to this many pixels of the "
+        "keypoint network's input (augmentation; 0: none); the paper's network has none",
+    )
     warm_start: bool = Field(
         default=True,
         description="each round continues from the current weights (else from a fresh init)",
@@ -323,6 +330,14 @@ class RunSpec(BaseModel):
             )
         return clutter
 
+    @field_validator("shift")
+    @classmethod
+    def _shift_of_the_keypoint_network(cls, shift: int, info: ValidationInfo) -> int:
+        network = info.data.get("network")
+        if shift and network is not None and network != Network.KEYPOINT:
+            raise ValueError(f"shift > 0 needs the keypoint network, not {network.value!r}")
+        return shift
+
     @field_validator("members")
     @classmethod
     def _members_of_the_keypoint_network(
@@ -384,6 +399,7 @@ class RunSpec(BaseModel):
             rotation_weight=self.rotation_weight,
             hold_weight=self.hold_weight,
             loss=self.loss.value,
+            shift=self.shift,
             seed=seed,
             progress=False,
         )

@@ -236,6 +236,8 @@ def train(
         raise ValueError(f"dataset must be a LabelledDataset, got {type(dataset).__name__}")
     if len(dataset) == 0:
         raise ValueError("cannot train on an empty dataset")
+    if config.shift and not isinstance(policy, KeypointPolicy):
+        raise ValueError(f"shift > 0 needs the keypoint network, not {policy.network.value!r}")
     iterations = config.iterations_for(len(dataset))
     sampler = BatchSampler(len(dataset), config.batch_size, config.seed)
     labels = torch.from_numpy(dataset.controls)

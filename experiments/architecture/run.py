@@ -116,6 +116,10 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16},
         {"hold_weight": 0.3, "shift": 4},
     ),
+    "keypoint, 16 channels, hold weight 0.3, shift 8": (
+        {"channels": 16},
+        {"hold_weight": 0.3, "shift": 8},
+    ),
 }
 # The demonstrations a candidate trains on, where not the unperturbed ones (`run.py data --noise`).
 CANDIDATE_NOISE = {

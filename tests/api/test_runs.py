@@ -71,6 +71,8 @@ def test_missing_optional_settings_take_defaults(world):
         {"options": {"lr": float("nan")}},
         {"options": {"members": 0}},
         {"options": {"network": "paper", "members": 3}},  # an ensemble is of keypoint networks
+        {"options": {"network": "paper", "shift": 4}},  # augmentation of keypoint networks
+        {"options": {"shift": 17}},
         {"colour": "red"},
     ],
 )

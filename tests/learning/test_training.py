@@ -24,6 +24,7 @@ from backend.learning.training import (
     TrainingConfig,
     mean_loss,
     predict,
+    random_shift,
     surrogate_loss,
     train,
     two_hot_cross_entropy,
@@ -552,3 +553,19 @@ def test_two_hot_cross_entropy_is_least_at_the_two_levels_either_side() -> None:
         q = torch.tensor(other, dtype=torch.float32).clamp_min(1e-9)
         assert two_hot_cross_entropy(q.log()[None], torch.tensor([0.25])) > best
     assert float((p * levels).sum()) == pytest.approx(0.25)
+
+
+def test_random_shift_moves_each_frame_by_its_own_bounded_offset() -> None:
+    x = torch.zeros(6, 3, 20, 20)
+    x[:, :, 10, 10] = 1.0  # one bright pixel, away from the edges
+    g = torch.Generator().manual_seed(0)
+    moved = random_shift(x, 3, g)
+    assert moved.shape == x.shape
+    where = [tuple(torch.nonzero(m[0])[0].tolist()) for m in moved]
+    assert all(abs(r - 10) <= 3 and abs(c - 10) <= 3 for r, c in where)
+    assert len(set(where)) > 1  # each frame its own offset
+    assert random_shift(x, 0, g) is x
+    with pytest.raises(ValueError, match="shift > 0 needs the keypoint network"):
+        train(paper_policy(), dataset(8), TrainingConfig(iterations=1, shift=2, progress=False))
+    with pytest.raises(ValueError, match="shift must be an integer in 0-16"):
+        TrainingConfig(shift=-1)
