@@ -23,10 +23,8 @@ class Network(StrEnum):
 DEFAULT_NETWORK = Network.KEYPOINT
 
 
-def _check_positive_ints(arch: Any, *, skip: tuple[str, ...] = ()) -> None:
+def _check_positive_ints(arch: Any) -> None:
     for f in fields(arch):
-        if f.name in skip:
-            continue
         value = getattr(arch, f.name)
         if f.type in (bool, "bool"):
             if not isinstance(value, bool):
@@ -82,23 +80,11 @@ class KeypointArchitecture:
     # (experiments/architecture: a median of 3 scored 1.45 against one network's 1.25 on
     # validation, at 1.6-2.3x the training time; not the default).
     members: int = 1
-    # 0: each control regressed (tanh). B (odd, >= 3): each control classified into B evenly
-    # spaced levels of [-1, 1] and acted on by its most likely level: the simulated expert's
-    # labels are mostly at a bound or 0 and its demonstrations turn either way round, and a
-    # regression averages two ways round into not turning.
-    bins: int = 0
 
     network: ClassVar[Network] = Network.KEYPOINT
 
     def __post_init__(self) -> None:
-        bins = self.bins
-        if (
-            not isinstance(bins, int)
-            or isinstance(bins, bool)
-            or not (bins == 0 or (3 <= bins <= 101 and bins % 2 == 1))
-        ):
-            raise ValueError(f"architecture bins must be 0 or an odd integer in 3-101: {bins!r}")
-        _check_positive_ints(self, skip=("bins",))
+        _check_positive_ints(self)
         if self.pool > 8:
             raise ValueError(f"architecture pool must be at most 8, got {self.pool}")
         if self.members > 16:
@@ -129,10 +115,9 @@ def architecture_from_dict(data: dict[str, Any]) -> Architecture:
 
 def saved_architecture(data: dict[str, Any]) -> Architecture:
     """A policy file's architecture: as architecture_from_dict, but a keypoint network saved
-    before ensembles (no "members") is the one network it was, and one saved before binned
-    controls (no "bins") regresses them, whatever the defaults are now."""
+    before ensembles (no "members") is the one network it was."""
     if data.get("network") == Network.KEYPOINT.value:
-        data = {"members": 1, "bins": 0, **data}
+        data = {"members": 1, **data}
     return architecture_from_dict(data)
 
 

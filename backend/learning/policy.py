@@ -232,7 +232,7 @@ def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tens
     """(N, K, H, W) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] of each map."""
     n, k, h, w = maps.shape
     # A product and matrix products rather than a division and broadcast sums: the same
-    # function, and with its gradient a fifth of a training step less on the CPU.
+    # function, cheaper with its gradient on the CPU.
     weights = F.softmax(maps.flatten(2) * temperature.reciprocal(), dim=-1).view(n, k, h, w)
     ys = torch.linspace(-1.0, 1.0, h, device=maps.device, dtype=maps.dtype)
     xs = torch.linspace(-1.0, 1.0, w, device=maps.device, dtype=maps.dtype)
@@ -261,19 +261,18 @@ class KeypointPolicy(Policy):
             nn.ReLU(),
             nn.Conv2d(m * c, m * a.keypoints, 1, groups=m),
         )
-        # oneDNN's convolutions, and above all their backward pass, run about 1.3x faster on
-        # channels-last tensors on the CPU (benchmarks/train.py); the input is made so too.
+        # oneDNN's convolutions, their backward pass above all, take fewer CPU seconds on
+        # channels-last tensors (benchmarks/train.py); forward_members makes the input so too.
         self.trunk.to(memory_format=torch.channels_last)
         self.log_temperature = nn.Parameter(torch.zeros(() if m == 1 else (m, 1)))
         inputs = 2 * a.keypoints + (preprocess.STATE_FEATURES if a.use_state else 0)
-        outputs = N_CONTROLS * max(a.bins, 1)  # B logits per control when binned
         if m == 1:
             self.head = nn.Sequential(
                 nn.Linear(inputs, a.hidden),
                 nn.ReLU(),
                 nn.Linear(a.hidden, a.hidden),
                 nn.ReLU(),
-                nn.Linear(a.hidden, outputs),
+                nn.Linear(a.hidden, N_CONTROLS),
             )
         else:  # M heads at once: 1x1 grouped convolutions over (N, M * features, 1)
             self.head = nn.Sequential(
@@ -281,7 +280,7 @@ class KeypointPolicy(Policy):
                 nn.ReLU(),
                 nn.Conv1d(m * a.hidden, m * a.hidden, 1, groups=m),
                 nn.ReLU(),
-                nn.Conv1d(m * a.hidden, m * outputs, 1, groups=m),
+                nn.Conv1d(m * a.hidden, m * N_CONTROLS, 1, groups=m),
             )
         if a.small_head:
             # A new policy holds still (tanh(0) = 0): the gripper, which people leave at the
@@ -289,10 +288,6 @@ class KeypointPolicy(Policy):
             with torch.no_grad():
                 self.head[-1].weight.mul_(0.01)
                 self.head[-1].bias.zero_()
-                if a.bins:  # ... by making "hold" (the middle level) the likely one
-                    self.head[-1].bias.view(m, N_CONTROLS, a.bins)[:, :, a.bins // 2] = 3.0
-        if a.bins:
-            self.register_buffer("levels", torch.linspace(-1.0, 1.0, a.bins), persistent=False)
 
     @property
     def uses_state(self) -> bool:
@@ -310,24 +305,6 @@ class KeypointPolicy(Policy):
 
     def forward_members(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
         """Each member's normalised control (N, M, 4) for the average-pooled input."""
-        out = self.forward_raw(x, state)
-        return out if not self.architecture.bins else self.decode(out)
-
-    def decode(self, logits: torch.Tensor) -> torch.Tensor:
-        """Binned controls' logits (..., B) -> controls (...): the most likely level, refined by
-        the mean of it and its two neighbours weighted by their probabilities (so a control
-        between two levels is not rounded), never a mean across two distant likely levels."""
-        p = logits.softmax(-1)
-        b = self.architecture.bins
-        top = p.argmax(-1, keepdim=True)
-        near = (top + torch.arange(-1, 2, device=p.device)).clamp(0, b - 1)  # (..., 3)
-        inside = torch.cat([top > 0, torch.ones_like(top, dtype=torch.bool), top < b - 1], -1)
-        pn = p.gather(-1, near) * inside  # a level at the edge counted once
-        return (pn * self.levels[near]).sum(-1) / pn.sum(-1)
-
-    def forward_raw(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
-        """What training fits: each member's normalised control (N, M, 4), or with binned
-        controls their logits (N, M, 4, B)."""
         a = self.architecture
         m, n = a.members, x.shape[0]
         temperature = self.log_temperature.exp()
@@ -341,10 +318,9 @@ class KeypointPolicy(Policy):
                 raise ValueError("this keypoint network reads the robot's state: pass state")
             state = state.to(points.dtype)[:, None, :].expand(n, m, state.shape[-1])
             points = torch.cat([points, state], dim=2)
-        out = self.head(points) if m == 1 else self.head(points.reshape(n, -1, 1)).view(n, m, -1)
-        if a.bins:
-            return out.view(n, m, N_CONTROLS, a.bins)
-        return torch.tanh(out)
+        if m == 1:
+            return torch.tanh(self.head(points))
+        return torch.tanh(self.head(points.reshape(n, -1, 1)).view(n, m, N_CONTROLS))
 
     def pooled_input(self, counts: np.ndarray) -> torch.Tensor:
         """preprocess.pool_binary counts (N, 3, s, s) uint8 -> forward_pooled's float input."""

@@ -171,18 +171,6 @@ def surrogate_loss(outputs: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return ((outputs - labels) ** 2).sum(dim=1).mean()
 
 
-def two_hot_cross_entropy(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of logits (..., B) over B levels evenly spaced in [-1, 1] against labels
-    (...) in [-1, 1], each split between its two nearest levels in proportion to nearness."""
-    bins = logits.shape[-1]
-    u = ((labels.clamp(-1.0, 1.0) + 1.0) * (0.5 * (bins - 1))).expand(logits.shape[:-1])
-    lo = u.floor().clamp(max=bins - 2)
-    frac = (u - lo).unsqueeze(-1)
-    log_p = logits.log_softmax(-1)
-    lo = lo.long().unsqueeze(-1)
-    return -((1.0 - frac) * log_p.gather(-1, lo) + frac * log_p.gather(-1, lo + 1)).squeeze(-1)
-
-
 class LossWeights:
     """The weighted surrogate's per-component and per-frame weights for a dataset's labels."""
 
@@ -197,16 +185,11 @@ class LossWeights:
         """The batch's weighted loss (differentiable: the portable path backpropagates it).
 
         outputs (N, 4), or (N, M, 4) for an ensemble's members: then the mean of the members'
-        losses, so each member learns from its own error alone; or binned controls' logits
-        (N, M, 4, B): then the error is the cross-entropy against the label's two nearest levels
-        (weighted so that their mean is the label), in place of the squared error.
+        losses, so each member learns from its own error alone.
         """
         w = self.frame[idx].to(outputs.device)
-        if outputs.ndim == 4:
-            error = two_hot_cross_entropy(outputs, labels[:, None])
-        else:
-            diff = outputs - (labels[:, None] if outputs.ndim == 3 else labels)
-            error = diff.abs() if self.absolute else diff * diff
+        diff = outputs - (labels[:, None] if outputs.ndim == 3 else labels)
+        error = diff.abs() if self.absolute else diff * diff
         per_frame = (error * self.component.to(outputs.device)).sum(-1)
         if per_frame.ndim == 2:
             per_frame = per_frame.mean(1)
@@ -299,7 +282,7 @@ def _train_portable(
         s = states[idx].to(dev) if states is not None else None
         if pooled:
             x = policy.pooled_input(frames[idx])
-            out = policy.forward_raw(random_shift(x, config.shift, shifts), s)
+            out = policy.forward_members(random_shift(x, config.shift, shifts), s)
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
         loss = weights.loss(out, labels[idx].to(dev), idx)

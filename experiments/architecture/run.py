@@ -97,16 +97,8 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16},
         {"hold_weight": 0.3},
     ),
-    # Sixth pass: each control classified into B levels and acted on by the likeliest (its
-    # neighbours refine it), instead of regressed: the expert turns either way round.
-    "keypoint, 16 channels, hold weight 0.3, 5 bins": (
-        {"channels": 16, "bins": 5},
-        {"hold_weight": 0.3},
-    ),
-    "keypoint, 16 channels, hold weight 0.3, 11 bins": (
-        {"channels": 16, "bins": 11},
-        {"hold_weight": 0.3},
-    ),
+    # Sixth pass: each control classified into 5 or 11 levels (two-hot cross-entropy, acted on
+    # by the likeliest level): measured worse, and its code (commit 914f662) not kept.
     # Seventh pass: random shifts of the training frames (DrQ), for scenes of other shapes.
     "keypoint, 16 channels, hold weight 0.3, shift 2": (
         {"channels": 16},

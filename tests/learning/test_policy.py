@@ -458,22 +458,3 @@ def test_a_one_member_file_from_before_ensembles_still_loads(tmp_path) -> None:
     assert back.architecture.members == 1
     frames, states = _frames(2, seed=13), _states(2, seed=13)
     np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
-
-
-def test_a_binned_network_saves_loads_and_a_file_from_before_bins_regresses(tmp_path) -> None:
-    frames, states = _frames(3, seed=14), _states(3, seed=14)
-    binned = keypoint_policy(seed=6, bins=7)
-    acted = binned.act_batch(frames, states)
-    assert np.all(np.abs(acted) < 0.01 * STEP_BOUNDS)  # it holds still
-    back = Policy.load(binned.save(tmp_path / "binned.pt", version=1))
-    assert back.architecture.bins == 7
-    np.testing.assert_array_equal(back.act_batch(frames, states), acted)
-    old = keypoint_policy(seed=7)
-    path = old.save(tmp_path / "old.pt", version=1)
-    payload = torch.load(path, weights_only=False)
-    del payload["architecture"]["bins"]  # as files were written before binned controls
-    torch.save(payload, path)
-    assert Policy.load(path).architecture.bins == 0
-    for bins in (1, 2, 4, 103, True):
-        with pytest.raises(ValueError, match="bins must be 0 or an odd integer in 3-101"):
-            keypoint_policy(bins=bins)

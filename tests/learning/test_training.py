@@ -27,7 +27,6 @@ from backend.learning.training import (
     random_shift,
     surrogate_loss,
     train,
-    two_hot_cross_entropy,
 )
 from backend.sim.limits import JOINT_LIMITS, STEP_BOUNDS
 
@@ -517,42 +516,6 @@ def test_each_member_of_an_ensemble_learns_from_its_own_error() -> None:
     labels = torch.from_numpy(ds.controls[:32])
     for m in range(3):  # not only their median: every member fits the labels
         assert ((members[:, m] - labels) ** 2).sum(1).mean() < 0.2 * before, m
-
-
-def test_a_binned_keypoint_network_fits_the_task_and_picks_one_way_not_their_mean() -> None:
-    """With binned controls the network learns the same task (its output between two levels is
-    not rounded to one of them), and where the labels say "turn either way" for the same input
-    it turns one way at full step instead of averaging the two ways into not turning."""
-    ds = dataset(64, state_term=True)
-    policy = keypoint_policy(bins=11)
-    cfg = TrainingConfig(iterations=150, batch_size=16, lr=0.01, progress=False)
-    before = mean_loss(policy, ds)
-    assert before > 0.5  # a new binned policy holds still too
-    train(policy, ds, cfg)
-    assert mean_loss(policy, ds) < 0.15 * before
-
-    frames, _, states = square_problem(16, seed=2)
-    states[:] = states[0]
-    frames[:] = frames[0]  # one input, labelled both ways round
-    controls = np.zeros((16, 4))
-    controls[:, 3] = np.where(np.arange(16) % 2 == 0, 1.0, -1.0) * STEP_BOUNDS[3]
-    split = LabelledDataset()
-    split.add(frames, controls, states=states, tier="sim_expert")
-    binned, regressed = keypoint_policy(bins=5), keypoint_policy()
-    for p in (binned, regressed):
-        train(p, split, TrainingConfig(iterations=80, batch_size=16, lr=0.01, progress=False))
-    assert abs(predict(regressed, frames[:1], states[:1])[0, 3]) < 0.3  # the mean: hardly turns
-    assert abs(predict(binned, frames[:1], states[:1])[0, 3]) > 0.9  # one way, at full step
-
-
-def test_two_hot_cross_entropy_is_least_at_the_two_levels_either_side() -> None:
-    levels = torch.linspace(-1, 1, 5)  # -1, -0.5, 0, 0.5, 1
-    p = torch.tensor([0.0, 0.0, 0.5, 0.5, 0.0]).clamp_min(1e-9)
-    best = two_hot_cross_entropy(p.log()[None], torch.tensor([0.25]))
-    for other in ([0, 0, 1, 0, 0], [0, 0, 0, 1, 0], [0.2] * 5):
-        q = torch.tensor(other, dtype=torch.float32).clamp_min(1e-9)
-        assert two_hot_cross_entropy(q.log()[None], torch.tensor([0.25])) > best
-    assert float((p * levels).sum()) == pytest.approx(0.25)
 
 
 def test_random_shift_moves_each_frame_by_its_own_bounded_offset() -> None:
