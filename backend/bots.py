@@ -26,13 +26,16 @@ from typing import Any
 import httpx
 import numpy as np
 
+from backend.db.models import Role
+from backend.db.online import TERMINAL_RUN_STATUSES
 from backend.sim.limits import CONTROL_NAMES, STEP_BOUNDS
 from backend.sim.world import World
 from backend.supervisors.base import Observation
+from backend.supervisors.tiers import HUMAN_TIERS, Tier
 
 log = logging.getLogger("ladder.bots")
 
-BOT_TIERS: tuple[str, ...] = ("crowd", "expert")
+BOT_TIERS: tuple[Tier, ...] = HUMAN_TIERS
 PACES: tuple[str, ...] = ("human", "fast")
 # The simulated expert's look-ahead: "full" is the supervisor's default planner; "quick" plans
 # with far fewer simulated futures (tests, small machines).
@@ -40,7 +43,6 @@ EXPERT_EFFORT: dict[str, dict[str, int]] = {
     "full": {},
     "quick": {"samples": 3, "iterations": 1, "elites": 1, "horizon": 12},
 }
-FINISHED_RUN_STATUSES = ("done", "failed", "cancelled")
 API = "/api/v1"
 
 
@@ -120,7 +122,7 @@ class Bot:
         self._supervisor = self._make_supervisor()
 
     def _make_supervisor(self) -> Any:
-        if self.config.tier == "crowd":
+        if self.config.tier == Tier.crowd:
             from backend.supervisors.sim_crowd import SimCrowdSupervisor
 
             return SimCrowdSupervisor(seed=self.config.seed)
@@ -145,7 +147,7 @@ class Bot:
             )
         self._token = response.json()["access_token"]
         me = self._request("GET", f"{API}/me").json()
-        if me["role"] not in (self.config.tier, "admin"):
+        if me["role"] not in (self.config.tier, Role.admin):
             raise BotError(
                 f"{self.config.username} is a {me['role']} account; a {self.config.tier} bot "
                 f"needs a {self.config.tier} account"
@@ -276,7 +278,7 @@ class Bot:
         runs = self._request("GET", f"{API}/runs").json()
         if self.config.run_id is not None:
             runs = [r for r in runs if r["id"] == self.config.run_id]
-        return any(r["status"] not in FINISHED_RUN_STATUSES for r in runs)
+        return any(r["status"] not in TERMINAL_RUN_STATUSES for r in runs)
 
     def run(self) -> BotStats:
         """Label until stopped, out of `max_assignments`, or (until_done) no run is left."""

@@ -30,6 +30,9 @@ from prometheus_client.mmap_dict import MmapedDict
 from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.registry import Collector
 
+from backend.db.jobs import JobKind
+from backend.db.models import AssignmentStatus, JobStatus
+
 log = logging.getLogger("ladder.metrics")
 
 # Metrics of this process when multiprocess mode is off (in-process tests, a library user).
@@ -274,9 +277,9 @@ def job_finished(
     tier's label job also counts its labels."""
     JOBS_FINISHED.labels(kind, result).inc()
     JOB_SECONDS.labels(kind, result).observe(seconds)
-    if result in ("failed", "dead"):
+    if result in (JobStatus.failed, JobStatus.dead):
         JOB_FAILURES.labels(kind).inc()
-    if kind == "label" and result == "done" and payload and outcome:
+    if kind == JobKind.label and result == JobStatus.done and payload and outcome:
         labels = outcome.get("labels")
         if isinstance(labels, int):
             labels_stored(str(payload.get("tier", "unknown")), labels)
@@ -348,9 +351,9 @@ class DatabaseCollector(Collector):
         for tier, by_status in sorted(leases.items()):
             events.add_metric([tier, "handed_out"], sum(by_status.values()))
             for status, count in sorted(by_status.items()):
-                if status != "active":
+                if status != AssignmentStatus.active:
                     events.add_metric([tier, status], count)
-            open_.add_metric([tier], by_status.get("active", 0))
+            open_.add_metric([tier], by_status.get(AssignmentStatus.active, 0))
         yield events
         yield open_
 
@@ -373,14 +376,16 @@ class DatabaseCollector(Collector):
                 (kind, status): count
                 for kind, status, count in session.execute(
                     select(Job.kind, Job.status, func.count())
-                    .where(Job.status != "done")
+                    .where(Job.status != JobStatus.done)
                     .group_by(Job.kind, Job.status)
                 )
             }
             status = case(
                 (
-                    and_(Assignment.status == "active", Assignment.expires_at <= now),
-                    "expired",
+                    and_(
+                        Assignment.status == AssignmentStatus.active, Assignment.expires_at <= now
+                    ),
+                    AssignmentStatus.expired.value,
                 ),
                 else_=Assignment.status,
             )

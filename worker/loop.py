@@ -47,6 +47,7 @@ from backend.db.jobs import (
     release_job,
     renew_lease,
 )
+from backend.db.models import JobStatus, RunStatus
 from backend.db.online import TERMINAL_RUN_STATUSES, lock_run
 from backend.db.session import Database
 from backend.settings import Settings
@@ -81,7 +82,7 @@ def fail_run(session: Session, run_id: int | None, error: str) -> None:
         return
     run = lock_run(session, run_id)
     if run.status not in TERMINAL_RUN_STATUSES:
-        run.status = "failed"
+        run.status = RunStatus.failed
         run.error = error[-2000:]
         session.flush()
 
@@ -293,7 +294,7 @@ class Worker:
         try:
             with self.db.session() as session:
                 job = fail_job(session, ctx.job_id, self.name, record, retry_in_seconds=retry)
-                if job.status in ("dead", "failed"):
+                if job.status in (JobStatus.dead, JobStatus.failed):
                     outcome = "dead"
                     fail_run(
                         session,

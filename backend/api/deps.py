@@ -30,7 +30,7 @@ from backend.api.security import (
 from backend.api.transactions import read_transaction
 from backend.db.frames import FrameStore
 from backend.db.labelling import get_assignment
-from backend.db.models import Assignment
+from backend.db.models import Assignment, Role
 from backend.db.session import Database, run_sql
 from backend.settings import Settings
 
@@ -135,13 +135,13 @@ def require_role(*roles: str) -> Callable[[Principal], Principal]:
     return dependency
 
 
-AdminUser = Annotated[Principal, Depends(require_role("admin"))]
-LabellerUser = Annotated[Principal, Depends(require_role("crowd", "expert", "admin"))]
+AdminUser = Annotated[Principal, Depends(require_role(Role.admin))]
+LabellerUser = Annotated[Principal, Depends(require_role(Role.crowd, Role.expert, Role.admin))]
 
 
 def readable_assignment(session: Session, assignment_id: str, user: Principal) -> Assignment:
     """The assignment, if `user` holds it or is an admin: NotFound for an unknown id, 403 else."""
     assignment = get_assignment(session, assignment_id)
-    if assignment.person_id != user.id and user.role != "admin":
+    if assignment.person_id != user.id and user.role != Role.admin:
         raise HTTPException(status.HTTP_403_FORBIDDEN, detail="this is someone else's assignment")
     return assignment

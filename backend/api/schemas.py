@@ -5,18 +5,30 @@ the body, the stored run and the algorithm validate alike."""
 from __future__ import annotations
 
 from datetime import datetime
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, model_validator
 
-from backend.db.models import ROLES
+from backend.db.models import AssignmentStatus, Role, RunStatus
 from backend.db.people import MAX_PASSWORD_LENGTH, MIN_PASSWORD_LENGTH, USERNAME_PATTERN
 from backend.db.schemas import RunCreate, TierName, TierSetting
 from backend.sim.limits import CONTROL_NAMES
+from backend.supervisors.tiers import HUMAN_TIERS
 
 MAX_ID = 2**31 - 1  # ids are 32-bit integers on every backend
-RoleName = Literal["crowd", "expert", "admin"]
-assert set(RoleName.__args__) == set(ROLES)  # type: ignore[attr-defined]
+
+
+def values_of(values: type[StrEnum] | tuple[StrEnum, ...]) -> Any:
+    """A Literal of enum values: in the OpenAPI document and a 422's detail the same list of
+    strings as before (an enum type would be a $ref there, and its own error type)."""
+    return Literal[tuple(v.value for v in values)]  # type: ignore[valid-type]
+
+
+RoleName = values_of(Role)
+RunStatusName = values_of(RunStatus)
+AssignmentStatusName = values_of(AssignmentStatus)
+HumanTierName = values_of(HUMAN_TIERS)
 
 Id = Annotated[int, Field(ge=1, le=MAX_ID)]
 # A control component is a JSON number: strict, so "0.1" and false are refused rather than
@@ -87,9 +99,7 @@ class TierSettingOut(BaseModel):
 class RunOut(BaseModel):
     id: int
     name: str
-    status: Literal[
-        "pending", "running", "waiting_for_labels", "done", "failed", "paused", "cancelled"
-    ]
+    status: RunStatusName
     current_tier: TierName | None
     round: int
     tiers: list[TierSettingOut]
@@ -150,7 +160,7 @@ class AssignmentOut(BaseModel):
     run_id: int
     rollout_id: int
     tier: TierName
-    status: Literal["active", "submitted", "expired"]
+    status: AssignmentStatusName
     expires_at: datetime
     frames: list[FrameOut]
     resumed: bool | None = Field(

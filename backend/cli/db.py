@@ -11,6 +11,7 @@ import gc
 import logging
 
 from backend.cli._database import open_database
+from backend.db.models import Role
 from backend.settings import get_settings
 
 
@@ -24,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     create = users_sub.add_parser("create", help="create an account")
     create.add_argument("--username", required=True)
     create.add_argument("--password", required=True)
-    create.add_argument("--role", required=True, choices=("crowd", "expert", "admin"))
+    create.add_argument("--role", required=True, choices=tuple(Role))
     create.set_defaults(func=cmd_users_create)
     listing = users_sub.add_parser("list", help="list the accounts")
     listing.set_defaults(func=cmd_users_list)

@@ -101,7 +101,7 @@ def prepare(*, seed_demo: bool = True, bots: bool = False) -> dict[str, Any]:
     from sqlalchemy import select
 
     from backend.db.migrate import upgrade
-    from backend.db.models import Run
+    from backend.db.models import Role, Run
     from backend.db.people import create_person, get_person_by_username
     from backend.db.runs import create_run
     from backend.db.schemas import RunCreate
@@ -126,7 +126,7 @@ def prepare(*, seed_demo: bool = True, bots: bool = False) -> dict[str, Any]:
                 if not password:
                     password = secrets.token_urlsafe(12)
                     out["admin_password"] = password
-                create_person(session, ADMIN_USERNAME, password, "admin", settings)
+                create_person(session, ADMIN_USERNAME, password, Role.admin, settings)
                 out["admin_created"] = True
             if bots:
                 out["bot_password"] = os.environ.get("LADDER_BOT_PASSWORD") or (

@@ -10,7 +10,7 @@ from datetime import datetime
 from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
-from backend.db.models import Assignment, CostEntry, Run
+from backend.db.models import Assignment, AssignmentStatus, CostEntry, Run
 from backend.db.session import connection_of, run_sql
 from backend.db.unsure import UnsureFrame, unsure_counts
 
@@ -50,7 +50,7 @@ def record_of(session: Session, person_id: int, limit: int = 100) -> Record:
             Assignment.cost,
         )
         .join(Run, Run.id == Assignment.run_id)
-        .where(Assignment.person_id == person_id, Assignment.status == "submitted")
+        .where(Assignment.person_id == person_id, Assignment.status == AssignmentStatus.submitted)
         .order_by(Assignment.submitted_at.desc(), Assignment.id)
         .limit(limit)
     ).all()
@@ -61,7 +61,7 @@ def record_of(session: Session, person_id: int, limit: int = 100) -> Record:
     ]
     count, labels = session.execute(
         select(func.count(), func.coalesce(func.sum(Assignment.labels_count), 0)).where(
-            Assignment.person_id == person_id, Assignment.status == "submitted"
+            Assignment.person_id == person_id, Assignment.status == AssignmentStatus.submitted
         )
     ).one()
     unsure_total = session.scalar(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from datetime import datetime, timedelta
+from enum import StrEnum
 from typing import Any
 
 from sqlalchemy import and_, or_, select, update
@@ -20,7 +21,19 @@ from sqlalchemy.orm import Session
 
 from backend.db.base import utcnow
 from backend.db.errors import Conflict
-from backend.db.models import Job
+from backend.db.models import Job, JobStatus
+
+
+class JobKind(StrEnum):
+    """The kinds of a run's jobs, one handler each (worker.handlers.HANDLERS); the queue itself
+    takes any kind."""
+
+    start_run = "start_run"
+    plan_round = "plan_round"
+    rollout = "rollout"
+    label = "label"
+    train = "train"
+    evaluate = "evaluate"
 
 
 class LeaseLost(Conflict):
@@ -53,7 +66,7 @@ def enqueue_job(
         idempotency_key=idempotency_key,
         run_after=run_after or utcnow(),
         max_attempts=max_attempts,
-        status="queued",
+        status=JobStatus.queued,
     )
     try:
         with session.begin_nested():
@@ -82,8 +95,8 @@ def claim_job(
     """
     now = now or utcnow()
     due = or_(
-        and_(Job.status == "queued", Job.run_after <= now),
-        and_(Job.status == "running", Job.lease_expires_at <= now),
+        and_(Job.status == JobStatus.queued, Job.run_after <= now),
+        and_(Job.status == JobStatus.running, Job.lease_expires_at <= now),
     )
     query = select(Job).where(due).order_by(Job.run_after, Job.id).limit(1)
     if kinds:
@@ -95,7 +108,7 @@ def claim_job(
         if job is None:
             return None
         if job.attempts >= job.max_attempts:
-            job.status = "dead"
+            job.status = JobStatus.dead
             job.last_error = (
                 job.last_error or ""
             ) + f"\nlease expired after {job.attempts} attempts"
@@ -104,7 +117,7 @@ def claim_job(
             job.finished_at = now
             session.flush()
             continue
-        job.status = "running"
+        job.status = JobStatus.running
         job.attempts += 1
         job.lease_owner = owner
         job.lease_expires_at = now + timedelta(seconds=lease_seconds)
@@ -121,7 +134,7 @@ def held_job(session: Session, job_id: int, owner: str) -> Job:
     if session.get_bind().dialect.name == "postgresql":
         query = query.with_for_update()
     job = session.scalars(query).first()
-    if job is None or job.status != "running" or job.lease_owner != owner:
+    if job is None or job.status != JobStatus.running or job.lease_owner != owner:
         holder = "no such job" if job is None else f"{job.status}, lease {job.lease_owner}"
         raise LeaseLost(f"job {job_id} is no longer leased to {owner} ({holder})")
     return job
@@ -131,7 +144,7 @@ def renew_lease(session: Session, job_id: int, owner: str, lease_seconds: float)
     """Heartbeat: push the lease forward if `owner` still holds it; False when it was lost."""
     result = session.execute(
         update(Job)
-        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == JobStatus.running)
         .values(lease_expires_at=utcnow() + timedelta(seconds=lease_seconds))
     )
     return bool(result.rowcount)
@@ -141,9 +154,9 @@ def release_job(session: Session, job_id: int, owner: str, delay_seconds: float 
     """Hand a held job back to the queue without counting the attempt; False if not held."""
     result = session.execute(
         update(Job)
-        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == "running")
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.status == JobStatus.running)
         .values(
-            status="queued",
+            status=JobStatus.queued,
             lease_owner=None,
             lease_expires_at=None,
             attempts=Job.attempts - 1,
@@ -158,7 +171,7 @@ def complete_job(
 ) -> Job:
     """Mark a held job done with its result (in the transaction that applied its effects)."""
     job = held_job(session, job_id, owner)
-    job.status = "done"
+    job.status = JobStatus.done
     job.result = result
     job.lease_owner = None
     job.lease_expires_at = None
@@ -183,10 +196,10 @@ def fail_job(
     job.lease_owner = None
     job.lease_expires_at = None
     if retry_in_seconds is not None and job.attempts < job.max_attempts:
-        job.status = "queued"
+        job.status = JobStatus.queued
         job.run_after = utcnow() + timedelta(seconds=retry_in_seconds)
     else:
-        job.status = "dead" if retry_in_seconds is not None else "failed"
+        job.status = JobStatus.dead if retry_in_seconds is not None else JobStatus.failed
         job.finished_at = utcnow()
     session.flush()
     return job

@@ -56,7 +56,7 @@ from sqlalchemy.orm import Mapped, Session, mapped_column
 from backend.db.base import Base, utcnow
 from backend.db.errors import InvalidInput, NotFound
 from backend.db.frames import FrameStore
-from backend.db.models import Assignment, Frame, Person, Run, Seed
+from backend.db.models import Assignment, Frame, Person, Run, RunStatus, Seed
 from backend.db.schemas import FrameIn, check_control
 from backend.db.session import connection_of, db_time, json_value, run_sql
 from backend.sim import limits
@@ -212,7 +212,7 @@ def add_known_answers(
             beta=0.0,
             budget=None,
             options={"purpose": KNOWN_ANSWER_PURPOSE},
-            status="done",
+            status=RunStatus.done,
             current_tier=None,
             round=0,
         )

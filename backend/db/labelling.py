@@ -40,10 +40,13 @@ from backend.db.errors import Conflict, InvalidInput, NotFound
 from backend.db.ledger import append_charge, charge
 from backend.db.models import (
     Assignment,
+    AssignmentStatus,
     CostEntry,
     Frame,
     Rollout,
+    RolloutStatus,
     Run,
+    RunStatus,
 )
 from backend.db.rollouts import get_rollout
 from backend.db.runs import get_run
@@ -54,7 +57,7 @@ from backend.sim.limits import STEP_BOUNDS
 from backend.supervisors.tiers import PROGRAMMATIC_TIERS, cost_per_label
 
 # Runs in these states hand out no work.
-_IDLE_RUN_STATUSES = ("done", "failed", "paused", "cancelled")
+_IDLE_RUN_STATUSES = (RunStatus.done, RunStatus.failed, RunStatus.paused, RunStatus.cancelled)
 
 
 def _is_postgres(session: Session) -> bool:
@@ -168,7 +171,7 @@ def claim_assignment(
         rollout_id=rollout_id,
         tier=tier,
         person_id=person_id,
-        status="active",
+        status=AssignmentStatus.active,
         created_at=now,
         expires_at=expires_at,
     )
@@ -203,7 +206,7 @@ def open_assignment(
     table = Assignment.__table__
     query = select(table).where(
         table.c.person_id == person_id,
-        table.c.status == "active",
+        table.c.status == AssignmentStatus.active,
         table.c.expires_at > (now or utcnow()),
     )
     if tier is not None:
@@ -285,9 +288,9 @@ def release_assignment(
     owner, status, lapsed, task_id, tier = row
     if owner != person_id:
         raise Conflict(f"assignment {assignment_id} belongs to someone else")
-    if status == "submitted":
+    if status == AssignmentStatus.submitted:
         raise Conflict(f"assignment {assignment_id} is already submitted; nothing to release")
-    if status != "active" or lapsed:
+    if status != AssignmentStatus.active or lapsed:
         return None  # already back in the queue (perhaps handed to someone else since)
     run_sql(
         connection,
@@ -341,8 +344,8 @@ def expire_leases(session: Session, now: datetime | None = None) -> int:
     now = now or utcnow()
     result = session.execute(
         update(Assignment)
-        .where(Assignment.status == "active", Assignment.expires_at <= now)
-        .values(status="expired")
+        .where(Assignment.status == AssignmentStatus.active, Assignment.expires_at <= now)
+        .values(status=AssignmentStatus.expired)
     )
     return int(result.rowcount or 0)
 
@@ -371,7 +374,7 @@ def tier_cost_per_label(tiers: list[dict], tier: str) -> float:
     for entry in tiers:
         if entry["tier"] == tier:
             return cost_per_label(tier, entry.get("cost_per_demo"))
-    raise ValueError(f"tier {tier!r} is not in this run's hierarchy")
+    raise ValueError(f"tier {str(tier)!r} is not in this run's hierarchy")
 
 
 _LABEL_COLUMNS = (
@@ -460,11 +463,11 @@ def submit_labels(
     unsure = {int(f) for f in unsure}
     if unsure:  # part of what was submitted: the same labels with other flags are another body
         digest = hashlib.sha256(f"{digest} unsure {sorted(unsure)}".encode()).hexdigest()
-    if status == "submitted":
+    if status == AssignmentStatus.submitted:
         if digest_before == digest:
             return Submission(assignment_id, count_before or 0, cost_before or 0.0, False)
         raise Conflict(f"assignment {assignment_id} was already submitted with different labels")
-    if status == "expired" or lapsed:
+    if status == AssignmentStatus.expired or lapsed:
         expires_at = connection.scalar(
             select(Assignment.expires_at).where(Assignment.id == assignment_id)
         )
@@ -610,7 +613,9 @@ def record_programmatic_labels(
     returns the first charge.
     """
     if tier not in PROGRAMMATIC_TIERS:
-        raise ValueError(f"{tier!r} is not a programmatic tier ({', '.join(PROGRAMMATIC_TIERS)})")
+        raise ValueError(
+            f"{str(tier)!r} is not a programmatic tier ({', '.join(PROGRAMMATIC_TIERS)})"
+        )
     existing = session.scalars(
         select(CostEntry).where(CostEntry.idempotency_key == idempotency_key)
     ).first()
@@ -674,9 +679,8 @@ def record_programmatic_labels(
                     for (frame_id, _t), control in zip(frames, checked, strict=True)
                 ],
             )
-            session.execute(
-                update(Rollout).where(Rollout.id == rollout_id).values(status="labelled")
-            )
+            labelled = update(Rollout).where(Rollout.id == rollout_id)
+            session.execute(labelled.values(status=RolloutStatus.labelled))
     except IntegrityError:
         # Another process charged the same key between our lookup and insert: theirs stands.
         existing = session.scalars(

@@ -9,13 +9,15 @@ people ─< assignments >─ label_tasks >─ rollouts >─ runs
               labels >── frames ────────────┘        cost_ledger (append-only) >─ runs
 runs ─< policy_versions ─< evaluations               jobs (the worker's queue) >─ runs
 
-Enumerated columns are strings with CHECK constraints (adding a value is a small migration).
+Enumerated columns hold a StrEnum's values (Enum(native_enum=False): VARCHAR, read back as the
+enum) with CHECK constraints where the value set is closed (adding a value is a small migration).
 Controls and states are JSON lists of 4 floats in limits.CONTROL_NAMES order, physical units.
 """
 
 from __future__ import annotations
 
 from datetime import datetime
+from enum import StrEnum
 from typing import Any
 
 from sqlalchemy import (
@@ -23,6 +25,7 @@ from sqlalchemy import (
     BigInteger,
     Boolean,
     CheckConstraint,
+    Enum,
     Float,
     ForeignKey,
     Index,
@@ -36,24 +39,53 @@ from sqlalchemy import (
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from backend.db.base import Base, utcnow
+from backend.supervisors.tiers import Tier
 
-ROLES: tuple[str, ...] = ("crowd", "expert", "admin")
+
+class Role(StrEnum):
+    """What a person may do; crowd and expert also name the tier their labels count for."""
+
+    crowd = "crowd"
+    expert = "expert"
+    admin = "admin"
+
+
 # The tier a person's labels count for, by role (admins label as experts when they label at all).
-ROLE_TIER: dict[str, str] = {"crowd": "crowd", "expert": "expert"}
+ROLE_TIER: dict[Role, Tier] = {Role.crowd: Tier.crowd, Role.expert: Tier.expert}
 
-RUN_STATUSES: tuple[str, ...] = (
-    "pending",
-    "running",
-    "waiting_for_labels",
-    "done",
-    "failed",
-    "paused",
-    "cancelled",
-)
-ROLLOUT_STATUSES: tuple[str, ...] = ("recorded", "labelled")
-TASK_STATUSES: tuple[str, ...] = ("open", "done")
-ASSIGNMENT_STATUSES: tuple[str, ...] = ("active", "submitted", "expired")
-JOB_STATUSES: tuple[str, ...] = ("queued", "running", "done", "failed", "dead")
+
+class RunStatus(StrEnum):
+    pending = "pending"
+    running = "running"
+    waiting_for_labels = "waiting_for_labels"
+    done = "done"
+    failed = "failed"
+    paused = "paused"
+    cancelled = "cancelled"
+
+
+class RolloutStatus(StrEnum):
+    recorded = "recorded"
+    labelled = "labelled"
+
+
+class TaskStatus(StrEnum):
+    open = "open"
+    done = "done"
+
+
+class AssignmentStatus(StrEnum):
+    active = "active"
+    submitted = "submitted"
+    expired = "expired"
+
+
+class JobStatus(StrEnum):
+    queued = "queued"
+    running = "running"
+    done = "done"
+    failed = "failed"
+    dead = "dead"
 
 
 # Seeds are unsigned 32-bit (backend.sim.seeds): a 64-bit column holds every one unchanged.
@@ -61,21 +93,32 @@ JOB_STATUSES: tuple[str, ...] = ("queued", "running", "done", "failed", "dead")
 Seed = BigInteger().with_variant(Integer(), "sqlite")
 
 
-def _in(column: str, values: tuple[str, ...]) -> str:
-    return f"{column} IN ({', '.join(repr(v) for v in values)})"
+def _in(column: str, values: type[StrEnum]) -> str:
+    return f"{column} IN ({', '.join(repr(v.value) for v in values)})"
+
+
+def _enum(values: type[StrEnum], length: int) -> Enum:
+    """A column of an enum's values as VARCHAR(length); its CHECK, if any, is in __table_args__."""
+    return Enum(
+        values,
+        native_enum=False,
+        create_constraint=False,
+        length=length,
+        values_callable=lambda members: [m.value for m in members],
+    )
 
 
 class Person(Base):
     __tablename__ = "people"
     __table_args__ = (
-        CheckConstraint(_in("role", ROLES), name="role"),
+        CheckConstraint(_in("role", Role), name="role"),
         # Names are unique without regard to case ("CROWD1" is "crowd1").
         Index("uq_people_username_lower", func.lower(text("username")), unique=True),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     username: Mapped[str] = mapped_column(String(64), unique=True)
-    role: Mapped[str] = mapped_column(String(16))
+    role: Mapped[Role] = mapped_column(_enum(Role, 16))
     password_hash: Mapped[str] = mapped_column(String(255))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     disabled: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
@@ -97,7 +140,7 @@ class RevokedToken(Base):
 
 class Run(Base):
     __tablename__ = "runs"
-    __table_args__ = (CheckConstraint(_in("status", RUN_STATUSES), name="status"),)
+    __table_args__ = (CheckConstraint(_in("status", RunStatus), name="status"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
@@ -111,8 +154,8 @@ class Run(Base):
     beta: Mapped[float] = mapped_column(Float)
     budget: Mapped[float | None] = mapped_column(Float)
     options: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # training settings
-    status: Mapped[str] = mapped_column(String(24), default="pending")
-    current_tier: Mapped[str | None] = mapped_column(String(16))
+    status: Mapped[RunStatus] = mapped_column(_enum(RunStatus, 24), default=RunStatus.pending)
+    current_tier: Mapped[Tier | None] = mapped_column(_enum(Tier, 16))
     round: Mapped[int] = mapped_column(Integer, default=0)
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -123,25 +166,27 @@ class Run(Base):
         for entry in self.tiers:
             if entry["tier"] == tier:
                 return entry
-        raise ValueError(f"tier {tier!r} is not in run {self.id}'s hierarchy")
+        raise ValueError(f"tier {str(tier)!r} is not in run {self.id}'s hierarchy")
 
 
 class Rollout(Base):
     __tablename__ = "rollouts"
     __table_args__ = (
-        CheckConstraint(_in("status", ROLLOUT_STATUSES), name="status"),
+        CheckConstraint(_in("status", RolloutStatus), name="status"),
         Index("ix_rollouts_run_id_round", "run_id", "round"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
     round: Mapped[int] = mapped_column(Integer)
-    tier: Mapped[str | None] = mapped_column(String(16))  # the tier whose round it belongs to
+    tier: Mapped[Tier | None] = mapped_column(_enum(Tier, 16))  # the tier whose round it is
     policy_version: Mapped[int | None] = mapped_column(Integer)  # None: no policy yet
     seed: Mapped[int | None] = mapped_column(Seed)
     config: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # SceneConfig.to_dict()
     outcome: Mapped[int | None] = mapped_column(Integer)  # 0/1/2 at the roll-out's end
-    status: Mapped[str] = mapped_column(String(16), default="recorded")
+    status: Mapped[RolloutStatus] = mapped_column(
+        _enum(RolloutStatus, 16), default=RolloutStatus.recorded
+    )
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     frames: Mapped[list[Frame]] = relationship(
@@ -175,15 +220,15 @@ class LabelTask(Base):
     __tablename__ = "label_tasks"
     __table_args__ = (
         UniqueConstraint("rollout_id", "tier"),
-        CheckConstraint(_in("status", TASK_STATUSES), name="status"),
+        CheckConstraint(_in("status", TaskStatus), name="status"),
         Index("ix_label_tasks_tier_status", "tier", "status"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
     rollout_id: Mapped[int] = mapped_column(ForeignKey("rollouts.id"))
-    tier: Mapped[str] = mapped_column(String(16))
-    status: Mapped[str] = mapped_column(String(8), default="open")
+    tier: Mapped[Tier] = mapped_column(_enum(Tier, 16))
+    status: Mapped[TaskStatus] = mapped_column(_enum(TaskStatus, 8), default=TaskStatus.open)
     lease_expires_at: Mapped[datetime | None] = mapped_column()
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     done_at: Mapped[datetime | None] = mapped_column()
@@ -192,7 +237,7 @@ class LabelTask(Base):
 class Assignment(Base):
     __tablename__ = "assignments"
     __table_args__ = (
-        CheckConstraint(_in("status", ASSIGNMENT_STATUSES), name="status"),
+        CheckConstraint(_in("status", AssignmentStatus), name="status"),
         # The hard guarantee behind the lease: at most one active assignment per task.
         Index(
             "uq_assignments_active_task",
@@ -208,9 +253,11 @@ class Assignment(Base):
     task_id: Mapped[int] = mapped_column(ForeignKey("label_tasks.id"))
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
     rollout_id: Mapped[int] = mapped_column(ForeignKey("rollouts.id"))
-    tier: Mapped[str] = mapped_column(String(16))
+    tier: Mapped[Tier] = mapped_column(_enum(Tier, 16))
     person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
-    status: Mapped[str] = mapped_column(String(16), default="active")
+    status: Mapped[AssignmentStatus] = mapped_column(
+        _enum(AssignmentStatus, 16), default=AssignmentStatus.active
+    )
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     expires_at: Mapped[datetime] = mapped_column()
     submitted_at: Mapped[datetime | None] = mapped_column()
@@ -229,7 +276,7 @@ class CostEntry(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
-    tier: Mapped[str] = mapped_column(String(16))
+    tier: Mapped[Tier] = mapped_column(_enum(Tier, 16))
     person_id: Mapped[int | None] = mapped_column(ForeignKey("people.id"))
     rollout_id: Mapped[int | None] = mapped_column(ForeignKey("rollouts.id"))
     assignment_id: Mapped[str | None] = mapped_column(ForeignKey("assignments.id"))
@@ -253,7 +300,7 @@ class Label(Base):
     frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"))
     rollout_id: Mapped[int] = mapped_column(ForeignKey("rollouts.id"))  # denormalised for export
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))  # denormalised for export
-    tier: Mapped[str] = mapped_column(String(16))
+    tier: Mapped[Tier] = mapped_column(_enum(Tier, 16))
     person_id: Mapped[int | None] = mapped_column(ForeignKey("people.id"))  # None: programmatic
     assignment_id: Mapped[str | None] = mapped_column(ForeignKey("assignments.id"))
     ledger_entry_id: Mapped[int] = mapped_column(ForeignKey("cost_ledger.id"))  # its charge
@@ -269,7 +316,7 @@ class PolicyVersion(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
     version: Mapped[int] = mapped_column(Integer)
-    tier: Mapped[str] = mapped_column(String(16))
+    tier: Mapped[Tier] = mapped_column(_enum(Tier, 16))
     round: Mapped[int] = mapped_column(Integer)
     blob_key: Mapped[str] = mapped_column(String(64))  # sha256 of the state-dict file
     size_bytes: Mapped[int] = mapped_column(Integer)
@@ -285,7 +332,7 @@ class Evaluation(Base):
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
     policy_version_id: Mapped[int] = mapped_column(ForeignKey("policy_versions.id"))
     policy_version: Mapped[int] = mapped_column(Integer)
-    tier: Mapped[str] = mapped_column(String(16))
+    tier: Mapped[Tier] = mapped_column(_enum(Tier, 16))
     round: Mapped[int] = mapped_column(Integer)
     cumulative_cost: Mapped[float] = mapped_column(Float)
     score: Mapped[float] = mapped_column(Float)  # mean outcome, 0..2
@@ -298,7 +345,7 @@ class Job(Base):
 
     __tablename__ = "jobs"
     __table_args__ = (
-        CheckConstraint(_in("status", JOB_STATUSES), name="status"),
+        CheckConstraint(_in("status", JobStatus), name="status"),
         Index("ix_jobs_status_run_after", "status", "run_after"),
     )
 
@@ -306,7 +353,7 @@ class Job(Base):
     kind: Mapped[str] = mapped_column(String(64))
     payload: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id"))
-    status: Mapped[str] = mapped_column(String(16), default="queued")
+    status: Mapped[JobStatus] = mapped_column(_enum(JobStatus, 16), default=JobStatus.queued)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     max_attempts: Mapped[int] = mapped_column(Integer, default=5)
     run_after: Mapped[datetime] = mapped_column(default=utcnow)

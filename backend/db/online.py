@@ -21,11 +21,20 @@ from sqlalchemy.orm import Mapped, Session, mapped_column
 
 from backend.db.base import Base, utcnow
 from backend.db.errors import Conflict, NotFound
-from backend.db.models import Evaluation, Job, LabelTask, PolicyVersion, Run
+from backend.db.models import Evaluation, Job, LabelTask, PolicyVersion, Run, RunStatus, TaskStatus
+from backend.supervisors.tiers import HUMAN_TIERS
 
 # Runs in these states take no more work; the worker completes their jobs as no-ops.
-TERMINAL_RUN_STATUSES: tuple[str, ...] = ("done", "failed", "cancelled")
-ACTIVE_RUN_STATUSES: tuple[str, ...] = ("pending", "running", "waiting_for_labels")
+TERMINAL_RUN_STATUSES: tuple[RunStatus, ...] = (
+    RunStatus.done,
+    RunStatus.failed,
+    RunStatus.cancelled,
+)
+ACTIVE_RUN_STATUSES: tuple[RunStatus, ...] = (
+    RunStatus.pending,
+    RunStatus.running,
+    RunStatus.waiting_for_labels,
+)
 
 
 class RunLoop(Base):
@@ -83,7 +92,7 @@ def _waiting_for_people(session: Session, run: Run, loop: RunLoop | None) -> boo
     if loop is None or loop.plan is None:
         return False
     plan = loop.plan
-    if plan["tier"] not in ("crowd", "expert"):
+    if plan["tier"] not in HUMAN_TIERS:
         return False
     stored = len(round_rollouts(session, run.id, int(plan["global_round"])))
     if stored < len(plan["rollouts"]):
@@ -96,7 +105,7 @@ def _waiting_for_people(session: Session, run: Run, loop: RunLoop | None) -> boo
             OnlineRollout.run_id == run.id,
             OnlineRollout.global_round == int(plan["global_round"]),
             LabelTask.tier == plan["tier"],
-            LabelTask.status == "done",
+            LabelTask.status == TaskStatus.done,
         )
     )
     return int(done or 0) < len(plan["rollouts"])
@@ -120,7 +129,7 @@ def pause_run(session: Session, run_id: int) -> Run:
     run = lock_run(session, run_id)
     if run.status in TERMINAL_RUN_STATUSES:
         raise Conflict(f"run {run_id} is {run.status}; only an unfinished run can be paused")
-    run.status = "paused"
+    run.status = RunStatus.paused
     session.flush()
     return run
 
@@ -128,17 +137,17 @@ def pause_run(session: Session, run_id: int) -> Run:
 def resume_run(session: Session, run_id: int) -> Run:
     """Let a paused run go on, in the status its progress implies. Conflict unless paused."""
     run = lock_run(session, run_id)
-    if run.status != "paused":
+    if run.status != RunStatus.paused:
         raise Conflict(f"run {run_id} is {run.status}, not paused")
     loop = get_run_loop(session, run_id)
     if loop is None:
-        run.status = "pending"
+        run.status = RunStatus.pending
     elif loop.finished and _all_versions_scored(session, run_id):
-        run.status = "done"
+        run.status = RunStatus.done
     elif _waiting_for_people(session, run, loop):
-        run.status = "waiting_for_labels"
+        run.status = RunStatus.waiting_for_labels
     else:
-        run.status = "running"
+        run.status = RunStatus.running
     session.flush()
     return run
 
@@ -148,7 +157,7 @@ def cancel_run(session: Session, run_id: int) -> Run:
     run = lock_run(session, run_id)
     if run.status in TERMINAL_RUN_STATUSES:
         raise Conflict(f"run {run_id} is already {run.status}")
-    run.status = "cancelled"
+    run.status = RunStatus.cancelled
     session.flush()
     return run
 

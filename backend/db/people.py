@@ -17,7 +17,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.db.errors import Conflict, NotFound
-from backend.db.models import ROLES, Person
+from backend.db.models import Person, Role
 from backend.settings import Settings, get_settings
 
 USERNAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,64}$"
@@ -56,8 +56,8 @@ def check_new_account(username: str, password: str, role: str) -> None:
         raise ValueError(
             f"password must be {MIN_PASSWORD_LENGTH}-{MAX_PASSWORD_LENGTH} characters long"
         )
-    if role not in ROLES:
-        raise ValueError(f"unknown role {role!r}; expected one of {', '.join(ROLES)}")
+    if role not in tuple(Role):
+        raise ValueError(f"unknown role {role!r}; expected one of {', '.join(Role)}")
 
 
 def create_person(
@@ -113,11 +113,11 @@ def set_password(
 def set_disabled(session: Session, person: Person, disabled: bool) -> Person:
     """Disable (tokens refused, no sign-in) or enable an account. Tokens from before a disable
     stay refused after enabling again. Conflict for disabling the last enabled admin."""
-    if disabled and not person.disabled and person.role == "admin":
+    if disabled and not person.disabled and person.role == Role.admin:
         others = session.scalar(
             select(func.count())
             .select_from(Person)
-            .where(Person.role == "admin", Person.disabled.is_(False), Person.id != person.id)
+            .where(Person.role == Role.admin, Person.disabled.is_(False), Person.id != person.id)
         )
         if not others:
             raise Conflict(f"{person.username!r} is the last enabled admin")

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from backend.db.errors import Conflict, NotFound
 from backend.db.frames import FrameStore
-from backend.db.models import Frame, LabelTask, Rollout
+from backend.db.models import Frame, LabelTask, Rollout, RolloutStatus, TaskStatus
 from backend.db.runs import get_run
 from backend.db.schemas import FrameIn, check_vector4
 from backend.db.session import connection_of, run_sql
@@ -65,7 +65,7 @@ def create_rollout(
         seed=seed,
         config=config,
         outcome=outcome,
-        status="recorded",
+        status=RolloutStatus.recorded,
     )
     session.add(rollout)
     session.flush()
@@ -149,7 +149,7 @@ def queue_for_labelling(session: Session, rollout_id: int, tier: str) -> LabelTa
     if tier not in HUMAN_TIERS:
         raise ValueError(
             f"only human tiers ({', '.join(HUMAN_TIERS)}) are queued; "
-            f"label {tier!r} with record_programmatic_labels"
+            f"label {str(tier)!r} with record_programmatic_labels"
         )
     rollout = get_rollout(session, rollout_id)
     run = get_run(session, rollout.run_id)
@@ -164,7 +164,7 @@ def queue_for_labelling(session: Session, rollout_id: int, tier: str) -> LabelTa
     )
     if queued >= cap:
         raise Conflict(f"run {run.id} has used its cap of {cap} {tier} demonstrations")
-    task = LabelTask(run_id=run.id, rollout_id=rollout_id, tier=tier, status="open")
+    task = LabelTask(run_id=run.id, rollout_id=rollout_id, tier=tier, status=TaskStatus.open)
     session.add(task)
     session.flush()
     return task
@@ -172,7 +172,7 @@ def queue_for_labelling(session: Session, rollout_id: int, tier: str) -> LabelTa
 
 def open_tasks(session: Session, run_id: int, tier: str | None = None) -> list[LabelTask]:
     """The run's roll-outs still waiting for human labels (leased or not)."""
-    query = select(LabelTask).where(LabelTask.run_id == run_id, LabelTask.status == "open")
+    query = select(LabelTask).where(LabelTask.run_id == run_id, LabelTask.status == TaskStatus.open)
     if tier is not None:
         query = query.where(LabelTask.tier == tier)
     return list(session.scalars(query.order_by(LabelTask.id)))

@@ -6,7 +6,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.db.errors import NotFound
-from backend.db.models import RUN_STATUSES, Run
+from backend.db.models import Run, RunStatus
 from backend.learning.spec import InvalidRunSpec, RunSpec
 from backend.supervisors.tiers import validate_tier
 
@@ -34,8 +34,8 @@ def create_run(session: Session, spec: RunSpec) -> Run:
     run = Run(
         **{name: settings.pop(name) for name in RUN_COLUMNS},
         options=settings,
-        status="pending",
-        current_tier=spec.tiers[0].tier.value,
+        status=RunStatus.pending,
+        current_tier=spec.tiers[0].tier,
         round=0,
     )
     session.add(run)
@@ -76,8 +76,9 @@ def update_run_state(
     """Move a run on (the worker's job): status, tier, round, and the error of a failed run."""
     run = get_run(session, run_id)
     if status is not None:
-        if status not in RUN_STATUSES:
-            raise ValueError(f"unknown run status {status!r}; expected one of {RUN_STATUSES}")
+        if status not in tuple(RunStatus):
+            expected = tuple(s.value for s in RunStatus)
+            raise ValueError(f"unknown run status {status!r}; expected one of {expected}")
         run.status = status
     if current_tier is not None:
         run.tier_settings(validate_tier(current_tier))

@@ -22,7 +22,7 @@ from fastapi.openapi.utils import _get_api_route_for_openapi
 
 from backend.api.deps import get_current_user, require_role
 from backend.api.security import ALGORITHM, create_access_token
-from backend.db.models import ROLES
+from backend.db.models import Role
 from backend.db.people import create_person
 from backend.db.policies import add_policy_version, policy_store
 
@@ -55,7 +55,7 @@ def allowed_roles(dependant) -> frozenset[str] | None:
     calls = list(_calls(dependant))
     if get_current_user not in calls:
         return None
-    roles = set(ROLES)
+    roles = set(Role)
     for call in calls:
         if getattr(call, "__code__", None) is _ROLE_CHECK:
             roles &= set(inspect.getclosurevars(call).nonlocals["roles"])
@@ -90,7 +90,7 @@ def matrix(world):
         add_policy_version(
             session, run_id, "analytical", 0, b"w", policy_store(world.settings.policies_dir)
         )
-        for name, role in [(r, r) for r in ROLES] + [
+        for name, role in [(r.value, r) for r in Role] + [
             ("disabled_admin", "admin"),
             ("target", "crowd"),
         ]:
@@ -132,7 +132,7 @@ def matrix(world):
         "disabled account": lambda: token("disabled_admin"),
         "signed-out token": signed_out,
     }
-    for role in ROLES:
+    for role in Role:
         callers[role] = lambda role=role: token(role)
     ids = {
         "run_id": run_id,

@@ -35,7 +35,7 @@ from backend.db.known_answers import (
     quality_scores,
 )
 from backend.db.ledger import costs_by_person, costs_for_run
-from backend.db.models import ROLES, Frame, Person, Rollout
+from backend.db.models import Frame, Person, Role, Rollout
 from backend.db.online import (
     TERMINAL_RUN_STATUSES,
     cancel_run,
@@ -92,7 +92,7 @@ def admin_or_page(request: Request) -> Principal | Response:
     user = page_user(request)
     if user is None:
         return to_login(request)
-    if user.role != "admin":
+    if user.role != Role.admin:
         return forbidden(request, user, "The console is for admins.")
     return user
 
@@ -155,7 +155,7 @@ def _people(
         active="people",
         status_code=status_code,
         people=rows,
-        roles=ROLES,
+        roles=tuple(Role),
         notice=notice,
         errors=errors or {},
         row_errors=row_errors or {},

@@ -19,6 +19,7 @@ from fastapi.templating import Jinja2Templates
 
 from backend.api.deps import page_principal
 from backend.api.security import SESSION_COOKIE, Principal, csrf_token_for, decode_access_token
+from backend.db.models import Role
 from backend.settings import Settings
 
 FRONTEND_DIR = Path(__file__).resolve().parents[3] / "frontend"
@@ -40,49 +41,49 @@ NAV_ITEMS: list[dict[str, Any]] = [
         "id": "label",
         "href": "/label",
         "title": "Label",
-        "roles": ("crowd", "expert"),
+        "roles": (Role.crowd, Role.expert),
         "blurb": "Correct a roll-out of the robot, frame by frame.",
     },
     {
         "id": "history",
         "href": "/history",
         "title": "My work",
-        "roles": ("crowd", "expert"),
+        "roles": (Role.crowd, Role.expert),
         "blurb": "The roll-outs you labelled and what you earned.",
     },
     {
         "id": "tutorial",
         "href": "/tutorial",
         "title": "Tutorial",
-        "roles": ("crowd", "expert", "admin"),
+        "roles": (Role.crowd, Role.expert, Role.admin),
         "blurb": "Practise on a virtual robot and on frames with known answers.",
     },
     {
         "id": "admin",
         "href": "/admin",
         "title": "Dashboard",
-        "roles": ("admin",),
+        "roles": (Role.admin,),
         "blurb": "Runs, costs by tier, labels per person, score against cost.",
     },
     {
         "id": "people",
         "href": "/admin/people",
         "title": "People",
-        "roles": ("admin",),
+        "roles": (Role.admin,),
         "blurb": "Add people, disable or enable them, set their passwords.",
     },
     {
         "id": "review",
         "href": "/admin/review",
         "title": "Review",
-        "roles": ("admin",),
+        "roles": (Role.admin,),
         "blurb": "Approve or reject people's labels, drawn over their frames.",
     },
     {
         "id": "docs",
         "href": "/docs",
         "title": "API docs",
-        "roles": ("admin",),
+        "roles": (Role.admin,),
         "blurb": "The REST API's OpenAPI documentation.",
     },
 ]

@@ -38,6 +38,7 @@ from backend.api.security import (
     revoke_token,
 )
 from backend.db.history import tutorial_progress
+from backend.db.models import Role
 from backend.db.people import authenticate
 from backend.settings import Settings
 
@@ -51,7 +52,7 @@ def safe_next(target: str | None, user_role: str | None = None) -> str:
     """A local path to go to after signing in (never another site)."""
     if target and target.startswith("/") and not target.startswith("//") and "\\" not in target:
         return target
-    return "/admin" if user_role == "admin" else "/"
+    return "/admin" if user_role == Role.admin else "/"
 
 
 # --- sign-in CSRF (double submit) ----------------------------------------------------------------
@@ -275,7 +276,7 @@ def admin_page(request: Request) -> Response:
     user = page_user(request)
     if user is None:
         return to_login(request)
-    if user.role != "admin":
+    if user.role != Role.admin:
         return forbidden(request, user, "The dashboard is for admins.")
     return render(
         request, "admin.html", user, active="admin", refresh_ms=timings(request)["refresh_ms"]

@@ -6,7 +6,7 @@ import functools
 import json
 import threading
 from collections.abc import Sequence
-from typing import Annotated, Literal
+from typing import Annotated
 
 from cachetools import LRUCache
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
@@ -26,6 +26,7 @@ from backend.api.json_body import json_body, request_body
 from backend.api.schemas import (
     MAX_ID,
     AssignmentOut,
+    HumanTierName,
     LabelsIn,
     SubmissionOut,
 )
@@ -41,7 +42,7 @@ from backend.db.labelling import (
     submit_labels,
     take_assignment,
 )
-from backend.db.models import Assignment, Frame
+from backend.db.models import Assignment, Frame, Role
 from backend.db.rollouts import frame_rows, frame_text_rows, frame_text_rows_by_id
 from backend.db.session import run_sql
 from backend.sim.limits import CONTROL_NAMES
@@ -160,7 +161,7 @@ def assignment_json(
 
 
 def _labelling_tier(user: Principal, tier: str | None) -> str:
-    if user.role == "admin":
+    if user.role == Role.admin:
         if tier is None:
             raise HTTPException(
                 422, detail="admins name the tier to label for: ?tier=crowd or ?tier=expert"
@@ -195,7 +196,7 @@ async def post_assignment(
     db: DatabaseDep,
     settings: SettingsDep,
     tier: Annotated[
-        Literal["crowd", "expert"] | None,
+        HumanTierName | None,
         Query(
             description="the tier to label for: by role for crowd and expert; admins must name it"
         ),
@@ -205,7 +206,7 @@ async def post_assignment(
     ] = None,
 ) -> AssignmentOut | Response:
     tier = _labelling_tier(user, tier)
-    if settings.require_tutorial and user.role != "admin":
+    if settings.require_tutorial and user.role != Role.admin:
         answered, total = await read_transaction(
             db, functools.partial(tutorial_progress, person_id=user.id)
         )
@@ -259,11 +260,11 @@ def get_current_assignment(
     user: LabellerUser,
     db: DatabaseDep,
     tier: Annotated[
-        Literal["crowd", "expert"] | None,
+        HumanTierName | None,
         Query(description="the tier: by role for crowd and expert; admins may name one"),
     ] = None,
 ) -> AssignmentOut | Response:
-    if user.role != "admin":
+    if user.role != Role.admin:
         tier = _labelling_tier(user, tier)
     with db.session(write=False) as session:
         assignment = open_assignment(session, user.id, tier)

@@ -19,7 +19,7 @@ from backend.api.deps import DatabaseDep, LabellerUser, SettingsDep
 from backend.api.errors import responses
 from backend.db.base import utcnow
 from backend.db.errors import Conflict, NotFound
-from backend.db.models import Assignment, LabelTask
+from backend.db.models import Assignment, AssignmentStatus, LabelTask
 
 router = APIRouter(tags=["labelling"])
 
@@ -58,9 +58,9 @@ def renew_assignment(
         query = query.with_for_update()
     task = session.scalars(query).one()
     session.refresh(assignment)
-    if assignment.status == "submitted":
+    if assignment.status == AssignmentStatus.submitted:
         raise Conflict(f"assignment {assignment_id} is already submitted")
-    if assignment.status != "active" or assignment.expires_at <= now:
+    if assignment.status != AssignmentStatus.active or assignment.expires_at <= now:
         raise Conflict(f"assignment {assignment_id} expired at {assignment.expires_at.isoformat()}")
     limit = assignment.created_at + timedelta(seconds=MAX_HOLD_LEASES * lease_seconds)
     if now >= limit:
