@@ -242,12 +242,13 @@ class RunSpec(BaseModel):
         default=Loss(_TRAINING.loss),
         description="the training loss per control: l2 (squared error) or l1 (absolute error)",
     )
-    shift: int = Field(
-        default=_TRAINING.shift,
+    shift: int | None = Field(
+        default=None,
         ge=0,
         le=16,
-        description="training frames shifted at random by up to this many pixels of the "
-        "keypoint network's input (augmentation; 0: none); the paper's network has none",
+        description="the keypoint network's training frames shifted at random by up to this "
+        f"many pixels of its input (augmentation; 0: none; default: {_TRAINING.shift}); the "
+        "paper's network has none",
     )
     warm_start: bool = Field(
         default=True,
@@ -332,7 +333,7 @@ class RunSpec(BaseModel):
 
     @field_validator("shift")
     @classmethod
-    def _shift_of_the_keypoint_network(cls, shift: int, info: ValidationInfo) -> int:
+    def _shift_of_the_keypoint_network(cls, shift: int | None, info: ValidationInfo) -> int | None:
         network = info.data.get("network")
         if shift and network is not None and network != Network.KEYPOINT:
             raise ValueError(f"shift > 0 needs the keypoint network, not {network.value!r}")
@@ -399,7 +400,7 @@ class RunSpec(BaseModel):
             rotation_weight=self.rotation_weight,
             hold_weight=self.hold_weight,
             loss=self.loss.value,
-            shift=self.shift,
+            shift=_TRAINING.shift if self.shift is None else self.shift,
             seed=seed,
             progress=False,
         )

@@ -66,9 +66,10 @@ class TrainingConfig:
     rotation_weight: float = 1.0
     hold_weight: float = 0.3  # experiments/architecture: 0.3 ranked above 1 on validation
     loss: str = "l2"  # one of LOSSES
-    # Random shifts of each training frame by up to this many pixels of the network's input
-    # (the keypoint network's pooled frame), edges repeated (DrQ's augmentation): 0 is none.
-    shift: int = 0
+    # Random shifts of each keypoint network's training frame by up to this many pixels of its
+    # (pooled) input, edges repeated (DrQ's augmentation; 0: none; the paper's network has
+    # none). experiments/architecture: 4 ranked above 0, 2 and 8 on validation (3 seeds each).
+    shift: int = 4
     seed: int = 0
     progress: bool = True
     path: str = "fast"  # "fast" or "portable" (see module doc)
@@ -219,8 +220,6 @@ def train(
         raise ValueError(f"dataset must be a LabelledDataset, got {type(dataset).__name__}")
     if len(dataset) == 0:
         raise ValueError("cannot train on an empty dataset")
-    if config.shift and not isinstance(policy, KeypointPolicy):
-        raise ValueError(f"shift > 0 needs the keypoint network, not {policy.network.value!r}")
     iterations = config.iterations_for(len(dataset))
     sampler = BatchSampler(len(dataset), config.batch_size, config.seed)
     labels = torch.from_numpy(dataset.controls)

@@ -53,11 +53,13 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
         "members": 1,
+        "shift": 0,  # as run before the shift augmentation was the default
     },
     "bc_sim_expert_20_median3": {  # the same, with the median of 3 keypoint networks
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
         "members": 3,
+        "shift": 0,
     },
     "dagger_sim_expert_20": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
@@ -65,12 +67,20 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "beta": 0.5,  # the best of the DAgger-defaults study on the validation set
         "epsilon": 0.0,  # run every round: the comparison is at the same number of labels
         "members": 1,
+        "shift": 0,  # as run before the shift augmentation was the default
     },
     "analytical_only": {
         "tiers": [{"tier": "analytical", "demos": 30}],
         "rollouts_per_round": 10,
         "epsilon": 0.0,
         "members": 1,
+        "shift": 0,  # as run before the shift augmentation was the default
+    },
+    "bc_sim_expert_20_shift4": {  # BC with the default since (frames shifted up to 4 px)
+        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        "rollouts_per_round": 20,
+        "members": 1,
+        "shift": 4,
     },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
@@ -83,7 +93,12 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 }
 
 
-_DAGGER_20 = {"tiers": [{"tier": "sim_expert", "demos": 20}], "epsilon": 0.0, "members": 1}
+_DAGGER_20 = {
+    "tiers": [{"tier": "sim_expert", "demos": 20}],
+    "epsilon": 0.0,
+    "members": 1,
+    "shift": 0,
+}
 DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
     "5 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 5},
     "10 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 10},

@@ -528,7 +528,5 @@ def test_random_shift_moves_each_frame_by_its_own_bounded_offset() -> None:
     assert all(abs(r - 10) <= 3 and abs(c - 10) <= 3 for r, c in where)
     assert len(set(where)) > 1  # each frame its own offset
     assert random_shift(x, 0, g) is x
-    with pytest.raises(ValueError, match="shift > 0 needs the keypoint network"):
-        train(paper_policy(), dataset(8), TrainingConfig(iterations=1, shift=2, progress=False))
     with pytest.raises(ValueError, match="shift must be an integer in 0-16"):
         TrainingConfig(shift=-1)
