@@ -34,20 +34,10 @@ from sqlalchemy.orm import Session
 
 from backend.db import known_answers
 from backend.db.frames import FrameStore
-from backend.db.jobs import JobKind, enqueue_job
+from backend.db.jobs import enqueue_job
 from backend.db.labelling import expire_leases, record_programmatic_labels
 from backend.db.ledger import total_cost
-from backend.db.models import (
-    Evaluation,
-    Job,
-    JobStatus,
-    Label,
-    PolicyVersion,
-    Rollout,
-    RolloutStatus,
-    Run,
-    RunStatus,
-)
+from backend.db.models import Evaluation, Job, Label, PolicyVersion, Rollout, Run
 from backend.db.online import (
     ACTIVE_RUN_STATUSES,
     TERMINAL_RUN_STATUSES,
@@ -62,6 +52,7 @@ from backend.db.reviews import not_rejected, rejected_label_keys
 from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling
 from backend.db.runs import get_run, run_spec
 from backend.db.schemas import FrameIn
+from backend.db.unsure import UnsureFrame
 from backend.learning.dagger import HierarchicalDAgger, RoundPlan
 from backend.learning.dataset import LabelledDataset
 from backend.learning.evaluation import evaluate
@@ -139,7 +130,7 @@ def _active_run(ctx: JobContext, session: Session) -> Run | None:
     if run.status in TERMINAL_RUN_STATUSES:
         ctx.result = {"skipped": f"run {run.id} is {run.status}"}
         return None
-    if run.status == RunStatus.paused:
+    if run.status == "paused":
         raise Deferred(f"run {run.id} is paused")
     return run
 
@@ -157,7 +148,7 @@ def _current_plan(ctx: JobContext, loop_row: RunLoop | None, global_round: int) 
 
 def _set_status(run: Run, status: str) -> None:
     """Progress updates never override an admin's pause or a finished run."""
-    if run.status not in TERMINAL_RUN_STATUSES and run.status != RunStatus.paused:
+    if run.status not in TERMINAL_RUN_STATUSES and run.status != "paused":
         run.status = status
 
 
@@ -174,9 +165,9 @@ def maybe_finish_run(session: Session, run: Run) -> bool:
     )
     if scored < versions:
         return False
-    _set_status(run, RunStatus.done)
+    _set_status(run, "done")
     session.flush()
-    return run.status == RunStatus.done
+    return run.status == "done"
 
 
 def _labelled_in_round(session: Session, run_id: int, global_round: int) -> int:
@@ -188,7 +179,7 @@ def _labelled_in_round(session: Session, run_id: int, global_round: int) -> int:
             .where(
                 OnlineRollout.run_id == run_id,
                 OnlineRollout.global_round == global_round,
-                Rollout.status == RolloutStatus.labelled,
+                Rollout.status == "labelled",
             )
         )
         or 0
@@ -205,8 +196,8 @@ def maybe_enqueue_train(worker: JobContext | Worker, session: Session, run: Run)
     labelled = _labelled_in_round(session, run.id, g)
     if labelled < demos:
         return False
-    _enqueue(worker, session, JobKind.train, run.id, train_key(run.id, g), {"round": g})
-    _set_status(run, RunStatus.running)
+    _enqueue(worker, session, "train", run.id, train_key(run.id, g), {"round": g})
+    _set_status(run, "running")
     return True
 
 
@@ -242,17 +233,17 @@ def handle_start_run(ctx: JobContext) -> None:
         )
         session.add(RunLoop(run_id=run.id, dagger_state=loop.state_dict(), finished=False))
         session.flush()
-        _set_status(run, RunStatus.running)
+        _set_status(run, "running")
         run.current_tier, run.round = first_tier, 0
         _enqueue(
             ctx,
             session,
-            JobKind.evaluate,
+            "evaluate",
             run.id,
             evaluate_key(run.id, 0),
             {"version": 0, "cumulative_cost": 0.0},
         )
-        _enqueue(ctx, session, JobKind.plan_round, run.id, plan_key(run.id, 1), {"round": 1})
+        _enqueue(ctx, session, "plan_round", run.id, plan_key(run.id, 1), {"round": 1})
         ctx.result = {"policy_version": 0, "first_tier": first_tier}
 
 
@@ -285,13 +276,13 @@ def handle_plan_round(ctx: JobContext) -> None:
             ctx.result = {"finished": loop.state_dict().get("stopped") or "hierarchy done"}
             return
         loop_row.plan = plan.to_dict()
-        _set_status(run, RunStatus.running)
+        _set_status(run, "running")
         run.current_tier, run.round = plan.tier, plan.round
         for spec in plan.rollouts:
             _enqueue(
                 ctx,
                 session,
-                JobKind.rollout,
+                "rollout",
                 run.id,
                 rollout_key(run.id, spec.rollout_id),
                 {"round": g, "plan_index": spec.rollout_id},
@@ -367,12 +358,12 @@ def handle_rollout(ctx: JobContext) -> None:
             queue_for_labelling(session, stored.id, plan.tier)
             known_answers.add_rollout_known_answers(session, stored.id, quality, spec.seed)
             if len(round_rollouts(session, run.id, g)) >= plan.demos:
-                _set_status(run, RunStatus.waiting_for_labels)
+                _set_status(run, "waiting_for_labels")
         else:
             _enqueue(
                 ctx,
                 session,
-                JobKind.label,
+                "label",
                 run.id,
                 label_key(run.id, index, plan.tier),
                 {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": plan.tier},
@@ -390,7 +381,7 @@ def handle_label(ctx: JobContext) -> None:
         row = session.get(Rollout, rollout_id)
         if row is None or row.run_id != run.id:
             raise RuntimeError(f"roll-out {rollout_id} is not run {run.id}'s")
-        if row.status == RolloutStatus.labelled:
+        if row.status == "labelled":
             ctx.result = {"skipped": f"roll-out {rollout_id} is already labelled"}
             return
         frames = frames_of(session, rollout_id)
@@ -410,12 +401,15 @@ def handle_label(ctx: JobContext) -> None:
 
 def _round_inputs(
     session: Session, store: FrameStore, run_id: int, plan: RoundPlan
-) -> tuple[list[Any], list[Any]]:
-    """The round's stored roll-outs and their labels by the round's tier, in plan order."""
+) -> tuple[list[Any], list[Any], list[Any]]:
+    """The round's stored roll-outs, their labels by the round's tier and which frames' labels
+    count, in plan order. A frame's label is left out when an admin rejected it; a frame the
+    person could not tell has no label and is left out too (its label is the policy's own,
+    unused). Any other frame without a label is an error."""
     import numpy as np
 
     by_index = {r.plan_index: r for r in round_rollouts(session, run_id, plan.global_round)}
-    rollouts, labels = [], []
+    rollouts, labels, kept = [], [], []
     for spec in plan.rollouts:
         link = by_index.get(spec.rollout_id)
         if link is None:
@@ -430,13 +424,19 @@ def _round_inputs(
             )
         ).all()
         control_of = {frame_id: control for frame_id, control in given}
-        if len(control_of) != len(frames) or any(f.id not in control_of for f in frames):
+        unsure = set(
+            session.scalars(
+                select(UnsureFrame.frame_id).where(UnsureFrame.frame_id.in_([f.id for f in frames]))
+            )
+        )
+        missing = [f.t for f in frames if f.id not in control_of and f.id not in unsure]
+        if missing or len(control_of) + len(unsure) < len(frames):
             raise RuntimeError(
-                f"roll-out {row.id} has {len(control_of)} {plan.tier} labels for "
-                f"{len(frames)} frames"
+                f"roll-out {row.id} has {len(control_of)} {plan.tier} labels and "
+                f"{len(unsure)} frames 'I can't tell' for {len(frames)} frames"
             )
         # A label an admin rejected is left out of training (its frame with it).
-        kept = set(
+        counted = set(
             session.scalars(
                 not_rejected(
                     select(Label.frame_id).where(
@@ -445,12 +445,14 @@ def _round_inputs(
                 )
             )
         )
-        frames = [f for f in frames if f.id in kept]
         rollouts.append(stored_rollout(store, row.config, row.seed, row.outcome, frames))
         labels.append(
-            np.asarray([control_of[f.id] for f in frames], dtype=np.float64).reshape(-1, 4)
+            np.asarray(
+                [control_of.get(f.id, f.policy_control) for f in frames], dtype=np.float64
+            ).reshape(-1, 4)
         )
-    return rollouts, labels
+        kept.append(np.asarray([f.id in counted for f in frames], dtype=bool))
+    return rollouts, labels, kept
 
 
 def without_rejected(session: Session, run_id: int, dataset: LabelledDataset) -> LabelledDataset:
@@ -497,23 +499,24 @@ def handle_train(ctx: JobContext) -> None:
         loop = HierarchicalDAgger(run_spec(run), policy, dataset)
         loop.load_state_dict(loop_row.dagger_state)
         old_dataset_key = loop_row.dataset_key
-        rollouts, labels = _round_inputs(session, frame_store(ctx.settings), run.id, plan)
-    record = loop.complete_round(plan, rollouts, labels)
-    weights = policy_bytes(loop.policy, record.policy_version, {"run_id": ctx.run_id})
+        rollouts, labels, kept = _round_inputs(session, frame_store(ctx.settings), run.id, plan)
+    record = loop.complete_round(plan, rollouts, labels, kept)
     data_key = dataset_store(ctx.settings).put(dataset_bytes(loop.dataset))
     store = policy_store(ctx.settings.policies_dir)
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
-        add_policy_version(
-            session,
-            run.id,
-            record.tier,
-            record.round,
-            weights,
-            store,
-            version=record.policy_version,
-            metrics=record.to_dict(),
-        )
+        if record.trained:
+            weights = policy_bytes(loop.policy, record.policy_version, {"run_id": ctx.run_id})
+            add_policy_version(
+                session,
+                run.id,
+                record.tier,
+                record.round,
+                weights,
+                store,
+                version=record.policy_version,
+                metrics=record.to_dict(),
+            )
         loop_row = get_run_loop(session, run.id)
         loop_row.dagger_state = loop.state_dict()
         loop_row.dataset_key = data_key
@@ -524,26 +527,35 @@ def handle_train(ctx: JobContext) -> None:
             run.current_tier = loop.current_tier
             if record.advance:
                 run.round = 0
-        _set_status(run, RunStatus.running)
-        cost = total_cost(session, run.id)
-        _enqueue(
-            ctx,
-            session,
-            JobKind.evaluate,
-            run.id,
-            evaluate_key(run.id, record.policy_version),
-            {"version": record.policy_version, "cumulative_cost": cost},
-        )
+        _set_status(run, "running")
+        if record.trained:
+            cost = total_cost(session, run.id)
+            _enqueue(
+                ctx,
+                session,
+                "evaluate",
+                run.id,
+                evaluate_key(run.id, record.policy_version),
+                {"version": record.policy_version, "cumulative_cost": cost},
+            )
         if not loop.done:
-            next_round = {"round": g + 1}
-            _enqueue(ctx, session, JobKind.plan_round, run.id, plan_key(run.id, g + 1), next_round)
+            _enqueue(ctx, session, "plan_round", run.id, plan_key(run.id, g + 1), {"round": g + 1})
         session.flush()
+        if not record.trained:
+            # Nothing new to score; the last round's end is the run's end.
+            maybe_finish_run(session, run)
         ctx.result = {
             "policy_version": record.policy_version,
             "loss": record.loss,
             "advance": record.advance,
             "dataset_size": record.dataset_size,
         }
+        if not record.trained:
+            ctx.result["skipped"] = (
+                f"round {g}: no label to train on (all {record.left_out} were rejected or "
+                "'I can't tell'); the policy stays at version "
+                f"{record.policy_version}"
+            )
     if old_dataset_key and old_dataset_key != data_key:
         # The previous round's dataset is referenced by nothing now (content-addressed).
         dataset_store(ctx.settings).path(old_dataset_key).unlink(missing_ok=True)
@@ -553,10 +565,10 @@ def handle_evaluate(ctx: JobContext) -> None:
     version = int(ctx.payload["version"])
     with ctx.db.session(write=False) as session:
         run = get_run(session, ctx.run_id)
-        if run.status in (RunStatus.failed, RunStatus.cancelled):
+        if run.status in ("failed", "cancelled"):
             ctx.result = {"skipped": f"run {run.id} is {run.status}"}
             return
-        if run.status == RunStatus.paused:
+        if run.status == "paused":
             raise Deferred(f"run {run.id} is paused")
         if session.scalars(
             select(Evaluation).where(
@@ -598,12 +610,12 @@ def _final_on_bad_settings(handler: Handler) -> Handler:
 
 
 HANDLERS: dict[str, Handler] = {
-    JobKind.start_run: _final_on_bad_settings(handle_start_run),
-    JobKind.plan_round: _final_on_bad_settings(handle_plan_round),
-    JobKind.rollout: _final_on_bad_settings(handle_rollout),
-    JobKind.label: _final_on_bad_settings(handle_label),
-    JobKind.train: _final_on_bad_settings(handle_train),
-    JobKind.evaluate: _final_on_bad_settings(handle_evaluate),
+    "start_run": _final_on_bad_settings(handle_start_run),
+    "plan_round": _final_on_bad_settings(handle_plan_round),
+    "rollout": _final_on_bad_settings(handle_rollout),
+    "label": _final_on_bad_settings(handle_label),
+    "train": _final_on_bad_settings(handle_train),
+    "evaluate": _final_on_bad_settings(handle_evaluate),
 }
 
 
@@ -636,7 +648,7 @@ def sweep_runs(worker: Worker) -> None:
     with worker.db.session(write=False) as session:
         pending = [
             run_id
-            for run_id in session.scalars(select(Run.id).where(Run.status == RunStatus.pending))
+            for run_id in session.scalars(select(Run.id).where(Run.status == "pending"))
             if session.scalars(
                 select(Job.id).where(Job.idempotency_key == start_key(run_id))
             ).first()
@@ -646,7 +658,7 @@ def sweep_runs(worker: Worker) -> None:
             session.scalars(
                 select(Run.id)
                 .join(RunLoop, RunLoop.run_id == Run.id)
-                .where(Run.status.in_((RunStatus.running, RunStatus.waiting_for_labels)))
+                .where(Run.status.in_(("running", "waiting_for_labels")))
                 .where(RunLoop.plan.is_not(None))
             )
         )
@@ -654,10 +666,7 @@ def sweep_runs(worker: Worker) -> None:
             session.execute(
                 select(Job.run_id, Job.id, Job.kind, Job.status, Job.last_error)
                 .join(Run, Run.id == Job.run_id)
-                .where(
-                    Job.status.in_((JobStatus.dead, JobStatus.failed)),
-                    Run.status.in_(ACTIVE_RUN_STATUSES),
-                )
+                .where(Job.status.in_(("dead", "failed")), Run.status.in_(ACTIVE_RUN_STATUSES))
             )
         )
         # Rounds fully labelled (by people, typically) whose training is not queued yet.
@@ -678,7 +687,7 @@ def sweep_runs(worker: Worker) -> None:
                 closable.append(run_id)
     for run_id in pending:
         with worker.db.session() as session:
-            _enqueue(worker, session, JobKind.start_run, run_id, start_key(run_id), {})
+            _enqueue(worker, session, "start_run", run_id, start_key(run_id), {})
     for run_id in closable:
         with worker.db.session() as session:
             maybe_enqueue_train(worker, session, lock_run(session, run_id))

@@ -4,7 +4,7 @@ jobs, dead ones included. Additions to API.md; the worker (worker/) acts on what
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Query
 from pydantic import BaseModel, ConfigDict, Field
@@ -12,8 +12,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from backend.api.deps import AdminUser, DatabaseDep
 from backend.api.errors import responses
 from backend.api.routers.runs import run_out
-from backend.api.schemas import MAX_ID, RunOut, values_of
-from backend.db.models import JobStatus
+from backend.api.schemas import MAX_ID, RunOut
+from backend.db.models import JOB_STATUSES
 from backend.db.online import (
     cancel_run,
     get_run_loop,
@@ -27,7 +27,8 @@ from backend.db.runs import get_run
 router = APIRouter(tags=["run control"])
 
 RunId = Annotated[int, Path(ge=1, le=MAX_ID, description="a run's id")]
-JobStatusName = values_of(JobStatus)
+JobStatus = Literal["queued", "running", "done", "failed", "dead"]
+assert set(JobStatus.__args__) == set(JOB_STATUSES)  # type: ignore[attr-defined]
 
 
 class BudgetIn(BaseModel):
@@ -47,7 +48,10 @@ class RoundOut(BaseModel):
     global_round: int = Field(description="round within the run, from 1")
     demos: int
     labels: int
-    loss: float = Field(description="policy's mean loss against the tier before retraining")
+    loss: float | None = Field(
+        description="policy's mean loss against the tier before retraining; null when the "
+        "round kept no label (every one rejected in review or 'I can't tell')"
+    )
     cost: float
     cumulative_cost: float
     policy_version: int
@@ -56,6 +60,8 @@ class RoundOut(BaseModel):
     train_loss: float | None
     rollout_outcome: float
     advance: str | None = Field(description="why the run moved up a tier after this round")
+    left_out: int = Field(0, description="frames whose labels were rejected or 'I can't tell'")
+    trained: bool = Field(True, description="false: no label kept, the policy was not retrained")
 
 
 class RunProgressOut(BaseModel):
@@ -73,7 +79,7 @@ class JobOut(BaseModel):
     id: int
     kind: str
     run_id: int | None
-    status: JobStatusName
+    status: JobStatus
     attempts: int
     max_attempts: int
     payload: dict[str, Any]
@@ -165,7 +171,7 @@ def get_jobs(
     user: AdminUser,
     db: DatabaseDep,
     run_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
-    status: JobStatusName | None = None,
+    status: JobStatus | None = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
 ) -> list[JobOut]:
     with db.session(write=False) as session:
