@@ -34,10 +34,20 @@ from sqlalchemy.orm import Session
 
 from backend.db import known_answers
 from backend.db.frames import FrameStore
-from backend.db.jobs import enqueue_job
+from backend.db.jobs import JobKind, enqueue_job
 from backend.db.labelling import expire_leases, record_programmatic_labels
 from backend.db.ledger import total_cost
-from backend.db.models import Evaluation, Job, Label, PolicyVersion, Rollout, Run
+from backend.db.models import (
+    Evaluation,
+    Job,
+    JobStatus,
+    Label,
+    PolicyVersion,
+    Rollout,
+    RolloutStatus,
+    Run,
+    RunStatus,
+)
 from backend.db.online import (
     ACTIVE_RUN_STATUSES,
     TERMINAL_RUN_STATUSES,
@@ -130,7 +140,7 @@ def _active_run(ctx: JobContext, session: Session) -> Run | None:
     if run.status in TERMINAL_RUN_STATUSES:
         ctx.result = {"skipped": f"run {run.id} is {run.status}"}
         return None
-    if run.status == "paused":
+    if run.status == RunStatus.paused:
         raise Deferred(f"run {run.id} is paused")
     return run
 
@@ -148,7 +158,7 @@ def _current_plan(ctx: JobContext, loop_row: RunLoop | None, global_round: int) 
 
 def _set_status(run: Run, status: str) -> None:
     """Progress updates never override an admin's pause or a finished run."""
-    if run.status not in TERMINAL_RUN_STATUSES and run.status != "paused":
+    if run.status not in TERMINAL_RUN_STATUSES and run.status != RunStatus.paused:
         run.status = status
 
 
@@ -165,9 +175,9 @@ def maybe_finish_run(session: Session, run: Run) -> bool:
     )
     if scored < versions:
         return False
-    _set_status(run, "done")
+    _set_status(run, RunStatus.done)
     session.flush()
-    return run.status == "done"
+    return run.status == RunStatus.done
 
 
 def _labelled_in_round(session: Session, run_id: int, global_round: int) -> int:
@@ -179,7 +189,7 @@ def _labelled_in_round(session: Session, run_id: int, global_round: int) -> int:
             .where(
                 OnlineRollout.run_id == run_id,
                 OnlineRollout.global_round == global_round,
-                Rollout.status == "labelled",
+                Rollout.status == RolloutStatus.labelled,
             )
         )
         or 0
@@ -196,8 +206,8 @@ def maybe_enqueue_train(worker: JobContext | Worker, session: Session, run: Run)
     labelled = _labelled_in_round(session, run.id, g)
     if labelled < demos:
         return False
-    _enqueue(worker, session, "train", run.id, train_key(run.id, g), {"round": g})
-    _set_status(run, "running")
+    _enqueue(worker, session, JobKind.train, run.id, train_key(run.id, g), {"round": g})
+    _set_status(run, RunStatus.running)
     return True
 
 
@@ -233,17 +243,17 @@ def handle_start_run(ctx: JobContext) -> None:
         )
         session.add(RunLoop(run_id=run.id, dagger_state=loop.state_dict(), finished=False))
         session.flush()
-        _set_status(run, "running")
+        _set_status(run, RunStatus.running)
         run.current_tier, run.round = first_tier, 0
         _enqueue(
             ctx,
             session,
-            "evaluate",
+            JobKind.evaluate,
             run.id,
             evaluate_key(run.id, 0),
             {"version": 0, "cumulative_cost": 0.0},
         )
-        _enqueue(ctx, session, "plan_round", run.id, plan_key(run.id, 1), {"round": 1})
+        _enqueue(ctx, session, JobKind.plan_round, run.id, plan_key(run.id, 1), {"round": 1})
         ctx.result = {"policy_version": 0, "first_tier": first_tier}
 
 
@@ -276,13 +286,13 @@ def handle_plan_round(ctx: JobContext) -> None:
             ctx.result = {"finished": loop.state_dict().get("stopped") or "hierarchy done"}
             return
         loop_row.plan = plan.to_dict()
-        _set_status(run, "running")
+        _set_status(run, RunStatus.running)
         run.current_tier, run.round = plan.tier, plan.round
         for spec in plan.rollouts:
             _enqueue(
                 ctx,
                 session,
-                "rollout",
+                JobKind.rollout,
                 run.id,
                 rollout_key(run.id, spec.rollout_id),
                 {"round": g, "plan_index": spec.rollout_id},
@@ -358,12 +368,12 @@ def handle_rollout(ctx: JobContext) -> None:
             queue_for_labelling(session, stored.id, plan.tier)
             known_answers.add_rollout_known_answers(session, stored.id, quality, spec.seed)
             if len(round_rollouts(session, run.id, g)) >= plan.demos:
-                _set_status(run, "waiting_for_labels")
+                _set_status(run, RunStatus.waiting_for_labels)
         else:
             _enqueue(
                 ctx,
                 session,
-                "label",
+                JobKind.label,
                 run.id,
                 label_key(run.id, index, plan.tier),
                 {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": plan.tier},
@@ -381,7 +391,7 @@ def handle_label(ctx: JobContext) -> None:
         row = session.get(Rollout, rollout_id)
         if row is None or row.run_id != run.id:
             raise RuntimeError(f"roll-out {rollout_id} is not run {run.id}'s")
-        if row.status == "labelled":
+        if row.status == RolloutStatus.labelled:
             ctx.result = {"skipped": f"roll-out {rollout_id} is already labelled"}
             return
         frames = frames_of(session, rollout_id)
@@ -527,19 +537,20 @@ def handle_train(ctx: JobContext) -> None:
             run.current_tier = loop.current_tier
             if record.advance:
                 run.round = 0
-        _set_status(run, "running")
+        _set_status(run, RunStatus.running)
         if record.trained:
             cost = total_cost(session, run.id)
             _enqueue(
                 ctx,
                 session,
-                "evaluate",
+                JobKind.evaluate,
                 run.id,
                 evaluate_key(run.id, record.policy_version),
                 {"version": record.policy_version, "cumulative_cost": cost},
             )
         if not loop.done:
-            _enqueue(ctx, session, "plan_round", run.id, plan_key(run.id, g + 1), {"round": g + 1})
+            next_round = {"round": g + 1}
+            _enqueue(ctx, session, JobKind.plan_round, run.id, plan_key(run.id, g + 1), next_round)
         session.flush()
         if not record.trained:
             # Nothing new to score; the last round's end is the run's end.
@@ -565,10 +576,10 @@ def handle_evaluate(ctx: JobContext) -> None:
     version = int(ctx.payload["version"])
     with ctx.db.session(write=False) as session:
         run = get_run(session, ctx.run_id)
-        if run.status in ("failed", "cancelled"):
+        if run.status in (RunStatus.failed, RunStatus.cancelled):
             ctx.result = {"skipped": f"run {run.id} is {run.status}"}
             return
-        if run.status == "paused":
+        if run.status == RunStatus.paused:
             raise Deferred(f"run {run.id} is paused")
         if session.scalars(
             select(Evaluation).where(
@@ -610,12 +621,12 @@ def _final_on_bad_settings(handler: Handler) -> Handler:
 
 
 HANDLERS: dict[str, Handler] = {
-    "start_run": _final_on_bad_settings(handle_start_run),
-    "plan_round": _final_on_bad_settings(handle_plan_round),
-    "rollout": _final_on_bad_settings(handle_rollout),
-    "label": _final_on_bad_settings(handle_label),
-    "train": _final_on_bad_settings(handle_train),
-    "evaluate": _final_on_bad_settings(handle_evaluate),
+    JobKind.start_run: _final_on_bad_settings(handle_start_run),
+    JobKind.plan_round: _final_on_bad_settings(handle_plan_round),
+    JobKind.rollout: _final_on_bad_settings(handle_rollout),
+    JobKind.label: _final_on_bad_settings(handle_label),
+    JobKind.train: _final_on_bad_settings(handle_train),
+    JobKind.evaluate: _final_on_bad_settings(handle_evaluate),
 }
 
 
@@ -648,7 +659,7 @@ def sweep_runs(worker: Worker) -> None:
     with worker.db.session(write=False) as session:
         pending = [
             run_id
-            for run_id in session.scalars(select(Run.id).where(Run.status == "pending"))
+            for run_id in session.scalars(select(Run.id).where(Run.status == RunStatus.pending))
             if session.scalars(
                 select(Job.id).where(Job.idempotency_key == start_key(run_id))
             ).first()
@@ -658,7 +669,7 @@ def sweep_runs(worker: Worker) -> None:
             session.scalars(
                 select(Run.id)
                 .join(RunLoop, RunLoop.run_id == Run.id)
-                .where(Run.status.in_(("running", "waiting_for_labels")))
+                .where(Run.status.in_((RunStatus.running, RunStatus.waiting_for_labels)))
                 .where(RunLoop.plan.is_not(None))
             )
         )
@@ -666,7 +677,10 @@ def sweep_runs(worker: Worker) -> None:
             session.execute(
                 select(Job.run_id, Job.id, Job.kind, Job.status, Job.last_error)
                 .join(Run, Run.id == Job.run_id)
-                .where(Job.status.in_(("dead", "failed")), Run.status.in_(ACTIVE_RUN_STATUSES))
+                .where(
+                    Job.status.in_((JobStatus.dead, JobStatus.failed)),
+                    Run.status.in_(ACTIVE_RUN_STATUSES),
+                )
             )
         )
         # Rounds fully labelled (by people, typically) whose training is not queued yet.
@@ -687,7 +701,7 @@ def sweep_runs(worker: Worker) -> None:
                 closable.append(run_id)
     for run_id in pending:
         with worker.db.session() as session:
-            _enqueue(worker, session, "start_run", run_id, start_key(run_id), {})
+            _enqueue(worker, session, JobKind.start_run, run_id, start_key(run_id), {})
     for run_id in closable:
         with worker.db.session() as session:
             maybe_enqueue_train(worker, session, lock_run(session, run_id))

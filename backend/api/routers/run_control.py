@@ -4,7 +4,7 @@ jobs, dead ones included. Additions to API.md; the worker (worker/) acts on what
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query
 from pydantic import BaseModel, ConfigDict, Field
@@ -12,8 +12,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from backend.api.deps import AdminUser, DatabaseDep
 from backend.api.errors import responses
 from backend.api.routers.runs import run_out
-from backend.api.schemas import MAX_ID, RunOut
-from backend.db.models import JOB_STATUSES
+from backend.api.schemas import MAX_ID, RunOut, values_of
+from backend.db.models import JobStatus
 from backend.db.online import (
     cancel_run,
     get_run_loop,
@@ -27,8 +27,7 @@ from backend.db.runs import get_run
 router = APIRouter(tags=["run control"])
 
 RunId = Annotated[int, Path(ge=1, le=MAX_ID, description="a run's id")]
-JobStatus = Literal["queued", "running", "done", "failed", "dead"]
-assert set(JobStatus.__args__) == set(JOB_STATUSES)  # type: ignore[attr-defined]
+JobStatusName = values_of(JobStatus)
 
 
 class BudgetIn(BaseModel):
@@ -79,7 +78,7 @@ class JobOut(BaseModel):
     id: int
     kind: str
     run_id: int | None
-    status: JobStatus
+    status: JobStatusName
     attempts: int
     max_attempts: int
     payload: dict[str, Any]
@@ -171,7 +170,7 @@ def get_jobs(
     user: AdminUser,
     db: DatabaseDep,
     run_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
-    status: JobStatus | None = None,
+    status: JobStatusName | None = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
 ) -> list[JobOut]:
     with db.session(write=False) as session:
