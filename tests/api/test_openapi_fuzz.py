@@ -1,27 +1,37 @@
 """Requests generated from the app's own OpenAPI document (schemathesis): no server error, ever.
 
-Bounded to stay quick: a few examples per operation, on SQLite and on PostgreSQL, as an admin
-(so generated requests reach the handlers, not just the auth check) against a seeded database.
+Bounded to stay quick: a few examples per operation, on SQLite and on PostgreSQL, against a
+seeded database, each generated request sent as nobody, a crowd worker, an expert and an admin
+(a fresh token each, so a generated sign-out ends only its own). The full fuzz, with thousands
+of requests and the response-schema checks, is benchmarks/fuzz_api.py.
 """
 
 from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterator
 
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
+from schemathesis.transports import RequestsTransport
+from starlette_testclient import TestClient as ASGIClient
 
+from backend.api.security import create_access_token
 from backend.db.labelling import record_programmatic_labels
+from backend.db.people import create_person
 from backend.db.policies import add_evaluation, add_policy_version, policy_store
 
-MAX_EXAMPLES = 8
+MAX_EXAMPLES = 5
+CALLERS = ("nobody", "crowd", "expert", "admin")
 # FastAPI writes OpenAPI 3.1, which schemathesis 3 supports behind this switch.
 schemathesis.experimental.OPEN_API_3_1.enable()
 
 
 @pytest.fixture
-def seeded(world) -> dict[str, str]:
-    """A run with roll-outs, labels, a policy and an evaluation; returns admin headers."""
+def seeded(world) -> dict[str, Callable[[], dict[str, str]]]:
+    """A run with roll-outs, labels, a policy and an evaluation; caller -> fresh headers."""
     run_id = world.run()
     world.rollout(run_id, "crowd", n=5)
     rollout_id, _ = world.rollout(run_id, None, n=5, seed=1)
@@ -31,12 +41,30 @@ def seeded(world) -> dict[str, str]:
             session, run_id, "analytical", 0, b"w", policy_store(world.settings.policies_dir)
         )
         add_evaluation(session, run_id, 1, [0, 1, 2])
-    return world.user("admin")
+        people = {
+            role: create_person(session, f"fuzz-{role}", "fuzzing password", role, world.settings)
+            for role in CALLERS[1:]
+        }
+        people = {role: (p.id, p.username, p.role) for role, p in people.items()}
+
+    def headers(role: str) -> dict[str, str]:
+        token = create_access_token(world.settings, *people[role])
+        return {"Authorization": f"Bearer {token}"}
+
+    return {"nobody": dict, **{role: functools.partial(headers, role) for role in people}}
 
 
 @pytest.fixture
 def api_schema(app, seeded):
     return schemathesis.from_asgi("/openapi.json", app)
+
+
+@pytest.fixture
+def asgi_session(app) -> Iterator[ASGIClient]:
+    """One requests-style client for the whole test (Case.call_asgi starts the app's lifespan
+    afresh for every request)."""
+    with ASGIClient(app) as client:
+        yield client
 
 
 schema = schemathesis.from_pytest_fixture("api_schema")
@@ -54,9 +82,12 @@ SETTINGS = settings(
 @SETTINGS
 @schema.parametrize()
 @SETTINGS
-def test_no_generated_request_gets_a_server_error(case, seeded):
-    response = case.call_asgi(headers=seeded)
-    case.validate_response(response, checks=(not_a_server_error,))
-    if response.status_code >= 400:  # every error is JSON {"detail": ...}
-        assert response.headers["content-type"].startswith("application/json"), response.text
-        assert "detail" in response.json()
+def test_no_generated_request_gets_a_server_error(case, seeded, asgi_session):
+    for caller in CALLERS:
+        response = RequestsTransport().send(
+            case, session=asgi_session, base_url="http://testserver", headers=seeded[caller]()
+        )
+        case.validate_response(response, checks=(not_a_server_error,))
+        if response.status_code >= 400:  # every error is JSON {"detail": ...}
+            assert response.headers["content-type"].startswith("application/json"), caller
+            assert "detail" in response.json(), (caller, response.text)

@@ -144,9 +144,9 @@ def _page_routes(app, method: str) -> list[str]:
     for context in routing.iter_route_contexts(app.routes):
         path = context.path_format or ""
         methods = getattr(context.route, "methods", None) or ()
-        if method in methods and not path.startswith("/api/"):
-            if path not in ("/openapi.json", "/docs", "/metrics"):
-                paths.append(path)
+        wanted = not path.startswith("/api/") and path not in ("/openapi.json", "/docs", "/metrics")
+        if method in methods and wanted:
+            paths.append(path)
     return paths
 
 
