@@ -28,6 +28,7 @@ from backend.api.routers import (
     history,
     labelling,
     lease,
+    marketplace,
     metrics,
     run_control,
     runs,
@@ -48,7 +49,8 @@ from backend.storage import check_data_dir_writable, free_bytes
 API_ROUTERS = (auth, runs, labelling, exports)
 MORE_API_ROUTERS = (run_control, world_snapshots)  # after /docs and /metrics, as they always were
 PAGES = (site, console)  # the browser pages (not in the OpenAPI document)
-PAGE_API_ROUTERS = (world, tutorial, lease, dashboard, history)  # /api/v1 beyond API.md, for pages
+# /api/v1 beyond API.md, for the pages
+PAGE_API_ROUTERS = (world, tutorial, lease, dashboard, history, marketplace)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -10,10 +10,21 @@ from __future__ import annotations
 import argparse
 import sys
 
-from backend.cli import bots, dataset, db, experiment, known_answers, sim, train, up, worker
+from backend.cli import (
+    bots,
+    dataset,
+    db,
+    experiment,
+    known_answers,
+    marketplace,
+    sim,
+    train,
+    up,
+    worker,
+)
 
 # The subcommands' modules, in the order `ladder --help` lists them.
-COMMANDS = (bots, dataset, db, experiment, known_answers, sim, train, up, worker)
+COMMANDS = (bots, dataset, db, experiment, known_answers, marketplace, sim, train, up, worker)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -16,6 +16,7 @@ from fastapi import APIRouter, Form, HTTPException, Request, status
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from backend.api.deps import DatabaseDep, SettingsDep
+from backend.api.pages import marketplace
 from backend.api.pages.rendering import (
     forbidden,
     page_user,
@@ -230,6 +231,8 @@ def home(request: Request) -> Response:
 
 @router.get("/label", response_class=HTMLResponse)
 def label_page(request: Request) -> Response:
+    if marketplace.is_marketplace_request(request):  # MTurk's or Prolific's link
+        return marketplace.label_page(request)
     user = page_user(request)
     if user is None:
         return to_login(request)

@@ -160,6 +160,34 @@ def assignment_json(
     return f'{head[:-1]}, "frames": [{body}]}}'.encode()
 
 
+def lease_work(
+    connection: Connection,
+    person_id: int,
+    tier: str,
+    lease_seconds: float,
+    run_id: int | None = None,
+) -> tuple | None:
+    """(assignment, frames, mixed, resumed) for assignment_json: a new lease, or the person's
+    own open assignment (take_assignment), with its known-answer frames; None: no work.
+
+    One short write transaction of driver-level SQL: the lease, the known-answer frames, and
+    the frames read back (a second, read transaction would cost more than the read)."""
+    taken = take_assignment(connection, person_id, tier, lease_seconds, run_id=run_id)
+    if taken is None:
+        return None
+    assignment, resumed = taken
+    frames = frame_text_rows(connection, assignment.rollout_id)
+    if resumed:  # shown as first handed out (frames mixed in before ka02 included)
+        planned = known_answers.mixed_frame_positions(connection, assignment.id)
+    else:
+        planned = known_answers.mix_into_new_assignment(connection, assignment, len(frames))
+    mixed = []
+    if planned:
+        by_id = frame_text_rows_by_id(connection, [frame_id for _, frame_id in planned])
+        mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
+    return assignment, frames, mixed, resumed
+
+
 def _labelling_tier(user: Principal, tier: str | None) -> str:
     if user.role == Role.admin:
         if tier is None:
@@ -217,28 +245,16 @@ async def post_assignment(
                 f"{answered} of {total or 'its'} practice frames answered",
             )
 
-    # One short write transaction of driver-level SQL: the lease (or the person's own open
-    # assignment), the known-answer frames, and the frames read back (a second, read
-    # transaction would cost more than the read).
-    def lease(connection: Connection) -> tuple | None:
-        taken = take_assignment(
-            connection, user.id, tier, settings.assignment_lease_seconds, run_id=run_id
-        )
-        if taken is None:
-            return None
-        assignment, resumed = taken
-        frames = frame_text_rows(connection, assignment.rollout_id)
-        if resumed:  # shown as first handed out (frames mixed in before ka02 included)
-            planned = known_answers.mixed_frame_positions(connection, assignment.id)
-        else:
-            planned = known_answers.mix_into_new_assignment(connection, assignment, len(frames))
-        mixed = []
-        if planned:
-            by_id = frame_text_rows_by_id(connection, [frame_id for _, frame_id in planned])
-            mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
-        return assignment, frames, mixed, resumed
-
-    leased = await write_transaction(db, lease)
+    leased = await write_transaction(
+        db,
+        functools.partial(
+            lease_work,
+            person_id=user.id,
+            tier=tier,
+            lease_seconds=settings.assignment_lease_seconds,
+            run_id=run_id,
+        ),
+    )
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     # 201 either way: v1 clients take any 201 as their assignment to label.

@@ -45,6 +45,10 @@ export async function api(method, path, body, { expect = [] } = {}) {
     const type = response.headers.get("content-type") || "";
     data = type.includes("json") ? await response.json() : await response.text();
   }
+  if (response.status === 401 && document.querySelector("[data-marketplace]")) {
+    // A marketplace's worker has no password to sign in with: the marketplace's link signs in.
+    throw new ApiError(401, "your session here ended: open the task again from the marketplace");
+  }
   if (response.status === 401) {
     // The session ended (signed out elsewhere, or expired): go to the sign-in page, then back here.
     window.location.assign(

@@ -19,6 +19,13 @@ const USER = document.body.dataset.username || "anonymous";
 const DRAFT_KEY = `ladder.label-draft.v1.${USER}`;
 // Why the last draft was closed (submitted, expired), for the other tabs that still show it.
 const CLOSED_KEY = `ladder.label-closed.v1.${USER}`;
+// Opened from a crowd marketplace (pages/marketplace.py): one roll-out of the worker's
+// marketplace session, leased for it, and handed back to MTurk (its form) or Prolific (its
+// completion URL) once the labels are in. `done`: the session's roll-out was submitted before.
+const MARKET = app.dataset.marketplace
+  ? { kind: app.dataset.marketplace, session: app.dataset.marketplaceSession, done: app.dataset.marketplaceDone === "1" }
+  : null;
+const LEASE_PATH = MARKET ? `/marketplace/sessions/${encodeURIComponent(MARKET.session)}/assignment` : "/assignments";
 
 const ui = {
   status: $("status"),
@@ -223,7 +230,13 @@ function onStorage(e) {
 async function requestWork() {
   clearTimeout(pollTimer);
   try {
-    const { status, data, serverTime } = await api("POST", "/assignments", undefined, { expect: [204] });
+    const { status, data, serverTime } = await api("POST", LEASE_PATH, undefined, { expect: [204, 409] });
+    if (status === 409 && MARKET) {
+      // This session's roll-out was submitted already (in another tab): hand it back.
+      await handBack({ auto: false });
+      return;
+    }
+    if (status === 409) throw new ApiError(409, data && data.detail);
     if (status === 204) {
       show(ui.noWork);
       setMessage(ui.status, "");
@@ -232,6 +245,14 @@ async function requestWork() {
       return;
     }
     learnDeadline(data.expires_at, serverTime);
+    if (MARKET) {
+      // The session's lease first (so it is bound to this session), then its draft if any.
+      const draft = loadDraft();
+      if (draft && draft.assignment.assignment_id === data.assignment_id) {
+        start(draft, true);
+        return;
+      }
+    }
     const n = data.frames.length;
     start(
       {
@@ -931,12 +952,56 @@ async function submit() {
     $("done-text").textContent = text;
     setMessage(ui.status, "Labels submitted.", "ok");
     show(ui.done);
+    if (MARKET) {
+      await handBack({ auto: true });
+      return;
+    }
     $("next-rollout").focus();
   } catch (err) {
     setMessage(ui.status, `Submitting failed: ${err instanceof ApiError ? err.message : err}. Your draft is kept; try again.`, "error");
   } finally {
     submitting = false;
     if (work) updateProgress();
+  }
+}
+
+// --- back to the marketplace --------------------------------------------------------------------
+
+// The labels are in: close the marketplace session and hand the work back: MTurk's form posted
+// to its externalSubmit (with the fields the server gives), or Prolific's completion URL. `auto`:
+// right after submitting (a reload of a finished session waits for the worker's click).
+async function handBack({ auto }) {
+  stopLeaseTimers();
+  show(ui.done);
+  try {
+    const { data } = await api("POST", `/marketplace/sessions/${encodeURIComponent(MARKET.session)}/complete`);
+    if (!$("done-text").textContent) $("done-text").textContent = `Your ${data.labels} labels are in.`;
+    if (data.marketplace === "mturk") {
+      const form = $("marketplace-form");
+      for (const [name, value] of Object.entries(data.fields)) {
+        let input = form.elements.namedItem(name);
+        if (!input) {
+          input = document.createElement("input");
+          input.type = "hidden";
+          input.name = name;
+          form.prepend(input);
+        }
+        input.value = value;
+      }
+      form.hidden = false;
+      setMessage(ui.status, auto ? "Labels submitted. Sending your work to MTurk…" : "Your labels are in: submit the HIT to MTurk.", "ok");
+      if (auto) form.requestSubmit();
+      else $("marketplace-submit").focus();
+    } else {
+      const link = $("marketplace-return-link");
+      link.href = data.redirect;
+      $("marketplace-return").hidden = false;
+      setMessage(ui.status, "Labels submitted. Taking you back to Prolific…", "ok");
+      if (auto) window.location.assign(data.redirect);
+      else link.focus();
+    }
+  } catch (err) {
+    setMessage(ui.status, `Your labels are saved, but could not be handed back: ${err.message}. Reload this page to try again.`, "error");
   }
 }
 
@@ -1063,9 +1128,15 @@ async function main() {
     },
   };
 
+  if (MARKET && MARKET.done) {
+    // The session's roll-out is in already (a reload after submitting): only the hand-back.
+    $("done-text").textContent = "You have labelled this task's roll-out.";
+    await handBack({ auto: false });
+    return;
+  }
   // A draft is resumed whatever this computer's clock says: the first renewal asks the server
   // whether its reservation still holds.
-  const draft = loadDraft();
+  const draft = MARKET ? null : loadDraft();
   if (draft) {
     start(draft, true);
     return;
