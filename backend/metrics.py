@@ -9,6 +9,10 @@ Counters and histograms live here; what the database already knows (queue depth,
 expired leases, runs by status) is read from it at scrape time (`DatabaseCollector`), so it is
 never a gauge that drifts or that a dead process leaves behind.
 
+A full metrics folder (it is in the data folder by default) costs counts, never the process: the
+files' blocks are allocated before they are mapped (`_AllocatedMmapedDict`), so running out of
+space is an OSError, and each recording function below drops the count with a warning.
+
 Every metric has labels: a child is created at its first `.labels()`, after `enable()` has
 switched prometheus-client to the shared files, never at import time.
 """
@@ -16,17 +20,19 @@ switched prometheus-client to the shared files, never at import time.
 from __future__ import annotations
 
 import fcntl
+import functools
 import logging
 import os
 import re
 import socket
-from collections.abc import Iterator, Mapping
+import time
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, values
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
-from prometheus_client.mmap_dict import MmapedDict
+from prometheus_client.mmap_dict import _INITIAL_MMAP_SIZE, MmapedDict
 from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.registry import Collector
 
@@ -151,9 +157,60 @@ def enable(directory: Path) -> Path:
             ident["pid"], ident["name"] = pid, f"{host}-{pid}"
         return ident["name"]
 
+    values.MmapedDict = _AllocatedMmapedDict  # what MultiProcessValue opens its files with
     values.ValueClass = values.MultiProcessValue(process_identifier=process_identifier)
     _enabled_dir = directory
     return directory
+
+
+class _AllocatedMmapedDict(MmapedDict):
+    """prometheus-client's metric file, with its blocks allocated before they are mapped.
+
+    The library sizes the file with truncate(), which leaves a hole; on a full file system the
+    first write to a page of the hole through the mapping kills the process with SIGBUS (a full
+    data folder stopped the worker, and the server, without a word). posix_fallocate raises
+    OSError (ENOSPC) instead, before anything is mapped, and `_recording` drops that count.
+    """
+
+    def __init__(self, filename: str, read_mode: bool = False):
+        if not read_mode:
+            with open(filename, "a+b") as f:
+                size = os.fstat(f.fileno()).st_size or _INITIAL_MMAP_SIZE
+                os.posix_fallocate(f.fileno(), 0, size)
+        super().__init__(filename, read_mode)
+
+    def _init_value(self, key: str) -> None:
+        # The library's entry: a 4-byte length, the key padded to 8 bytes, two doubles; it
+        # doubles the file until the entry fits.
+        length = len(key.encode("utf-8"))
+        needed = self._used + 4 + length + (8 - (length + 4) % 8) + 16
+        capacity = self._capacity
+        while needed > capacity:
+            capacity *= 2
+        if capacity > self._capacity:
+            os.posix_fallocate(self._f.fileno(), 0, capacity)
+        super()._init_value(key)
+
+
+_DROPPED_WARNING_EVERY_S = 60.0
+_last_dropped_warning = [float("-inf")]
+
+
+def _recording(record: Callable[..., None]) -> Callable[..., None]:
+    """A count that cannot be written (the metrics folder is full: OSError) is dropped, with a
+    warning at most once a minute; the request or the job goes on."""
+
+    @functools.wraps(record)
+    def recorded(*args: Any, **kwargs: Any) -> None:
+        try:
+            record(*args, **kwargs)
+        except OSError as exc:
+            now = time.monotonic()
+            if now - _last_dropped_warning[0] >= _DROPPED_WARNING_EVERY_S:
+                _last_dropped_warning[0] = now
+                log.warning("metrics not recorded (%s: %s): %s", record.__name__, exc, _enabled_dir)
+
+    return recorded
 
 
 def _alive(pid: int) -> bool:
@@ -242,11 +299,13 @@ class _Forward(Collector):
 # -- what the code calls (one line at each place it counts) ---------------------------------
 
 
+@_recording
 def labels_stored(tier: str, count: int) -> None:
     if count > 0:
         LABELS.labels(tier).inc(count)
 
 
+@_recording
 def submission(tier: str, created: bool, labels: int) -> None:
     """An accepted label submission (a repeat of the same body stores nothing new)."""
     SUBMISSIONS.labels(tier, "stored" if created else "repeated").inc()
@@ -254,18 +313,22 @@ def submission(tier: str, created: bool, labels: int) -> None:
         labels_stored(tier, labels)
 
 
+@_recording
 def lease_released(tier: str) -> None:
     RELEASES.labels(tier).inc()
 
 
+@_recording
 def login_failed(reason: str = "wrong_credentials") -> None:
     LOGIN_FAILURES.labels(reason).inc()
 
 
+@_recording
 def login_throttled(reason: str) -> None:
     LOGIN_THROTTLED.labels(reason).inc()
 
 
+@_recording
 def job_finished(
     kind: str,
     result: str,
@@ -288,6 +351,7 @@ def job_finished(
 _http_children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
 
 
+@_recording
 def http_request(method: str, route: str, status: int, seconds: float) -> None:
     # Every request passes here: the labelled children are looked up once per series.
     key = (method, route, status)
