@@ -12,7 +12,9 @@ from sqlalchemy.exc import DBAPIError
 from backend.api.app import create_app
 from backend.db.labelling import record_programmatic_labels
 from backend.db.migrate import SchemaOutOfDate, head_revisions, upgrade
+from backend.db.models import LabelTask, Rollout, RolloutStatus, Run, RunStatus, TaskStatus
 from backend.db.session import Database
+from backend.supervisors.tiers import Tier
 
 
 def test_alembic_check_finds_no_difference_between_models_and_migrations(db_url):
@@ -54,6 +56,27 @@ def test_the_app_refuses_an_out_of_date_schema_and_names_the_upgrade_command(tmp
     app = create_app(cheap_settings(tmp_path / "data", url))
     app.state.db.dispose()
     assert head_revisions()
+
+
+def test_enumerated_columns_store_the_values_and_read_back_as_the_enums(world):
+    run_id = world.run()
+    rollout_id, _ = world.rollout(run_id, "crowd")
+    with world.db.session(write=False) as session:
+        run = session.get(Run, run_id)
+        rollout = session.get(Rollout, rollout_id)
+        task = session.query(LabelTask).filter_by(rollout_id=rollout_id).one()
+        assert (run.status, run.current_tier) == (RunStatus.pending, Tier.analytical)
+        assert type(run.status) is RunStatus and type(run.current_tier) is Tier
+        assert (rollout.status, task.status, task.tier) == (
+            RolloutStatus.recorded,
+            TaskStatus.open,
+            Tier.crowd,
+        )
+        stored = session.execute(
+            text("SELECT status, current_tier FROM runs WHERE id = :id"), {"id": run_id}
+        ).one()
+        assert tuple(stored) == ("pending", "analytical")
+        assert type(stored[0]) is str
 
 
 def test_the_cost_ledger_refuses_updates_and_deletes(world):

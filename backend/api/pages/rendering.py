@@ -19,11 +19,13 @@ from fastapi.templating import Jinja2Templates
 
 from backend.api.deps import page_principal
 from backend.api.security import SESSION_COOKIE, Principal, csrf_token_for, decode_access_token
-from backend.db.models import Role
+from backend.db.models import Role, RunStatus
 from backend.settings import Settings
 
 FRONTEND_DIR = Path(__file__).resolve().parents[3] / "frontend"
 templates = Jinja2Templates(directory=str(FRONTEND_DIR / "templates"))
+# Templates compare with the enums, as the code does (`user.role == Role.crowd`).
+templates.env.globals.update(Role=Role, RunStatus=RunStatus)
 
 # How often the labelling page asks for work when there is none, renews its lease, and the
 # dashboard refreshes, in milliseconds; each can be set by an environment variable
