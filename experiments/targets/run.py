@@ -82,6 +82,12 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "members": 1,
         "shift": 4,
     },
+    "analytical_only_100": {  # the same with 100 roll-outs (10 rounds) and today's defaults
+        "tiers": [{"tier": "analytical", "demos": 100}],
+        "rollouts_per_round": 10,
+        "epsilon": 0.0,
+        "members": 1,
+    },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
