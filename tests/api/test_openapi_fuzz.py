@@ -1,9 +1,10 @@
-"""Requests generated from the app's own OpenAPI document (schemathesis): no server error, ever.
+"""Requests generated from the app's own OpenAPI document (schemathesis): no server error, ever,
+and every answer as documented.
 
 Bounded to stay quick: a few examples per operation, on SQLite and on PostgreSQL, against a
 seeded database, each generated request sent as nobody, a crowd worker, an expert and an admin
-(a fresh token each, so a generated sign-out ends only its own). The full fuzz, with thousands
-of requests and the response-schema checks, is benchmarks/fuzz_api.py.
+(a fresh token each, so a generated sign-out ends only its own). The full fuzz, thousands of
+requests against a server process, is benchmarks/fuzz_api.py.
 """
 
 from __future__ import annotations
@@ -15,6 +16,11 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
 from schemathesis.transports import RequestsTransport
 from starlette_testclient import TestClient as ASGIClient
 
@@ -24,6 +30,14 @@ from backend.db.people import create_person
 from backend.db.policies import add_evaluation, add_policy_version, policy_store
 
 MAX_EXAMPLES = 5
+# No server error, and every answer is one the document describes: its status, content type and
+# body schema (GET /world once answered a signed-out caller with an undocumented 401).
+CHECKS = (
+    not_a_server_error,
+    status_code_conformance,
+    content_type_conformance,
+    response_schema_conformance,
+)
 CALLERS = ("nobody", "crowd", "expert", "admin")
 # FastAPI writes OpenAPI 3.1, which schemathesis 3 supports behind this switch.
 schemathesis.experimental.OPEN_API_3_1.enable()
@@ -87,7 +101,7 @@ def test_no_generated_request_gets_a_server_error(case, seeded, asgi_session):
         response = RequestsTransport().send(
             case, session=asgi_session, base_url="http://testserver", headers=seeded[caller]()
         )
-        case.validate_response(response, checks=(not_a_server_error,))
+        case.validate_response(response, checks=CHECKS)
         if response.status_code >= 400:  # every error is JSON {"detail": ...}
             assert response.headers["content-type"].startswith("application/json"), caller
             assert "detail" in response.json(), (caller, response.text)

@@ -12,6 +12,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from backend.api.deps import CurrentUser
+from backend.api.errors import responses
 from backend.sim import camera, limits
 
 router = APIRouter(tags=["world"])
@@ -37,6 +38,11 @@ def world_description() -> WorldOut:
     )
 
 
-@router.get("/world", response_model=WorldOut, summary="Robot geometry, units and per-step bounds")
+@router.get(
+    "/world",
+    response_model=WorldOut,
+    summary="Robot geometry, units and per-step bounds",
+    responses=responses(401, 503),
+)
 def get_world(user: CurrentUser) -> WorldOut:
     return world_description()
