@@ -205,6 +205,19 @@ def test_what_people_type_is_escaped_on_every_page_that_shows_it(world, site):
     )
     assert run.status_code == 201, run.text
     ids = {**ids, "run_id": run.json()["id"]}
+    # A crowd worker labels in that run: the pages a worker opens show it too.
+    world.rollout(ids["run_id"], "crowd", n=5, seed=2)
+    worker = world.user("crowd", "xss-worker")
+    taken = world.client.post("/api/v1/assignments", headers=worker).json()
+    assert taken["run_id"] == ids["run_id"]
+    body = labels_body([f["frame_id"] for f in taken["frames"]])
+    url = f"/api/v1/assignments/{taken['assignment_id']}/labels"
+    assert world.client.post(url, json=body, headers=worker).status_code == 201
+    _cookie_sign_in(world, "xss-worker")
+    for path in _page_routes(world.client.app, "GET"):
+        if "{" not in path:
+            _assert_escaped(world.client.get(path).text, f"{path} as a crowd worker")
+    world.client.cookies.clear()
     # Names are letters, digits and _.@- only: markup cannot be a username at all.
     for name in (XSS, "<b>", 'a"b', "a'b", "a b"):
         body = {"username": name, "password": "long enough pw", "role": "crowd"}
