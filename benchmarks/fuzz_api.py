@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import contextlib
 import functools
 import json
 import os
@@ -181,6 +180,22 @@ def start_server(data_dir: Path, url: str, port: int, log: Path) -> subprocess.P
     return process
 
 
+def with_inclusive_bounds(node):
+    """The document with `minimum` beside every numeric `exclusiveMinimum` (and `maximum` beside
+    `exclusiveMaximum`), the same set of values: schemathesis 3 builds its negative examples
+    assuming OpenAPI 3.0's boolean exclusiveMinimum, which needs a minimum (KeyError otherwise)."""
+    if isinstance(node, list):
+        return [with_inclusive_bounds(value) for value in node]
+    if not isinstance(node, dict):
+        return node
+    out = {key: with_inclusive_bounds(value) for key, value in node.items()}
+    for exclusive, inclusive in (("exclusiveMinimum", "minimum"), ("exclusiveMaximum", "maximum")):
+        bound = out.get(exclusive)
+        if isinstance(bound, int | float) and not isinstance(bound, bool):
+            out.setdefault(inclusive, bound)
+    return out
+
+
 def _text(exc: BaseException) -> str:
     return " ".join(str(exc).split())[:300]
 
@@ -220,21 +235,28 @@ def _fuzz_test(operation, method, base_url, session, callers, tallies, examples:
     return call
 
 
-def fuzz(schema, base_url: str, callers, examples: int, seed: int) -> dict[str, Tally]:
-    """Every operation, positive and negative examples, each sent as every caller."""
+def fuzz(schema, base_url: str, callers, examples: int, seed: int):
+    """Every operation, positive and negative examples, each sent as every caller: the tallies
+    per caller, and the (operation, kind) whose examples could not all be generated or sent."""
     tallies = {caller: Tally() for caller in callers}
+    generator_errors: dict[tuple[str, str], str] = {}
     session = requests.Session()
     for result in schema.get_all_operations():
         operation = result.ok()
         for method in (DataGenerationMethod.positive, DataGenerationMethod.negative):
             call = _fuzz_test(operation, method, base_url, session, callers, tallies, examples)
-            # Nothing negative can be generated for an operation without inputs (SkipTest).
-            with contextlib.suppress(hypothesis.errors.Unsatisfiable, SkipTest):
+            try:
                 hypothesis.seed(seed)(call)()
+            except (hypothesis.errors.Unsatisfiable, SkipTest):
+                pass  # nothing negative can be generated for an operation without inputs
+            except Exception as exc:  # the generator's own, or a request that got no answer
+                key = (f"{operation.verbose_name} ({method.name})", type(exc).__name__)
+                generator_errors[key] = _text(exc)
+                print(f"    NOT RUN {key[0]}: {type(exc).__name__} {_text(exc)}", flush=True)
         done = sum(t.requests for t in tallies.values())
         print(f"    {operation.verbose_name}: {done:,d} requests so far", flush=True)
     session.close()
-    return tallies
+    return tallies, generator_errors
 
 
 def main() -> int:
@@ -266,7 +288,7 @@ def main() -> int:
         started = time.monotonic()
         try:
             document = requests.get(f"{base_url}/openapi.json", timeout=300).json()
-            schema = schemathesis.from_dict(document, base_url=base_url)
+            schema = schemathesis.from_dict(with_inclusive_bounds(document), base_url=base_url)
             n_ops = len(list(schema.get_all_operations()))
             print(
                 f"{args.backend}: {n_ops} operations, up to {args.examples} positive and "
@@ -281,7 +303,7 @@ def main() -> int:
                 return {"Authorization": f"Bearer {token}"}
 
             callers = {caller: functools.partial(headers_of, caller) for caller in caller_names}
-            tallies = fuzz(schema, base_url, callers, args.examples, args.seed)
+            tallies, not_run = fuzz(schema, base_url, callers, args.examples, args.seed)
             for caller, tally in tallies.items():
                 statuses = ", ".join(f"{s}: {n}" for s, n in sorted(tally.statuses.items()))
                 print(f"  {caller:7s} {tally.requests:6,d} requests, {len(tally.failures)} failing")
@@ -306,6 +328,8 @@ def main() -> int:
     )
     for caller, (operation, check), example in failures:
         print(f"  FAIL {caller} {operation} [{check}]: {example}")
+    for (operation, error), text in not_run.items():
+        print(f"  cut short (generator or transport): {operation}: {error} {text}")
     if tracebacks:
         print(server_log[server_log.index("Traceback") :][:3000])
     if args.json:
