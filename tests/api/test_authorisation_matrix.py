@@ -188,3 +188,16 @@ def test_every_operation_refuses_whom_its_guards_refuse_and_serves_the_rest(worl
             if code >= 500 or not ok:
                 wrong.append(f"{op.method} {request['url']} as {caller}: {code} {r.text[:120]}")
     assert not wrong, "\n".join(wrong)
+
+
+def test_every_guarded_operation_documents_its_refusals(app):
+    """Clients read the document: an operation that needs sign-in lists 401, one that narrows
+    the roles lists 403 (GET /world once answered an undocumented 401)."""
+    missing = []
+    for op in operations(app):
+        documented = set(op.spec.get("responses", {}))
+        if op.roles is not None and "401" not in documented:
+            missing.append(f"{op.method} {op.path}: 401")
+        if op.roles is not None and op.roles != frozenset(Role) and "403" not in documented:
+            missing.append(f"{op.method} {op.path}: 403")
+    assert not missing, "\n".join(missing)
