@@ -55,7 +55,9 @@ class Server:
 
     def token(self, username: str, password: str = PASSWORD) -> str:
         r = httpx.post(
-            self.url("/api/v1/auth/token"), data={"username": username, "password": password}
+            self.url("/api/v1/auth/token"),
+            data={"username": username, "password": password},
+            timeout=30,  # as api(): a busy machine's first sign-in can take longer than 5 s
         )
         r.raise_for_status()
         return r.json()["access_token"]
