@@ -20,14 +20,14 @@ from matplotlib.backends.backend_svg import FigureCanvasSVG  # noqa: E402
 from matplotlib.dates import AutoDateLocator, ConciseDateFormatter  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from backend.supervisors.tiers import SIMULATED_TIERS, TIERS  # noqa: E402
+from backend.supervisors.tiers import SIMULATED_TIERS, TIERS, Tier  # noqa: E402
 
 TIER_COLOURS = {
-    "analytical": "#6c8ebf",
-    "sim_crowd": "#f4b183",
-    "crowd": "#e07b39",
-    "sim_expert": "#b4a7d6",
-    "expert": "#7b4fa6",
+    Tier.analytical: "#6c8ebf",
+    Tier.sim_crowd: "#f4b183",
+    Tier.crowd: "#e07b39",
+    Tier.sim_expert: "#b4a7d6",
+    Tier.expert: "#7b4fa6",
 }
 TOTAL_COLOUR = "#1d2330"
 # The time axis spans at least this long: charges seconds apart would otherwise get sub-second

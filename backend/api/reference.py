@@ -20,10 +20,12 @@ from typing import Any
 
 from backend.api.plots import ReferenceCurve
 from backend.experiments.conditions import EXPERT_ONLY
+from backend.supervisors.tiers import Tier
 
 log = logging.getLogger("ladder.api")
 
-STAND_IN = {"crowd": "sim_crowd", "expert": "sim_expert"}  # a human tier's simulated stand-in
+# A human tier's simulated stand-in.
+STAND_IN = {Tier.crowd: Tier.sim_crowd, Tier.expert: Tier.sim_expert}
 MOST_CURVES = 2  # the run's own hierarchy's best match, and expert_only
 
 

@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from backend.supervisors.tiers import Tier
+
 ADMIN_USERNAME = "admin"
 DEMO_RUN_NAME = "demo"
 # Small enough that 2 cores finish it in minutes with the simulated labellers, and big enough to
@@ -43,7 +45,7 @@ DEMO_RUN: dict[str, Any] = {
     "seed": 0,
     "eval_configs": 10,
 }
-BOTS: tuple[tuple[str, int], ...] = (("crowd", 2), ("expert", 1))
+BOTS: tuple[tuple[Tier, int], ...] = ((Tier.crowd, 2), (Tier.expert, 1))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -61,6 +61,7 @@ from backend.db.schemas import FrameIn, check_control
 from backend.db.session import connection_of, db_time, json_value, run_sql
 from backend.sim import limits
 from backend.supervisors.agreement import HUMAN_COMPONENTS, control_distance
+from backend.supervisors.tiers import Tier
 
 KNOWN_ANSWER_PURPOSE = "known_answers"
 KNOWN_ANSWER_RUN_NAME = "Known-answer frames (simulated expert)"
@@ -203,7 +204,7 @@ def add_known_answers(
     if run is None:
         run = Run(
             name=KNOWN_ANSWER_RUN_NAME,
-            tiers=[{"tier": "sim_expert", "demos": 0, "cost_per_demo": 0.0}],
+            tiers=[{"tier": Tier.sim_expert.value, "demos": 0, "cost_per_demo": 0.0}],
             strategy="aggregate",
             epsilon=0.0,
             rollouts_per_round=0,
@@ -219,7 +220,7 @@ def add_known_answers(
         session.add(run)
         session.flush()
     rollout = create_rollout(
-        session, run.id, 0, None, [g.frame for g in generated], store, tier="sim_expert"
+        session, run.id, 0, None, [g.frame for g in generated], store, tier=Tier.sim_expert
     )
     frames = session.scalars(
         select(Frame).where(Frame.rollout_id == rollout.id).order_by(Frame.t)
@@ -228,7 +229,7 @@ def add_known_answers(
         KnownAnswer(
             frame_id=f.id,
             expert_control=g.expert_control,
-            source="sim_expert",
+            source=Tier.sim_expert,
             scene_seed=g.scene_seed,
         )
         for f, g in zip(frames, generated, strict=True)
@@ -322,7 +323,7 @@ def add_rollout_known_answers(
         KnownAnswer(
             frame_id=frames[t],
             expert_control=check_control(list(control)),
-            source="sim_expert",
+            source=Tier.sim_expert,
             scene_seed=int(scene_seed),
             purpose="quality",
         )
