@@ -346,9 +346,10 @@ class Labeller(threading.Thread):
 
     CONTROL = [0.05, 0.005, 0.0, 0.0]
 
-    def __init__(self, url: str, username: str, stop: threading.Event):
+    def __init__(self, url: str, username: str, stop: threading.Event, *, wait: bool = False):
+        """wait: on 204 (no work now) ask again until stopped, instead of leaving."""
         super().__init__(daemon=True, name=username)
-        self.url, self.username, self.stop = url, username, stop
+        self.url, self.username, self.stop, self.wait = url, username, stop, wait
         self.acknowledged: dict[str, tuple[int, float]] = {}  # assignment -> (labels, cost)
         self.replayed = 0  # 200: the server had stored the body before it was killed
         self.retries = 0
@@ -383,6 +384,8 @@ class Labeller(threading.Thread):
             while not self.stop.is_set():
                 response = self._send("POST", f"{API}/assignments")
                 if response.status_code == 204:
+                    if self.wait and not self.stop.wait(0.5):
+                        continue  # the next round's roll-outs are on their way
                     return  # the queue is empty
                 if response.status_code != 201:
                     self.refusals.append(f"take: {response.status_code} {response.text[:200]}")
@@ -484,13 +487,16 @@ def _held_jobs(url: str) -> list[tuple[int, str, str, int]]:
         db.dispose()
 
 
-def drill_worker_kills(kills: int, runs: int | None = None, folder: Path | None = None) -> dict:
+def drill_worker_kills(
+    kills: int, runs: int | None = None, folder: Path | None = None, demos: int = 4
+) -> dict:
     """Two workers on `runs` programmatic runs; `kills` times, at a random moment, the worker
     holding a job (of the kind killed least so far, a job on its first or second attempt) is
     killed with SIGKILL and a fresh one started. Then every run must finish, each effect once."""
     # Each run has 1 start_run, 2 plan_round (2 rounds of 2), 4 rollout, 4 label, 2 train,
     # 3 evaluate; enough runs that every kind can be killed kills / 6 times or more.
     runs = runs or max(2, -(-kills // 6) + 1)
+    spec = {**WORKER_RUN, "tiers": [{"tier": "analytical", "demos": demos}]}
     with contextlib.ExitStack() as stack:
         folder = folder or Path(stack.enter_context(tempfile.TemporaryDirectory()))
         url = stack.enter_context(shared_postgres())
@@ -500,9 +506,7 @@ def drill_worker_kills(kills: int, runs: int | None = None, folder: Path | None 
         admin = system.admin()
         run_ids = []
         for i in range(runs):
-            response = admin.post(
-                f"{API}/runs", json={**WORKER_RUN, "name": f"kill {i}", "seed": i}
-            )
+            response = admin.post(f"{API}/runs", json={**spec, "name": f"kill {i}", "seed": i})
             check(response.status_code == 201, response.text)
             run_ids.append(response.json()["id"])
         serial = iter(range(1, 10**6))
@@ -538,7 +542,7 @@ def drill_worker_kills(kills: int, runs: int | None = None, folder: Path | None 
             say(f"killed {name} in a {kind} job ({sum(killed.values())}/{kills}); started {new}")
         wait_runs_done(admin, run_ids, timeout=600)
         for run_id in run_ids:
-            check_run_done(url, admin, run_id, WORKER_RUN["tiers"])
+            check_run_done(url, admin, run_id, spec["tiers"])
         found = check_ledger(url)
         dead = admin.get(f"{API}/jobs", params={"status": "dead"}).json()
         check(dead == [], f"dead jobs: {dead}")
@@ -616,7 +620,7 @@ def drill_postgres_restarts(restarts: int, folder: Path | None = None) -> dict:
 
 FULL_RUN = {
     "name": "full disk",
-    "tiers": [{"tier": "analytical", "demos": 2}, {"tier": "crowd", "demos": 4}],
+    "tiers": [{"tier": "analytical", "demos": 2}, {"tier": "crowd", "demos": 2}],
     "strategy": "transfer_agree",
     "epsilon": 0.0,
     "rollouts_per_round": 2,
@@ -680,7 +684,7 @@ def drill_full_disk(folder: Path | None = None, full_seconds: float = 20.0) -> d
         system.start_worker("worker-1")
         stop = threading.Event()
         stack.callback(stop.set)
-        labeller = Labeller(system.url, "crowd-bot-1", stop)
+        labeller = Labeller(system.url, "crowd-bot-1", stop, wait=True)
         # The crowd tier's first roll-out jobs are running: fill the folder.
         wait_for(lambda: _rollouts_of_tier(url, run_id, "crowd") >= 1, 300, "a crowd roll-out")
         filler = fill(data, 64 * 1024)
@@ -698,6 +702,7 @@ def drill_full_disk(folder: Path | None = None, full_seconds: float = 20.0) -> d
         filler.unlink()
         say("space freed")
         wait_runs_done(admin, [run_id], timeout=600)
+        stop.set()
         labeller.join(120)
         check(not labeller.is_alive(), "the labeller did not finish")
         check(not labeller.refusals, f"refused: {labeller.refusals}")

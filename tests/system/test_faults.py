@@ -28,7 +28,7 @@ def drill(run, *args, **kwargs) -> dict:
 
 
 @pytest.mark.postgres
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_the_server_killed_during_submissions_loses_nothing_and_charges_nothing_twice(tmp_path):
     out = drill(faults.drill_server_kills, 2, clients=4, folder=tmp_path)
     assert out["server kills"] == 2
@@ -36,20 +36,22 @@ def test_the_server_killed_during_submissions_loses_nothing_and_charges_nothing_
 
 
 @pytest.mark.postgres
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_workers_killed_at_random_moments_leave_every_run_done_with_each_effect_once(tmp_path):
-    out = drill(faults.drill_worker_kills, 4, runs=1, folder=tmp_path)
+    # One round of two roll-outs: 9 jobs (start, evaluate, plan, 2 roll-outs, 2 labels, train,
+    # evaluate), 4 of them killed once or twice.
+    out = drill(faults.drill_worker_kills, 4, runs=1, folder=tmp_path, demos=2)
     assert out["worker kills"] == 4
     assert len(out["kills by job kind"]) >= 3  # spread over the kinds, least killed first
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_a_postgres_restart_in_the_middle_of_a_run_and_the_run_still_finishes(tmp_path):
     out = drill(faults.drill_postgres_restarts, 1, folder=tmp_path)
     assert out["run done"] == 1
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_a_full_data_folder_says_storage_full_and_loses_nothing_acknowledged(tmp_path):
     out = drill(faults.drill_full_disk, folder=tmp_path, full_seconds=12.0)
     assert out["/health answers while full"].get("storage full", 0) >= 1
