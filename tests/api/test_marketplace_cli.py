@@ -1,4 +1,4 @@
-"""`ladder marketplace` as an operator runs it (subprocesses, SQLite and PostgreSQL): the
+"""`ladder marketplace` as an operator runs it (SQLite and PostgreSQL): the
 ExternalQuestion against the schema's shape, the completion code, and the payment files from the
 ledger with rejected labels left out. The work paid is done through HTTP, as a marketplace's
 worker does it (test_marketplaces.py's links)."""
@@ -10,32 +10,55 @@ import io
 import os
 import subprocess
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from decimal import Decimal
 from urllib.parse import urlsplit
 
+import pytest
 from api_support import PASSWORD, REPO
 from sqlalchemy import select
 from test_marketplaces import PID, STUDY, label_all, mturk_link, open_page, prolific_link
 
+from backend.cli import main
 from backend.db.marketplaces import EXTERNAL_QUESTION_NS, money, set_completion_code
 from backend.db.models import Label
 from backend.db.people import create_person
 from backend.db.reviews import review_label
+from backend.settings import get_settings
 
 LADDER = str(REPO / ".venv/bin/ladder")
 NS = f"{{{EXTERNAL_QUESTION_NS}}}"
 
 
-def ladder(world, *args: str, **env: str) -> subprocess.CompletedProcess:
-    environment = {k: v for k, v in os.environ.items() if not k.startswith("LADDER_")}
-    environment.update(
-        LADDER_DATA_DIR=str(world.settings.data_dir),
-        DATABASE_URL=world.settings.sqlalchemy_url,
-        **env,
-    )
-    return subprocess.run(
-        [LADDER, "marketplace", *args], env=environment, capture_output=True, text=True, timeout=120
-    )
+@dataclass
+class Result:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def ladder(monkeypatch, capsys):
+    """`ladder marketplace ARGS` against the test's database: in this process (the commands
+    read their settings from the environment, as in a shell; a subprocess costs seconds)."""
+
+    def run(world, *args: str, **env: str) -> Result:
+        for name in [k for k in os.environ if k.startswith("LADDER_")]:
+            monkeypatch.delenv(name)
+        monkeypatch.setenv("LADDER_DATA_DIR", str(world.settings.data_dir))
+        monkeypatch.setenv("DATABASE_URL", world.settings.sqlalchemy_url)
+        for name, value in env.items():
+            monkeypatch.setenv(name, value)
+        get_settings.cache_clear()
+        capsys.readouterr()
+        try:
+            code = main(["marketplace", *args])
+        finally:
+            get_settings.cache_clear()
+        out = capsys.readouterr()
+        return Result(code, out.out, out.err)
+
+    return run
 
 
 def refused(r: subprocess.CompletedProcess, words: str) -> None:
@@ -43,10 +66,20 @@ def refused(r: subprocess.CompletedProcess, words: str) -> None:
     assert words in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
-def test_the_external_question_has_the_schemas_shape(world):
+def test_the_external_question_has_the_schemas_shape(world, ladder):
     run_id = world.run()
-    r = ladder(
-        world, "mturk-question", "--run", str(run_id), "--url", "https://ladder.example.org/"
+    # As an operator runs it, once: a subprocess.
+    environment = {k: v for k, v in os.environ.items() if not k.startswith("LADDER_")}
+    environment.update(
+        LADDER_DATA_DIR=str(world.settings.data_dir), DATABASE_URL=world.settings.sqlalchemy_url
+    )
+    r = subprocess.run(
+        [LADDER, "marketplace", "mturk-question", "--run", str(run_id)]
+        + ["--url", "https://ladder.example.org/"],
+        env=environment,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert r.returncode == 0, r.stderr
     root = ET.fromstring(r.stdout.encode())
@@ -90,7 +123,7 @@ def test_the_external_question_has_the_schemas_shape(world):
     )
 
 
-def test_the_prolific_url_and_completion_code(world):
+def test_the_prolific_url_and_completion_code(world, ladder):
     run_id = world.run()
     r = ladder(world, "prolific-url", "--run", str(run_id), "--url", "https://ladder.example.org")
     assert r.stdout.strip() == (
@@ -106,7 +139,7 @@ def test_the_prolific_url_and_completion_code(world):
     assert world.client.get(prolific_link(run_id)).status_code == 200  # the page takes it now
 
 
-def test_payment_files_pay_approved_work_from_the_ledger(world):
+def test_payment_files_pay_approved_work_from_the_ledger(world, ladder):
     run_id = world.run()
     for seed in range(3):
         world.rollout(run_id, "crowd", n=5, seed=seed)
