@@ -13,6 +13,10 @@ Guarantees, whatever happens to the process:
   FinalFailure, which a handler raises for a decision (the run's settings do not validate), fails
   the job and its run at once. After its last attempt a job is dead, its run failed, and both are
   visible to admins (GET /api/v1/jobs?status=dead, the run's `error`).
+- A full disk (backend.storage.is_storage_full: ENOSPC from a frame or policy file, the database
+  out of space) is the machine's state, not the job's failing: the job goes back to the queue
+  without spending an attempt, after a delay that doubles while the disk stays full (retry base
+  to retry max), so a run waits out a full data folder instead of failing.
 - SIGTERM (or SIGINT): the job in hand is finished, or released for another worker after
   `grace_seconds` (or at a second signal); since effects are one transaction, a released or
   killed job leaves nothing half-applied. kill -9: the lease runs out and another worker retries.
@@ -51,6 +55,7 @@ from backend.db.models import JobStatus, RunStatus
 from backend.db.online import TERMINAL_RUN_STATUSES, lock_run
 from backend.db.session import Database
 from backend.settings import Settings
+from backend.storage import is_storage_full
 from worker.settings import WorkerSettings
 
 log = logging.getLogger("ladder.worker")
@@ -188,6 +193,7 @@ class Worker:
         self._in_hand_lock = threading.Lock()
         self.processed = 0
         self._outage_delay = 1.0
+        self._storage_full_delay = 0.0  # 0: the last job did not meet a full disk
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -255,6 +261,7 @@ class Worker:
             if not ctx.committed:
                 with ctx.commit():
                     pass
+            self._storage_full_delay = 0.0
             log.info(
                 "job %s %s done in %.2fs %s",
                 ctx.job_id,
@@ -270,7 +277,11 @@ class Worker:
             with self.db.session() as session:
                 release_job(session, ctx.job_id, self.name, exc.delay_seconds)
         except Exception as exc:
-            outcome = self._settle_failure(ctx, exc)
+            if is_storage_full(exc):
+                outcome = "deferred"
+                self._defer_for_storage(ctx, exc)
+            else:
+                outcome = self._settle_failure(ctx, exc)
         finally:
             metrics.job_finished(
                 ctx.kind, outcome, time.monotonic() - started, ctx.payload, ctx.result
@@ -279,6 +290,20 @@ class Worker:
             with self._in_hand_lock:
                 self._in_hand = None
             self.processed += 1
+
+    def _defer_for_storage(self, ctx: JobContext, exc: Exception) -> None:
+        """Storage full: queue the job again later without spending its attempt."""
+        settings = self.worker_settings
+        self._storage_full_delay = min(
+            max(self._storage_full_delay * 2, settings.retry_base_seconds),
+            settings.retry_max_seconds,
+        )
+        log.error(
+            "job %s %s: storage full (%s); queued again in %.1fs, the attempt not counted",
+            ctx.job_id, ctx.kind, exc, self._storage_full_delay,
+        )  # fmt: skip
+        with self.db.session() as session:  # on a full SQLite disk this fails too: the lease
+            release_job(session, ctx.job_id, self.name, self._storage_full_delay)  # runs out
 
     def _settle_failure(self, ctx: JobContext, exc: Exception) -> str:
         """Record the failure; "dead" when the job will not run again, else "failed"."""

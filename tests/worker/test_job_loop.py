@@ -130,6 +130,36 @@ def test_a_failing_job_is_retried_with_backoff_then_dead_and_its_run_failed(
         assert f"flaky job {job_id} dead after 3 attempt(s)" in run.error
 
 
+def test_a_full_disk_is_waited_out_without_spending_attempts(db, make_worker, make_run):
+    """ENOSPC while storing frames is the machine's state: a run whose data folder stays full
+    longer than the retries last must not fail (it did: dead after max_attempts)."""
+    import errno
+
+    run_id = make_run()
+    failures = {"left": 6}  # more than the job's 3 attempts
+
+    def store_frames(ctx: JobContext) -> None:
+        if failures["left"] > 0:
+            failures["left"] -= 1
+            raise OSError(errno.ENOSPC, "No space left on device")
+        effect_handler(ctx)
+
+    worker = make_worker(
+        handlers={"store": store_frames}, sweep=no_sweep, retry_base_seconds=0.01,
+        retry_max_seconds=0.05,
+    )  # fmt: skip
+    job_id = enqueue(db, "store", run_id=run_id)
+    deadline = time.monotonic() + 10
+    while job(db, job_id).status not in ("done", "dead") and time.monotonic() < deadline:
+        worker.run_once()
+        time.sleep(0.02)
+    final = job(db, job_id)
+    assert (final.status, final.attempts) == ("done", 1)
+    assert failures["left"] == 0 and len(markers(db)) == 1
+    with db.session(write=False) as session:
+        assert get_run(session, run_id).status != "failed"
+
+
 def test_a_bug_in_a_handler_is_retried_with_its_traceback_in_the_jobs_record(
     db, make_worker, make_run
 ):
