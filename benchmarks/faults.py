@@ -696,9 +696,8 @@ def drill_full_disk(folder: Path | None = None, full_seconds: float = 20.0) -> d
             with contextlib.suppress(httpx.HTTPError):
                 health.append(httpx.get(f"{system.url}{API}/health", timeout=10).json()["status"])
             time.sleep(1.0)
-        failed_jobs = int(
-            scalar(url, "SELECT count(*) FROM jobs WHERE last_error LIKE '%No space left%'") or 0
-        )
+        # The worker queues such a job again without spending an attempt (worker/loop.py).
+        failed_jobs = system.log_tail("worker-1").count(": storage full (")
         filler.unlink()
         say("space freed")
         wait_runs_done(admin, [run_id], timeout=600)
@@ -718,7 +717,7 @@ def drill_full_disk(folder: Path | None = None, full_seconds: float = 20.0) -> d
             "seconds full": full_seconds,
             "/health answers while full": dict(Counter(health)),
             "507 storage full answers to the labeller": labeller.storage_full,
-            "job attempts failed for want of space": failed_jobs,
+            "job attempts put back for want of space": failed_jobs,
             "labels acknowledged = stored": acknowledged,
             "labels stored = charged": found["labels"],
             "run done": 1,
