@@ -104,6 +104,7 @@ def test_an_mturk_worker_is_signed_in_as_one_crowd_person_and_hands_the_work_bac
     assert f"form-action 'self' {SANDBOX}" in csp
     assert f'action="{SANDBOX}/mturk/externalSubmit"' in r.text
     assert f'name="assignmentId" value="{ASSIGNMENT}"' in r.text
+    assert "Sign out" not in r.text  # signed in by the link only: no navigation, no sign-out
     assert counts(world)[1:] == (1, 0)  # a session, and nothing leased by opening the page
     me = client.get("/api/v1/me").json()
     assert (me["username"], me["role"]) == (f"mturk.{WORKER}", "crowd")
