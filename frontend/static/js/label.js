@@ -231,7 +231,7 @@ async function requestWork() {
   clearTimeout(pollTimer);
   try {
     const { status, data, serverTime } = await api("POST", LEASE_PATH, undefined, { expect: [204, 409] });
-    if (status === 409 && MARKET) {
+    if (status === 409 && MARKET && /submitted already/.test(detailText(data && data.detail))) {
       // This session's roll-out was submitted already (in another tab): hand it back.
       await handBack({ auto: false });
       return;
