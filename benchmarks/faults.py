@@ -346,10 +346,20 @@ class Labeller(threading.Thread):
 
     CONTROL = [0.05, 0.005, 0.0, 0.0]
 
-    def __init__(self, url: str, username: str, stop: threading.Event, *, wait: bool = False):
-        """wait: on 204 (no work now) ask again until stopped, instead of leaving."""
+    def __init__(
+        self,
+        url: str,
+        username: str,
+        stop: threading.Event,
+        *,
+        wait: bool = False,
+        impatient: bool = False,
+    ):
+        """wait: on 204 (no work now) ask again until stopped, instead of leaving. impatient:
+        every other submission's first try times out after 10 ms and is retried."""
         super().__init__(daemon=True, name=username)
         self.url, self.username, self.stop, self.wait = url, username, stop, wait
+        self.impatient = impatient
         self.acknowledged: dict[str, tuple[int, float]] = {}  # assignment -> (labels, cost)
         self.replayed = 0  # 200: the server had stored the body before it was killed
         self.retries = 0
@@ -357,10 +367,13 @@ class Labeller(threading.Thread):
         self.storage_full = 0  # 507 answers
         self.token: str | None = None
 
-    def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+    def _send(
+        self, method: str, path: str, first_timeout: float = 30.0, **kwargs: Any
+    ) -> httpx.Response:
+        timeout = first_timeout  # a short first try: given up on, and retried, mid-request
         while True:
             try:
-                with httpx.Client(base_url=self.url, timeout=30) as client:
+                with httpx.Client(base_url=self.url, timeout=timeout) as client:
                     headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
                     response = client.request(method, path, headers=headers, **kwargs)
                 if response.status_code == 507:
@@ -369,6 +382,7 @@ class Labeller(threading.Thread):
                     return response
             except httpx.TransportError:
                 pass
+            timeout = 30.0
             self.retries += 1
             if self.stop.wait(0.2):
                 raise httpx.TransportError("stopped")
@@ -393,8 +407,13 @@ class Labeller(threading.Thread):
                 a = response.json()
                 body = {"labels": [{"frame_id": f["frame_id"], "control": self.CONTROL}
                                    for f in a["frames"]]}  # fmt: skip
+                # Every other submission's first try gives up after 10 ms (the server goes on
+                # and stores it): the retry of the same body must get the same answer, as a 200.
                 response = self._send(
-                    "POST", f"{API}/assignments/{a['assignment_id']}/labels", json=body
+                    "POST",
+                    f"{API}/assignments/{a['assignment_id']}/labels",
+                    first_timeout=0.01 if self.impatient and len(self.acknowledged) % 2 else 30.0,
+                    json=body,
                 )
                 if response.status_code not in (200, 201):
                     self.refusals.append(f"submit: {response.status_code} {response.text[:200]}")
@@ -419,7 +438,9 @@ def drill_server_kills(kills: int, clients: int = 6, folder: Path | None = None)
         queue.add(rollouts - 1)
         system.start_server(timeout=300)
         stop = threading.Event()
-        labellers = [Labeller(system.url, f"crowd-bot-{i + 1}", stop) for i in range(clients)]
+        labellers = [
+            Labeller(system.url, f"crowd-bot-{i + 1}", stop, impatient=True) for i in range(clients)
+        ]
         for labeller in labellers:
             labeller.start()
         rng = random.Random(kills)
@@ -452,7 +473,7 @@ def drill_server_kills(kills: int, clients: int = 6, folder: Path | None = None)
             "server kills": killed,
             "submissions acknowledged": len(acknowledged),
             "labels acknowledged = stored = charged": labels,
-            "bodies answered 200 (stored before the kill, replayed)": sum(
+            "bodies answered 200 (stored by an earlier try, replayed)": sum(
                 t.replayed for t in labellers
             ),
             "requests retried": sum(t.retries for t in labellers),
@@ -516,7 +537,7 @@ def drill_worker_kills(
             workers[name] = system.start_worker(name)
         rng = random.Random(kills)
         killed: Counter[str] = Counter()
-        deadline = time.monotonic() + 60 + 25 * kills
+        deadline = time.monotonic() + 180 + 60 * kills  # workers start slowly on loaded cores
         while sum(killed.values()) < kills:
             if time.monotonic() > deadline:
                 raise InvariantBroken(f"only {dict(killed)} kills before the deadline")

@@ -33,6 +33,8 @@ def test_the_server_killed_during_submissions_loses_nothing_and_charges_nothing_
     out = drill(faults.drill_server_kills, 2, clients=4, folder=tmp_path)
     assert out["server kills"] == 2
     assert out["submissions acknowledged"] >= 30
+    # Bodies the server stored from a try the client had given up on, answered 200 on the retry.
+    assert out["bodies answered 200 (stored by an earlier try, replayed)"] >= 1
 
 
 @pytest.mark.postgres
