@@ -56,6 +56,7 @@ from sqlalchemy.orm import Mapped, Session, mapped_column
 from backend.db.base import Base, utcnow
 from backend.db.errors import InvalidInput, NotFound
 from backend.db.frames import FrameStore
+from backend.db.labelling import check_assignment_id
 from backend.db.models import Assignment, Frame, Person, Run, RunStatus, Seed
 from backend.db.schemas import FrameIn, check_control
 from backend.db.session import connection_of, db_time, json_value, run_sql
@@ -504,6 +505,7 @@ def take_known_answer_labels(
     Runs in the submission's transaction, so a refused submission records nothing; a repeated
     submission keeps the first answers. One query when the assignment has none.
     """
+    check_assignment_id(assignment_id)  # before the first query: a NUL byte was a 500 on PostgreSQL
     connection = connection_of(session)
     pending = {
         frame_id: (response_id, json_value(expert), answered, foreign)

@@ -273,7 +273,7 @@ def release_assignment(
     (nothing to do). NotFound for an unknown id; Conflict if it is someone else's or
     submitted."""
     now = now or utcnow()
-    _check_assignment_id(assignment_id)
+    check_assignment_id(assignment_id)
     connection = connection_of(session)
     lock = " FOR UPDATE" if _lock_task_of(connection, assignment_id) else ""
     stamp = db_time(connection, now)
@@ -312,7 +312,9 @@ def release_assignment(
 _UUID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
 
 
-def _check_assignment_id(assignment_id: object) -> None:
+def check_assignment_id(assignment_id: object) -> None:
+    """NotFound unless `assignment_id` is a uuid: anything else cannot name an assignment, and
+    no query sees it (PostgreSQL refuses a NUL byte in text with an error, not an empty answer)."""
     if not isinstance(assignment_id, str) or not _UUID.fullmatch(assignment_id):
         raise NotFound(f"no assignment {str(assignment_id)[:64]!r}")
 
@@ -323,7 +325,7 @@ def get_assignment(session: Session, assignment_id: str, *, lock: bool = False) 
     Anything that is not a uuid cannot name one and is NotFound without a query (so no string,
     however odd, reaches the database).
     """
-    _check_assignment_id(assignment_id)
+    check_assignment_id(assignment_id)
     query = select(Assignment).where(Assignment.id == assignment_id)
     if lock:
         query = query.execution_options(populate_existing=True)
@@ -438,7 +440,7 @@ def submit_labels(
     The hot path of labelling, so it runs about ten driver-level statements and no ORM.
     """
     now = now or utcnow()
-    _check_assignment_id(assignment_id)
+    check_assignment_id(assignment_id)
     connection = connection_of(session)
     lock = " FOR UPDATE OF a" if _lock_task_of(connection, assignment_id) else ""
     row = run_sql(

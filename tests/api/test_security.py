@@ -351,3 +351,29 @@ def test_the_body_limit_is_a_setting(db_url, tmp_path):
             assert large.status_code == 413
     finally:
         app.state.db.dispose()
+
+
+# --- odd identifiers -----------------------------------------------------------------------------
+
+ODD_ASSIGNMENT_IDS = ("%00", "%00%C2%A2%10%1E", "x", "'%20OR%201=1%20--", "0" * 64)
+
+
+def test_an_assignment_id_that_is_no_uuid_is_404_on_every_operation_that_takes_one(world, site):
+    """Found by benchmarks/fuzz_api.py: a NUL byte in the id of a label submission reached
+    PostgreSQL (which refuses NUL in text) before the id was checked, and answered 500."""
+    crowd, ids = site["crowd"], site["ids"]
+    ops = [
+        (method, path)
+        for method, path, _ in _openapi_operations(world.client.app)
+        if "{assignment_id}" in path
+    ]
+    assert len(ops) >= 5
+    before = _state(world)
+    for method, path in ops:
+        for odd in ODD_ASSIGNMENT_IDS:
+            url = _fill(path, {**ids, "assignment_id": odd})
+            r = world.client.request(
+                method, url, json=labels_body([ids["frame_id"]]), headers=crowd
+            )
+            assert r.status_code in (404, 422), (method, url, r.status_code, r.text[:200])
+    assert _state(world) == before

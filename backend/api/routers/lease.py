@@ -19,6 +19,7 @@ from backend.api.deps import DatabaseDep, LabellerUser, SettingsDep
 from backend.api.errors import responses
 from backend.db.base import utcnow
 from backend.db.errors import Conflict, NotFound
+from backend.db.labelling import check_assignment_id
 from backend.db.models import Assignment, AssignmentStatus, LabelTask
 
 router = APIRouter(tags=["labelling"])
@@ -48,6 +49,7 @@ def renew_assignment(
     task meanwhile is seen (it marked this assignment expired).
     """
     now = utcnow()
+    check_assignment_id(assignment_id)  # NotFound before a query sees it (NUL: 500 on PostgreSQL)
     assignment = session.get(Assignment, assignment_id)
     if assignment is None:
         raise NotFound(f"no assignment {assignment_id}")
