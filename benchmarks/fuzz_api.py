@@ -27,6 +27,7 @@ import collections
 import functools
 import json
 import os
+import socket
 import subprocess
 import sys
 import tempfile
@@ -164,6 +165,9 @@ def _database(backend: str) -> tuple[str, str | None]:
 
 
 def start_server(data_dir: Path, url: str, port: int, log: Path) -> subprocess.Popen:
+    with socket.socket() as probe:  # another server on the port would answer in its place
+        if probe.connect_ex(("127.0.0.1", port)) == 0:
+            raise SystemExit(f"port {port} is already in use: pass another --port")
     env = dict(os.environ, LADDER_DATA_DIR=str(data_dir), LADDER_SECRET_KEY=SECRET)
     if url:
         env["DATABASE_URL"] = url
