@@ -5,7 +5,7 @@ import pytest
 
 from backend.sim.config import SceneConfig
 from backend.sim.limits import INITIAL_STATE, STEP_BOUNDS
-from backend.sim.outcome import ENCLOSED, TOUCH
+from backend.sim.outcome import Outcome
 from backend.sim.render import render
 from backend.sim.scenes import TEST_SET
 from backend.sim.world import World
@@ -61,7 +61,7 @@ def test_goes_around_a_blocking_obstacle_better_than_the_analytical_tier(drive, 
     analytical, _ = drive(AnalyticalSupervisor(), blocked_scene, 100)
     # The analytical tier reaches straight in and scoops the obstacle up with the goal.
     assert clutter_between_fingers(analytical) > 0
-    assert analytical.outcome() == TOUCH
+    assert analytical.outcome() == Outcome.TOUCH
     crowd = [drive(SimCrowdSupervisor(seed=s), blocked_scene, 100)[0].outcome() for s in range(8)]
     assert np.mean(crowd) > analytical.outcome()
     assert crowd.count(2) >= 5  # most workers turn the table and grasp the goal alone
@@ -100,5 +100,5 @@ def test_needs_the_world_and_refuses_bad_settings():
 def test_grasps_on_an_empty_table(drive):
     empty = SceneConfig(goal_x=0.1, goal_y=0.1, goal_radius=0.03, name="constructed-empty")
     world, controls = drive(SimCrowdSupervisor(seed=0, p_lapse=0.0), empty, 100)
-    assert world.outcome() == ENCLOSED
+    assert world.outcome() == Outcome.ENCLOSED
     assert not np.any(controls[:, 3])  # nothing in the way: no reason to turn the table

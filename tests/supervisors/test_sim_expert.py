@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from backend.sim.limits import INITIAL_STATE, STEP_BOUNDS
-from backend.sim.outcome import ENCLOSED
+from backend.sim.outcome import Outcome
 from backend.sim.render import render
 from backend.sim.scenes import TEST_SET
 from backend.sim.world import World
@@ -35,7 +35,7 @@ def test_is_a_supervisor_of_its_tier_with_the_tier_cost():
 
 def test_encloses_the_goal_on_an_easy_scene(drive, easy_scene):
     world, controls = drive(SimExpertSupervisor(seed=0), easy_scene, 60)
-    assert world.outcome() == ENCLOSED
+    assert world.outcome() == Outcome.ENCLOSED
     assert clutter_between_fingers(world) == 0.0
     assert np.all(np.abs(controls) <= STEP_BOUNDS)
 
@@ -52,8 +52,8 @@ def test_holds_the_gripper_and_plans_with_the_opening_it_holds(drive, easy_scene
 def test_grasps_cleanly_where_the_analytical_tier_scoops_up_clutter(drive, blocked_scene):
     analytical, _ = drive(AnalyticalSupervisor(), blocked_scene, 100)
     expert, _ = drive(SimExpertSupervisor(seed=0, **QUICK), blocked_scene, 100)
-    assert analytical.outcome() < ENCLOSED
-    assert expert.outcome() == ENCLOSED
+    assert analytical.outcome() < Outcome.ENCLOSED
+    assert expert.outcome() == Outcome.ENCLOSED
 
 
 def test_never_mutates_the_world_it_is_given():
@@ -123,7 +123,7 @@ def test_tiers_are_ordered_on_a_few_test_configurations(drive):
         [drive(SimExpertSupervisor(seed=i), c, 100)[0].outcome() for i, c in configs.items()]
     )
     assert analytical < crowd < expert
-    assert expert == ENCLOSED
+    assert expert == Outcome.ENCLOSED
 
 
 def test_holds_a_clean_grasp_whatever_table_angle_it_had_planned(drive, easy_scene):
@@ -131,7 +131,7 @@ def test_holds_a_clean_grasp_whatever_table_angle_it_had_planned(drive, easy_sce
     # expert's plan; the label there is "hold", not "let go and turn" (which would teach the
     # policy to undo its grasps under DAgger).
     world, _ = drive(SimExpertSupervisor(seed=0, **QUICK), easy_scene, 60)
-    assert world.outcome() == ENCLOSED
+    assert world.outcome() == Outcome.ENCLOSED
     elsewhere = Approach(turntable=float(world.state[3]) + 1.0, opening=float(world.state[2]))
     assert np.all(approach_control(world, world.state, elsewhere) == 0.0)
 
