@@ -9,6 +9,8 @@ whose label is "hold still" in rotation, extension and turntable (most of the si
 frames once it holds the goal). The frame-weighted mean is normalised by the weights' sum, so
 with both at 1 this is the paper's loss. DAgger's ε test (mean_loss) is always the unweighted one.
 `loss` "l1" puts the absolute error in place of the square (measured worse; l2 is the default).
+`shift` moves each of the keypoint network's training frames by a random offset of up to that
+many pixels (augmentation; seeded by `seed` like the batches).
 
 How long: a round trains for `epochs` passes over its dataset, at least `min_iterations` and at
 most `max_iterations` batches (an explicit `iterations` overrides the rule), so a round's training
@@ -68,7 +70,7 @@ class TrainingConfig:
     loss: str = "l2"  # one of LOSSES
     # Random shifts of each keypoint network's training frame by up to this many pixels of its
     # (pooled) input, edges repeated (DrQ's augmentation; 0: none; the paper's network has
-    # none). experiments/architecture: 4 ranked above 0, 2 and 8 on validation (3 seeds each).
+    # none). experiments/architecture: 4 ranked above 0, 2 and 8 on validation (3 seeds; 8: 2).
     shift: int = 4
     seed: int = 0
     progress: bool = True
