@@ -331,23 +331,17 @@ class RunSpec(BaseModel):
             )
         return clutter
 
-    @field_validator("shift")
+    @field_validator("members", "shift")
     @classmethod
-    def _shift_of_the_keypoint_network(cls, shift: int | None, info: ValidationInfo) -> int | None:
+    def _of_the_keypoint_network(cls, value: int | None, info: ValidationInfo) -> int | None:
+        """members > 1 and shift > 0 are the keypoint network's; the paper's has neither."""
+        neutral = {"members": 1, "shift": 0}[info.field_name]
         network = info.data.get("network")
-        if shift and network is not None and network != Network.KEYPOINT:
-            raise ValueError(f"shift > 0 needs the keypoint network, not {network.value!r}")
-        return shift
-
-    @field_validator("members")
-    @classmethod
-    def _members_of_the_keypoint_network(
-        cls, members: int | None, info: ValidationInfo
-    ) -> int | None:
-        network = info.data.get("network")
-        if members not in (None, 1) and network is not None and network != Network.KEYPOINT:
-            raise ValueError(f"members > 1 needs the keypoint network, not {network.value!r}")
-        return members
+        if value not in (None, neutral) and network is not None and network != Network.KEYPOINT:
+            raise ValueError(
+                f"{info.field_name} > {neutral} needs the keypoint network, not {network.value!r}"
+            )
+        return value
 
     @field_validator("max_iterations")
     @classmethod
