@@ -381,7 +381,7 @@ class Labeller(threading.Thread):
                 if response.status_code < 500:
                     return response
             except httpx.TransportError:
-                pass
+                pass  # the server is down (the drill killed it): try the same body again
             timeout = 30.0
             self.retries += 1
             if self.stop.wait(0.2):
