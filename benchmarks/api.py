@@ -75,23 +75,23 @@ class Result:
     extra: dict = field(default_factory=dict)
 
 
-def _frames() -> list[FrameIn]:
-    """One real roll-out's frames from the simulator (random actions)."""
+def random_frames(n: int = T, seed: int = 0) -> list[FrameIn]:
+    """A real roll-out's first n frames from the simulator (random actions, seeded)."""
     import numpy as np
 
     from backend.sim.env import GraspInClutterEnv
     from backend.sim.limits import denormalise_action
 
     env = GraspInClutterEnv()
-    obs, _ = env.reset(seed=0)
-    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
     frames = []
-    for _ in range(T):
+    for _ in range(n):
         action = rng.uniform(-1, 1, 4).astype(np.float32)
-        frames.append(
-            FrameIn(obs["image"].copy(), obs["state"].tolist(), denormalise_action(action).tolist())
-        )
+        control = denormalise_action(action).tolist()
+        frames.append(FrameIn(obs["image"].copy(), obs["state"].tolist(), control))
         obs, *_ = env.step(action)
+    env.close()
     return frames
 
 
@@ -102,7 +102,7 @@ def prepare(db: Database, settings: Settings, n_rollouts: int, n_clients: int) -
             session, RunCreate(name="bench", tiers=[{"tier": "crowd", "demos": n_rollouts}])
         )
         first = create_rollout(
-            session, run.id, 0, None, _frames(), FrameStore(settings.frames_dir), tier="crowd"
+            session, run.id, 0, None, random_frames(), FrameStore(settings.frames_dir), tier="crowd"
         )
         template = [
             (f.t, f.image_key, f.state, f.policy_control) for f in frames_of(session, first.id)

@@ -60,10 +60,11 @@ from backend.db.people import create_person  # noqa: E402
 from backend.db.policies import add_evaluation, add_policy_version, policy_store  # noqa: E402
 from backend.db.rollouts import create_rollout, queue_for_labelling  # noqa: E402
 from backend.db.runs import create_run  # noqa: E402
-from backend.db.schemas import FrameIn, RunCreate  # noqa: E402
+from backend.db.schemas import RunCreate  # noqa: E402
 from backend.db.session import Database  # noqa: E402
 from backend.health import wait_until_healthy  # noqa: E402
 from backend.settings import Settings  # noqa: E402
+from benchmarks.api import random_frames  # noqa: E402
 
 CALLERS = ("nobody", "crowd", "expert", "admin")
 PG_ADMIN = os.environ.get("LADDER_BENCH_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")
@@ -89,26 +90,6 @@ class Tally:
     failures: dict[tuple[str, str], str] = field(default_factory=dict)  # (operation, check): one
 
 
-def _frames(n: int, seed: int) -> list[FrameIn]:
-    """A roll-out's first n frames from the simulator (random actions)."""
-    import numpy as np
-
-    from backend.sim.env import GraspInClutterEnv
-    from backend.sim.limits import denormalise_action
-
-    env = GraspInClutterEnv()
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    frames = []
-    for _ in range(n):
-        action = rng.uniform(-1, 1, 4).astype(np.float32)
-        control = denormalise_action(action).tolist()
-        frames.append(FrameIn(obs["image"].copy(), obs["state"].tolist(), control))
-        obs, *_ = env.step(action)
-    env.close()
-    return frames
-
-
 def seed_world(settings: Settings) -> dict[str, tuple[int, str, str]]:
     """Runs 1-3 with crowd and expert roll-outs queued, labels, a policy and an evaluation; an
     account per role. Returns role -> (person id, username, role)."""
@@ -131,7 +112,7 @@ def seed_world(settings: Settings) -> dict[str, tuple[int, str, str]]:
                 ).id
                 for seed, tier in enumerate(("crowd", "crowd", "expert", "expert", None)):
                     rollout = create_rollout(
-                        session, run_id, 0, None, _frames(5, seed), store, seed=seed
+                        session, run_id, 0, None, random_frames(5, seed), store, seed=seed
                     )
                     if tier:
                         queue_for_labelling(session, rollout.id, tier)

@@ -58,7 +58,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from backend.health import wait_until_healthy  # noqa: E402
-from backend.sim.limits import T  # noqa: E402
+from benchmarks.api import random_frames  # noqa: E402
 from worker.local import BOT_PASSWORD, LocalSystem, free_port  # noqa: E402
 
 PG_ADMIN = os.environ.get("LADDER_BENCH_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")
@@ -117,7 +117,7 @@ class SeededQueue:
                 RunCreate(name="soak queue", tiers=[{"tier": "crowd", "demos": 1_000_000}]),
             )
             first = create_rollout(
-                session, run.id, 0, None, _frames(), FrameStore(frames_dir), tier="crowd"
+                session, run.id, 0, None, random_frames(), FrameStore(frames_dir), tier="crowd"
             )
             # Running, with no loop state: the workers' sweeps leave it alone (they start
             # pending runs and drive those with a plan), and its tasks are handed out.
@@ -165,25 +165,6 @@ class SeededQueue:
                 "SELECT count(*) FROM label_tasks WHERE run_id = %s AND status = 'open'",
                 (self.run_id,),
             ).scalar()
-
-
-def _frames() -> list:
-    """One roll-out's frames from the simulator (random actions)."""
-    from backend.db.schemas import FrameIn
-    from backend.sim.env import GraspInClutterEnv
-    from backend.sim.limits import denormalise_action
-
-    env = GraspInClutterEnv()
-    obs, _ = env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    frames = []
-    for _ in range(T):
-        action = rng.uniform(-1, 1, 4).astype(np.float32)
-        frames.append(
-            FrameIn(obs["image"].copy(), obs["state"].tolist(), denormalise_action(action).tolist())
-        )
-        obs, *_ = env.step(action)
-    return frames
 
 
 # ---- the bots: backend.bots.Bot with a client that times every request ----------------------
