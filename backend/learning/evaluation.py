@@ -130,11 +130,14 @@ def evaluate(
 def score_confidence_interval(
     outcomes: Sequence[int], confidence: float = 0.95, *, resamples: int = 10_000, seed: int = 0
 ) -> tuple[float, float]:
-    """A percentile-bootstrap confidence interval of the score (the mean outcome, 0-2).
+    """A percentile-bootstrap confidence interval of the score (the mean outcome, 0-2), by
+    `scipy.stats.bootstrap`.
 
     Resampling the per-configuration outcomes needs no normality (20 outcomes of 0/1/2 have
     none) and stays within [0, 2]; the fixed seed makes the interval reproducible.
     """
+    from scipy.stats import bootstrap  # scipy.stats takes a while to import: only when asked
+
     values = np.asarray(outcomes, dtype=np.float64)
     if values.ndim != 1 or values.size == 0:
         raise ValueError("score_confidence_interval needs a non-empty list of outcomes")
@@ -144,11 +147,17 @@ def score_confidence_interval(
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     if not isinstance(resamples, int) or resamples < 1:
         raise ValueError(f"resamples must be a positive integer, got {resamples!r}")
-    rng = np.random.default_rng(seed)
-    means = values[rng.integers(0, values.size, size=(resamples, values.size))].mean(axis=1)
-    tail = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(means, [tail, 1.0 - tail])
-    return float(lo), float(hi)
+    if values.size == 1:  # every resample is that one outcome (scipy asks for two or more)
+        return float(values[0]), float(values[0])
+    interval = bootstrap(
+        (values,),
+        np.mean,
+        n_resamples=resamples,
+        confidence_level=confidence,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    ).confidence_interval
+    return float(interval.low), float(interval.high)
 
 
 # --- one episode, in whichever process ------------------------------------------------------------
