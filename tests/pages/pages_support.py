@@ -3,7 +3,6 @@ packages, so every folder's conftest.py is a module named conftest)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,6 @@ from backend.db.session import Database
 from backend.settings import Settings
 
 PASSWORD = "pages-test-password"
-PG_ADMIN = os.environ.get("LADDER_TEST_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")
 
 
 def cheap_settings(data_dir: Path, url: str) -> Settings:

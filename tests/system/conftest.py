@@ -3,23 +3,13 @@ whole system as real processes on it (worker.local.LocalSystem)."""
 
 from __future__ import annotations
 
-import itertools
-import os
 from collections.abc import Iterator
 from pathlib import Path
 
-import psycopg
 import pytest
+from database_support import pg_database, pg_url
 
 from worker.local import LocalSystem
-
-PG_ADMIN_URL = os.environ.get("LADDER_TEST_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")
-_counter = itertools.count()
-
-
-def _pg_url(name: str) -> str:
-    host = PG_ADMIN_URL.split("://", 1)[1].rsplit("/", 1)[0]
-    return f"postgresql+psycopg://{host}/{name}"
 
 
 @pytest.fixture
@@ -29,15 +19,8 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str
     if backend == "sqlite":
         yield f"sqlite:///{tmp_path / 'data' / 'ladder.db'}"
         return
-    name = f"ladder_system_{os.getpid()}_{next(_counter)}"
-    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        conn.execute(f'CREATE DATABASE "{name}"')
-    try:
-        yield _pg_url(name)
-    finally:
-        with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    with pg_database("ladder_system") as name:
+        yield pg_url(name)
 
 
 @pytest.fixture

@@ -1,18 +1,14 @@
-"""Fixtures of the worker tests: a migrated database per test (SQLite, and PostgreSQL under the
-`postgres` marker), settings with a data folder, and workers with short leases."""
+"""Fixtures of the worker tests: settings with a data folder on this test's clean database
+(`db_url`, from tests/conftest.py: SQLite, and PostgreSQL under the `postgres` marker), and
+workers with short leases."""
 
 from __future__ import annotations
 
-import itertools
-import os
-import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import psycopg
 import pytest
 
-from backend.db.migrate import upgrade
 from backend.db.runs import create_run
 from backend.db.schemas import RunCreate
 from backend.db.session import Database
@@ -20,9 +16,6 @@ from backend.settings import Settings
 from worker.handlers import HANDLERS, Sweep
 from worker.loop import Worker
 from worker.settings import WorkerSettings
-
-PG_ADMIN_URL = os.environ.get("LADDER_TEST_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")
-_counter = itertools.count()
 
 # A run small enough to go from start to done in seconds: two analytical demonstrations in one
 # round, two training iterations a round, one test configuration per evaluation.
@@ -33,52 +26,6 @@ TINY_SETTINGS = {
     "eval_configs": 1,
     "clutter": [0, 2],
 }
-
-
-def _pg_url(name: str) -> str:
-    host = PG_ADMIN_URL.split("://", 1)[1].rsplit("/", 1)[0]
-    return f"postgresql+psycopg://{host}/{name}"
-
-
-@pytest.fixture(scope="session")
-def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("worker-template") / "ladder.db"
-    upgrade(f"sqlite:///{path}")
-    db = Database(f"sqlite:///{path}")
-    with db.engine.connect() as connection:
-        connection.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
-    db.dispose()
-    return path
-
-
-@pytest.fixture(scope="session")
-def pg_template() -> Iterator[str]:
-    name = f"ladder_worker_tpl_{os.getpid()}"
-    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        conn.execute(f'CREATE DATABASE "{name}"')
-    upgrade(_pg_url(name))
-    yield name
-    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    if request.param == "sqlite":
-        path = tmp_path / "ladder.db"
-        shutil.copyfile(request.getfixturevalue("sqlite_template"), path)
-        yield f"sqlite:///{path}"
-        return
-    template = request.getfixturevalue("pg_template")
-    name = f"ladder_worker_{os.getpid()}_{next(_counter)}"
-    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{template}"')
-    try:
-        yield _pg_url(name)
-    finally:
-        with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 @pytest.fixture

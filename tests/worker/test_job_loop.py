@@ -230,7 +230,7 @@ def test_a_cancelled_runs_jobs_are_skipped(db, make_worker, make_run):
         assert get_run(session, run_id).status == "cancelled"
 
 
-@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # only for its settings
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)  # only for its settings
 def test_a_database_outage_is_waited_out_not_fatal(settings, caplog):
     from backend.db.session import Database
     from worker.settings import WorkerSettings

@@ -91,7 +91,7 @@ def test_a_programmatic_run_goes_to_done_and_every_job_run_again_adds_nothing(
         assert get_run(session, run_id).status == "done"
 
 
-@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # the same code on PostgreSQL
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)  # the same code on PostgreSQL
 def test_a_budget_trims_the_last_round_and_finishes_the_run(db, make_worker, make_run):
     # 0.01 per analytical demonstration: two in round 1, then only one more is affordable.
     run_id = make_run(

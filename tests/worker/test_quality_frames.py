@@ -13,7 +13,7 @@ from backend.db.runs import get_run
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # the same code on PostgreSQL
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)  # the same code on PostgreSQL
 def test_rollouts_queued_for_people_carry_their_own_quality_frames(db, make_worker, make_run):
     run_id = make_run(tiers=[{"tier": "crowd", "demos": 2}])
     make_worker().run(idle_exit_seconds=1.0)

@@ -73,7 +73,7 @@ def reject(db, run_id: int, reviewer_id: int, rollout_id: int, steps=None) -> No
                 review_label(session, label_id, "rejected", reviewer_id)
 
 
-@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # the same code on PostgreSQL
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)  # the same code on PostgreSQL
 def test_rejected_and_unsure_frames_leave_training_and_an_all_rejected_round_trains_nothing(
     db, settings, make_worker, make_run
 ):

@@ -17,7 +17,7 @@ from backend.db.models import Job, PolicyVersion
 from backend.db.online import RunLoop
 
 # Signal handling is the same code on every database; SQLite keeps these process tests quick.
-pytestmark = [pytest.mark.slow, pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)]
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 
 
 def start_worker(settings, tmp_path: Path, *args: str, **env: str) -> subprocess.Popen:

@@ -16,7 +16,7 @@ from backend.db.runs import get_run
 from backend.sim.seeds import derive_seed
 from backend.supervisors.tiers import COST_PER_DEMO
 
-pytestmark = [pytest.mark.slow, pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)]
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 
 SEED = 0  # both rounds' roll-out seeds are >= 2**31: a signed 32-bit column would fold them
 

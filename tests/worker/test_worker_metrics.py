@@ -21,7 +21,7 @@ from backend.db.models import Label
 from backend.db.runs import get_run
 from backend.health import wait_until_healthy
 
-pytestmark = [pytest.mark.slow, pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)]
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 
 
 def scrape_through_a_server(settings) -> dict[tuple[str, frozenset], float]:
