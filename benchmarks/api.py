@@ -50,9 +50,9 @@ from backend.db.frames import FrameStore  # noqa: E402
 from backend.db.migrate import upgrade  # noqa: E402
 from backend.db.models import Frame, LabelTask, Rollout  # noqa: E402
 from backend.db.people import create_person  # noqa: E402
-from backend.db.rollouts import create_rollout, frames_of  # noqa: E402
+from backend.db.rollouts import create_rollout, frames_of, random_frames  # noqa: E402
 from backend.db.runs import create_run  # noqa: E402
-from backend.db.schemas import FrameIn, RunCreate  # noqa: E402
+from backend.db.schemas import RunCreate  # noqa: E402
 from backend.db.session import Database  # noqa: E402
 from backend.health import wait_until_healthy  # noqa: E402
 from backend.settings import Settings  # noqa: E402
@@ -73,26 +73,6 @@ class Result:
     submissions_per_s: float | None = None
     labels_per_s: float | None = None
     extra: dict = field(default_factory=dict)
-
-
-def random_frames(n: int = T, seed: int = 0) -> list[FrameIn]:
-    """A real roll-out's first n frames from the simulator (random actions, seeded)."""
-    import numpy as np
-
-    from backend.sim.env import GraspInClutterEnv
-    from backend.sim.limits import denormalise_action
-
-    env = GraspInClutterEnv()
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    frames = []
-    for _ in range(n):
-        action = rng.uniform(-1, 1, 4).astype(np.float32)
-        control = denormalise_action(action).tolist()
-        frames.append(FrameIn(obs["image"].copy(), obs["state"].tolist(), control))
-        obs, *_ = env.step(action)
-    env.close()
-    return frames
 
 
 def prepare(db: Database, settings: Settings, n_rollouts: int, n_clients: int) -> list[int]:

@@ -58,13 +58,12 @@ from backend.db.labelling import record_programmatic_labels  # noqa: E402
 from backend.db.migrate import upgrade  # noqa: E402
 from backend.db.people import create_person  # noqa: E402
 from backend.db.policies import add_evaluation, add_policy_version, policy_store  # noqa: E402
-from backend.db.rollouts import create_rollout, queue_for_labelling  # noqa: E402
+from backend.db.rollouts import create_rollout, queue_for_labelling, random_frames  # noqa: E402
 from backend.db.runs import create_run  # noqa: E402
 from backend.db.schemas import RunCreate  # noqa: E402
 from backend.db.session import Database  # noqa: E402
 from backend.health import wait_until_healthy  # noqa: E402
 from backend.settings import Settings  # noqa: E402
-from benchmarks.api import random_frames  # noqa: E402
 
 CALLERS = ("nobody", "crowd", "expert", "admin")
 PG_ADMIN = os.environ.get("LADDER_BENCH_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")

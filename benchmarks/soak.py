@@ -57,8 +57,8 @@ import psycopg
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from backend.db.rollouts import random_frames  # noqa: E402
 from backend.health import wait_until_healthy  # noqa: E402
-from benchmarks.api import random_frames  # noqa: E402
 from worker.local import BOT_PASSWORD, LocalSystem, free_port  # noqa: E402
 
 PG_ADMIN = os.environ.get("LADDER_BENCH_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")

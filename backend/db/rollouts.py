@@ -15,6 +15,7 @@ from backend.db.models import Frame, LabelTask, Rollout, RolloutStatus, TaskStat
 from backend.db.runs import get_run
 from backend.db.schemas import FrameIn, check_vector4
 from backend.db.session import connection_of, run_sql
+from backend.sim.limits import T, denormalise_action
 from backend.sim.outcome import Outcome
 from backend.supervisors.tiers import HUMAN_TIERS, validate_tier
 
@@ -71,6 +72,26 @@ def create_rollout(
     session.flush()
     session.execute(insert(Frame), [{"rollout_id": rollout.id, **row} for row in rows])
     return rollout
+
+
+def random_frames(n: int = T, seed: int = 0) -> list[FrameIn]:
+    """A real roll-out's first n frames from the simulator, driven by random actions (seeded): the
+    frames that tests and benchmarks store when any real roll-out will do."""
+    import numpy as np
+
+    from backend.sim.env import GraspInClutterEnv
+
+    env = GraspInClutterEnv()
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    frames = []
+    for _ in range(n):
+        action = rng.uniform(-1, 1, 4).astype(np.float32)
+        control = denormalise_action(action).tolist()
+        frames.append(FrameIn(obs["image"].copy(), obs["state"].tolist(), control))
+        obs, *_ = env.step(action)
+    env.close()
+    return frames
 
 
 def get_rollout(session: Session, rollout_id: int) -> Rollout:

@@ -10,18 +10,17 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-import numpy as np
 from fastapi.testclient import TestClient
 
 from backend.db.frames import FrameStore
 from backend.db.people import create_person
-from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling
+from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling, random_frames
 from backend.db.runs import create_run
 from backend.db.schemas import FrameIn, RunCreate
 from backend.db.session import Database
 from backend.health import wait_until_healthy
 from backend.settings import Settings
-from backend.sim.limits import IMAGE_SIZE, T, denormalise_action
+from backend.sim.limits import T
 
 REPO = Path(__file__).resolve().parents[2]
 PASSWORD = "correct horse battery"
@@ -45,33 +44,7 @@ def cheap_settings(data_dir: Path, url: str, **overrides) -> Settings:
 @lru_cache(maxsize=4)
 def rendered_frames(seed: int = 0, n: int = T) -> tuple[FrameIn, ...]:
     """A real roll-out's frames from the simulator (random actions), cached for the session."""
-    try:
-        from backend.sim.env import GraspInClutterEnv
-    except ImportError:  # the simulator is not there: any 250x250 frames will do
-        rng = np.random.default_rng(seed)
-        return tuple(
-            FrameIn(
-                rng.integers(0, 256, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
-                [0.0, 0.1 + 0.001 * t, 0.12, 0.0],
-                [0.0, 0.001, 0.0, 0.0],
-            )
-            for t in range(n)
-        )
-    env = GraspInClutterEnv()
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    frames = []
-    for _ in range(n):
-        action = rng.uniform(-1, 1, 4).astype(np.float32)
-        control = env_control(action)
-        frames.append(FrameIn(obs["image"].copy(), obs["state"].tolist(), control))
-        obs, *_ = env.step(action)
-    env.close()
-    return tuple(frames)
-
-
-def env_control(action: np.ndarray) -> list[float]:
-    return denormalise_action(action).tolist()
+    return tuple(random_frames(n, seed))
 
 
 @dataclass
