@@ -1,12 +1,16 @@
 """A person's own record: the roll-outs they submitted, what they were paid, and how far they
 are through the tutorial. Reads only; every figure is derived from the assignments, the cost
-ledger (the source of truth for money) and the known-answer responses."""
+ledger (the source of truth for money) and the known-answer responses. A submitted roll-out is
+a pydantic dataclass, so the API returns it as it is."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime
+from typing import Annotated
 
+from pydantic import Field
+from pydantic.dataclasses import dataclass as pydantic_dataclass
 from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
@@ -15,17 +19,23 @@ from backend.db.session import connection_of, run_sql
 from backend.db.unsure import UnsureFrame, unsure_counts
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True)
 class SubmittedRollout:
+    """One submitted roll-out of a person's, as GET /api/v1/me/submissions lists it."""
+
     assignment_id: str
     run_id: int
     run_name: str
     rollout_id: int
     tier: str
     submitted_at: datetime
-    labels: int  # stored and charged
-    unsure: int  # frames marked "I can't tell": neither stored nor charged
-    cost: float
+    labels: Annotated[int, Field(description="labels stored and charged")]
+    unsure: Annotated[
+        int, Field(description='frames marked "I can\'t tell": not stored, not charged')
+    ]
+    cost: Annotated[
+        float, Field(description="what this roll-out's labels were charged, in cost units")
+    ]
 
 
 @dataclass(frozen=True)

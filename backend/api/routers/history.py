@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query
@@ -11,21 +10,9 @@ from pydantic import BaseModel, Field
 
 from backend.api.deps import CurrentUser, DatabaseDep
 from backend.api.errors import responses
-from backend.db.history import record_of, tutorial_progress
+from backend.db.history import SubmittedRollout, record_of, tutorial_progress
 
 router = APIRouter(tags=["people"])
-
-
-class SubmissionRowOut(BaseModel):
-    assignment_id: str
-    run_id: int
-    run_name: str
-    rollout_id: int
-    tier: str
-    submitted_at: datetime
-    labels: int = Field(description="labels stored and charged")
-    unsure: int = Field(description='frames marked "I can\'t tell": not stored, not charged')
-    cost: float = Field(description="what this roll-out's labels were charged, in cost units")
 
 
 class TutorialOut(BaseModel):
@@ -42,7 +29,7 @@ class HistoryOut(BaseModel):
     labels: int
     unsure: int
     tutorial: TutorialOut
-    submissions: list[SubmissionRowOut] = Field(description="newest first, at most `limit`")
+    submissions: list[SubmittedRollout] = Field(description="newest first, at most `limit`")
 
 
 @router.get(
@@ -69,5 +56,5 @@ def my_submissions(
         tutorial=TutorialOut(
             answered=answered, total=total, finished=total > 0 and answered >= total
         ),
-        submissions=[SubmissionRowOut(**vars(s)) for s in record.submissions],
+        submissions=record.submissions,
     )
