@@ -64,6 +64,7 @@ from backend.db.reviews import (
 from backend.db.rollouts import frames_of
 from backend.db.runs import create_run, get_run, list_runs
 from backend.learning.spec import RunSpec
+from backend.settings import Settings
 from backend.sim.camera import arm_geometry, world_to_pixel
 from backend.sim.limits import CONTROL_NAMES
 from backend.supervisors.tiers import COST_PER_DEMO, SIMULATED_TIERS, TIERS, Tier
@@ -94,6 +95,15 @@ def admin_or_page(request: Request) -> Principal | Response:
         return to_login(request)
     if user.role != Role.admin:
         return forbidden(request, user, "The console is for admins.")
+    return user
+
+
+def admin_posting(request: Request, settings: Settings, csrf_token: str) -> Principal | Response:
+    """admin_or_page for a form's action: and HTTP 403 unless the form carries the session's
+    CSRF token."""
+    user = admin_or_page(request)
+    if not isinstance(user, Response):
+        check_csrf(settings, request, csrf_token)
     return user
 
 
@@ -175,10 +185,9 @@ def people_create(
     password: Annotated[str, Form(max_length=4096)] = "",
     role: Annotated[str, Form(max_length=32)] = "",
 ) -> Response:
-    user = admin_or_page(request)
+    user = admin_posting(request, settings, csrf_token)
     if isinstance(user, Response):
         return user
-    check_csrf(settings, request, csrf_token)
     errors: dict[str, str] = {}
     try:
         with db.session() as session:
@@ -214,10 +223,9 @@ def people_disable(
     csrf_token: CSRF = "",
     disabled: Annotated[str, Form(max_length=8)] = "",
 ) -> Response:
-    user = admin_or_page(request)
+    user = admin_posting(request, settings, csrf_token)
     if isinstance(user, Response):
         return user
-    check_csrf(settings, request, csrf_token)
     if disabled not in ("true", "false"):
         return _people(
             request,
@@ -245,10 +253,9 @@ def people_password(
     csrf_token: CSRF = "",
     password: Annotated[str, Form(max_length=4096)] = "",
 ) -> Response:
-    user = admin_or_page(request)
+    user = admin_posting(request, settings, csrf_token)
     if isinstance(user, Response):
         return user
-    check_csrf(settings, request, csrf_token)
     try:
         with db.session() as session:
             set_password(session, require_person(session, username), password, settings)
@@ -557,10 +564,9 @@ def _timeline(run: Any, scores: list, state: dict, first: Any, last: Any) -> lis
 def _run_action(
     request: Request, db: Any, settings: Any, run_id: int, csrf: str, act: Any, notice: str
 ) -> Response:
-    user = admin_or_page(request)
+    user = admin_posting(request, settings, csrf)
     if isinstance(user, Response):
         return user
-    check_csrf(settings, request, csrf)
     try:
         with db.session() as session:
             act(session, run_id)
@@ -601,10 +607,9 @@ def run_budget(
     csrf_token: CSRF = "",
     budget: Annotated[str, Form(max_length=64)] = "",
 ) -> Response:
-    user = admin_or_page(request)
+    user = admin_posting(request, settings, csrf_token)
     if isinstance(user, Response):
         return user
-    check_csrf(settings, request, csrf_token)
     raw = budget.strip()
     value: float | None = None
     if raw:
@@ -784,10 +789,9 @@ def review_post(
     decision: Annotated[str, Form(max_length=16)] = "",
     back_to: Annotated[str, Form(max_length=512)] = "",
 ) -> Response:
-    user = admin_or_page(request)
+    user = admin_posting(request, settings, csrf_token)
     if isinstance(user, Response):
         return user
-    check_csrf(settings, request, csrf_token)
     if decision not in DECISIONS:
         return render(
             request,
