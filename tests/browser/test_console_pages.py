@@ -9,7 +9,14 @@ import tarfile
 import uuid
 
 import pytest
-from browser_helpers import PASSWORD, screenshot, sign_in, simulated_frames
+from browser_helpers import (
+    PASSWORD,
+    PHONE,
+    no_sideways_scroll,
+    screenshot,
+    sign_in,
+    simulated_frames,
+)
 
 from backend.db.labelling import record_programmatic_labels
 from backend.db.models import Label
@@ -18,20 +25,6 @@ from backend.db.policies import add_evaluation, add_policy_version, policy_store
 from backend.db.rollouts import create_rollout
 
 pytestmark = pytest.mark.browser
-
-PHONE = {"width": 375, "height": 800}
-
-
-def fits(page, width: int = 375) -> None:
-    """Nothing wider than the window: no sideways scrolling of the page (tables scroll inside)."""
-    wide = page.evaluate(
-        """w => [...document.querySelectorAll('body *')]
-            .filter(e => e.getBoundingClientRect().right > w + 0.5)
-            .filter(e => !(e.parentElement && e.parentElement.closest('.table-wrap')))
-            .slice(0, 5).map(e => e.tagName + '#' + e.id + '.' + e.className)""",
-        width,
-    )
-    assert page.evaluate("document.documentElement.scrollWidth") <= width, wide
 
 
 def press_on(page, locator, key: str = "Enter") -> None:
@@ -111,7 +104,7 @@ def test_a_run_is_created_from_the_form_with_the_keyboard_and_errors_beside_fiel
         == "true"
     )
     assert page.get_by_label("name", exact=True).input_value() == "keyboard run"  # kept
-    fits(page)
+    no_sideways_scroll(page)
     screenshot(page, "console-run-form-error", full_page=True)
     runs_before = len(server.api("GET", "/runs", admin).json())
 
@@ -173,7 +166,7 @@ def test_the_run_page_shows_its_progress_and_is_paused_budgeted_and_cancelled_by
     press_on(page, page.get_by_role("button", name="Resume"))
     page.wait_for_url("**done=resumed")
     page.set_viewport_size(PHONE)
-    fits(page)
+    no_sideways_scroll(page)
     screenshot(page, "console-run-phone")
     press_on(page, page.get_by_role("button", name="Cancel the run"))
     page.wait_for_url("**done=cancelled")
@@ -199,7 +192,7 @@ def test_people_are_added_disabled_and_given_passwords_with_the_keyboard(page, s
     page.wait_for_url("**done=created**")
     row = page.locator(f'tr[data-username="{name}"]')
     assert row.locator("td").nth(1).inner_text() == "expert"
-    fits(page)
+    no_sideways_scroll(page)
 
     press_on(page, row.get_by_role("button", name=f"Disable {name}"))
     page.wait_for_url("**done=disabled**")
@@ -245,7 +238,7 @@ def test_labels_are_reviewed_over_their_frames_and_a_rejected_one_leaves_the_dat
     assert page.locator(".review-item").count() == 1
     assert page.locator(".decision-text").inner_text() == "rejected"
     page.set_viewport_size(PHONE)
-    fits(page)
+    no_sideways_scroll(page)
     screenshot(page, "console-review-phone", full_page=True)
     exported = server.api("GET", f"/runs/{run_id}/dataset?format=jsonl", admin).text.splitlines()
     assert len(exported) == 5 and all(f'"label_id": {ids[2]},' not in line for line in exported)
@@ -269,7 +262,7 @@ def test_known_answers_and_the_earnings_export(page, server, data):
     assert row.locator("td").last.inner_text() in ("1 of 2", "2 of 2")
     screenshot(page, "console-known-answers")
     page.set_viewport_size(PHONE)
-    fits(page)
+    no_sideways_scroll(page)
 
     with page.expect_download() as info:
         press_on(page, page.get_by_role("link", name="Earnings (CSV)"))

@@ -11,13 +11,12 @@ from __future__ import annotations
 import uuid
 
 import pytest
-from browser_helpers import PASSWORD, screenshot, sign_in
+from browser_helpers import PASSWORD, PHONE, no_sideways_scroll, screenshot, sign_in
 
 from backend.db.models import Label
 
 pytestmark = pytest.mark.browser
 
-PHONE = {"width": 375, "height": 800}
 # How many Tab stops are walked and checked one by one (the rest of a long list is the same
 # markup repeated).
 CHECKED_STOPS = 40
@@ -26,17 +25,6 @@ FOCUSABLE = """() => [...document.querySelectorAll(
       'a[href], button, input, select, textarea, summary, [tabindex]')]
     .filter(e => e.tabIndex >= 0 && !e.disabled && e.type !== 'hidden'
                  && e.checkVisibility({visibilityProperty: true}))"""
-
-
-def no_sideways_scroll(page, width: int = PHONE["width"]) -> None:
-    wide = page.evaluate(
-        """w => [...document.querySelectorAll('body *')]
-            .filter(e => e.getBoundingClientRect().right > w + 0.5)
-            .filter(e => !(e.parentElement && e.parentElement.closest('.table-wrap')))
-            .slice(0, 5).map(e => e.tagName + '#' + e.id + '.' + e.className)""",
-        width,
-    )
-    assert page.evaluate("document.documentElement.scrollWidth") <= width, wide
 
 
 def focused(page) -> dict:

@@ -11,21 +11,13 @@ marketplace-mturk-*.png (docs/pages.md).
 from __future__ import annotations
 
 import html
-import os
-import socket
-import subprocess
-import sys
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import parse_qs, urlencode, urlsplit
 
 import pytest
-from browser_helpers import REPO, screenshot, simulated_frames
-from sqlalchemy import update
-
-from backend.health import wait_until_healthy
+from browser_helpers import Data, Server, running_server, screenshot
 
 pytestmark = pytest.mark.browser
 
@@ -33,53 +25,6 @@ WORKER = "A3STANDINWORKER1"
 HIT = "3HITSTANDIN0000000000000000001"
 PID, STUDY = "6a1b2c3d4e5f60718293a4b5", "6a1b2c3d4e5f60718293a4b6"
 FRAMES = 6
-# Short page timings, as the other pages' tests have them (conftest.PAGE_TIMINGS).
-PAGE_TIMINGS = {
-    "LADDER_PAGE_POLL_MS": "700",
-    "LADDER_PAGE_RENEW_MS": "1500",
-    "LADDER_PAGE_REFRESH_MS": "700",
-}
-
-
-@dataclass
-class Server:
-    base_url: str
-    settings: object
-    db: object
-    store: object
-
-    def url(self, path: str) -> str:
-        return self.base_url + path
-
-    def run(self) -> int:
-        """A new run waiting for crowd labels; every earlier run done (only it hands out work)."""
-        from backend.db.models import Run
-        from backend.db.runs import create_run, update_run_state
-        from backend.db.schemas import RunCreate
-
-        tiers = [{"tier": "analytical", "demos": 10}, {"tier": "crowd", "demos": 5}]
-        with self.db.session() as s:
-            s.execute(update(Run).where(Run.status != "done").values(status="done"))
-            run = create_run(s, RunCreate(name="marketplace run", tiers=tiers))
-            update_run_state(s, run.id, status="waiting_for_labels", current_tier="crowd", round=1)
-            return run.id
-
-    def rollout(self, run_id: int, seed: int) -> int:
-        from backend.db.rollouts import create_rollout, queue_for_labelling
-
-        frames = simulated_frames(FRAMES, seed)
-        with self.db.session() as s:
-            rollout = create_rollout(
-                s, run_id, 1, None, frames, self.store, tier="crowd", seed=seed
-            )
-            queue_for_labelling(s, rollout.id, "crowd")
-            return rollout.id
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class StandIn:
@@ -162,59 +107,22 @@ def stand_in() -> Iterator[StandIn]:
 @pytest.fixture(scope="module")
 def market_server(tmp_path_factory, stand_in) -> Iterator[Server]:
     """A server of its own whose settings allow the stand-in as turkSubmitTo."""
-    from backend.db.frames import FrameStore
-    from backend.db.migrate import upgrade
-    from backend.db.session import Database
-    from backend.settings import Settings
+    with running_server(
+        tmp_path_factory.mktemp("ladder-market"),
+        "marketplace-browser-tests-secret-key-long-enough",
+        timeout=180,  # a busy machine
+        LADDER_MTURK_SUBMIT_ORIGINS=stand_in.origin,
+    ) as server:
+        yield server
 
-    data_dir = tmp_path_factory.mktemp("ladder-market")
-    secret = "marketplace-browser-tests-secret-key-long-enough"
-    env = {
-        **os.environ,
-        "LADDER_DATA_DIR": str(data_dir),
-        "LADDER_SECRET_KEY": secret,
-        "LADDER_ARGON2_TIME_COST": "1",
-        "LADDER_ARGON2_MEMORY_KIB": "256",
-        "LADDER_ARGON2_PARALLELISM": "1",
-        "LADDER_MTURK_SUBMIT_ORIGINS": stand_in.origin,
-        **PAGE_TIMINGS,
-    }
-    env.pop("DATABASE_URL", None)
-    env.pop("LADDER_DATABASE_URL", None)
-    settings = Settings(
-        data_dir=data_dir,
-        database_url=f"sqlite:///{data_dir / 'ladder.db'}",
-        secret_key=secret,
-        argon2_time_cost=1,
-        argon2_memory_kib=256,
-        argon2_parallelism=1,
-    )
-    upgrade(settings.sqlalchemy_url)
-    port = _free_port()
-    log = open(data_dir / "server.log", "w")  # noqa: SIM115  (closed below)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "--factory", "backend.api.app:create_app"]
-        + ["--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        cwd=REPO,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    base = f"http://127.0.0.1:{port}"
-    if not wait_until_healthy(base, timeout=180, process=proc):  # a busy machine
-        log.close()
-        raise RuntimeError(f"the server did not start:\n{(data_dir / 'server.log').read_text()}")
-    db = Database(settings.sqlalchemy_url)
-    try:
-        yield Server(base, settings, db, FrameStore(settings.frames_dir))
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
-        db.dispose()
+
+def waiting_rollout(server: Server, seed: int) -> int:
+    """A new run waiting for crowd labels (every earlier run done: only it hands out work) with
+    one roll-out of FRAMES frames queued; the run's id."""
+    data = Data(server)
+    run_id = data.run(tiers=(("analytical", 10), ("crowd", 5)), name="marketplace run")
+    data.rollout(run_id, FRAMES, "crowd", seed=seed)
+    return run_id
 
 
 def label_every_frame(frame) -> None:
@@ -226,8 +134,7 @@ def label_every_frame(frame) -> None:
 
 
 def test_an_mturk_hit_round_trip_through_a_stand_in_of_mturk(page, market_server, stand_in):
-    run_id = market_server.run()
-    market_server.rollout(run_id, seed=3)
+    run_id = waiting_rollout(market_server, seed=3)
     stand_in.page_url = market_server.url(f"/label?run={run_id}")
 
     # The preview: the task and its instructions in the frame, nothing leased.
@@ -283,8 +190,7 @@ def test_an_mturk_hit_round_trip_through_a_stand_in_of_mturk(page, market_server
 def test_a_prolific_participant_is_redirected_with_the_completion_code(page, market_server):
     from backend.db.marketplaces import set_completion_code
 
-    run_id = market_server.run()
-    market_server.rollout(run_id, seed=4)
+    run_id = waiting_rollout(market_server, seed=4)
     with market_server.db.session() as s:
         set_completion_code(s, run_id, "CSTANDIN42")
     landed: list[str] = []
