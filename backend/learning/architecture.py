@@ -80,11 +80,17 @@ class KeypointArchitecture:
     # (experiments/architecture: a median of 3 scored 1.45 against one network's 1.25 on
     # validation, at 1.6-2.3x the training time; not the default).
     members: int = 1
+    # The frame also turned back by the table's angle about the table's centre, as 3 more input
+    # channels: what stands on the table then keeps its place while the table turns, so the
+    # table angle to turn to is one function of the scene (needs use_state: the angle).
+    table_frame: bool = False
 
     network: ClassVar[Network] = Network.KEYPOINT
 
     def __post_init__(self) -> None:
         _check_positive_ints(self)
+        if self.table_frame and not self.use_state:
+            raise ValueError("architecture table_frame needs use_state (the table's angle)")
         if self.pool > 8:
             raise ValueError(f"architecture pool must be at most 8, got {self.pool}")
         if self.members > 16:

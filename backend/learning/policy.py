@@ -39,6 +39,7 @@ from backend.learning.architecture import (
     architecture_to_dict,
     saved_architecture,
 )
+from backend.sim import camera
 from backend.sim.limits import STEP_BOUNDS, denormalise_action
 from backend.supervisors.base import Observation
 
@@ -228,6 +229,34 @@ class PaperPolicy(Policy):
         return fast_act(self, frames)
 
 
+# The table's centre (the world's origin) in affine_grid's normalised image coordinates (x right,
+# y down, -1 and 1 at the image's outer edges), and how many world metres one unit spans.
+_TABLE_CENTRE_Y = (camera.VIEW_CENTRE[1] - 0.0) / (camera.VIEW_SIZE / 2)
+_TABLE_CENTRE_X = (0.0 - camera.VIEW_CENTRE[0]) / (camera.VIEW_SIZE / 2)
+
+
+def table_frame_view(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """The (N, C, s, s) input turned back by each frame's table angle about the table's centre.
+
+    state: (N, 5) preprocess.state_features (sin and cos of the angle last). A point on the table
+    at world angle ψ is seen at ψ + φ; the view shows it at ψ, where it is at φ = 0 (the arm is
+    turned back too, but its own state is an input beside the image).
+    """
+    sin, cos = state[:, 3].to(x.dtype), state[:, 4].to(x.dtype)
+    cx, cy = _TABLE_CENTRE_X, _TABLE_CENTRE_Y
+    # Output pixel p samples the input at c + R(φ)(p - c), written in image coordinates (y down:
+    # a world rotation by φ is a rotation by -φ there).
+    theta = torch.stack(
+        [
+            torch.stack([cos, sin, cx - cos * cx - sin * cy], dim=1),
+            torch.stack([-sin, cos, cy + sin * cx - cos * cy], dim=1),
+        ],
+        dim=1,
+    )
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
 def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
     """(N, K, H, W) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] of each map."""
     n, k, h, w = maps.shape
@@ -253,7 +282,9 @@ class KeypointPolicy(Policy):
         a = self.architecture
         m, c, half = a.members, a.channels, a.channels // 2 or 1
         self.trunk = nn.Sequential(
-            nn.Conv2d(3, m * half, 5, stride=2, padding=2),  # each output channel its own
+            nn.Conv2d(
+                6 if a.table_frame else 3, m * half, 5, stride=2, padding=2
+            ),  # each output channel its own
             nn.ReLU(),
             nn.Conv2d(m * half, m * c, 3, stride=2, padding=1, groups=m),
             nn.ReLU(),
@@ -310,6 +341,10 @@ class KeypointPolicy(Policy):
         temperature = self.log_temperature.exp()
         if m > 1:
             temperature = temperature.repeat_interleave(a.keypoints, dim=0)  # (M * K, 1)
+        if a.table_frame:
+            if state is None:
+                raise ValueError("this keypoint network reads the robot's state: pass state")
+            x = torch.cat([x, table_frame_view(x, state)], dim=1)
         x = x.contiguous(memory_format=torch.channels_last)
         points = spatial_softmax(self.trunk(x), temperature)  # (N, 2 * M * K): xs, then ys
         points = points.view(n, 2, m, a.keypoints).transpose(1, 2).reshape(n, m, -1)

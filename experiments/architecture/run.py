@@ -112,6 +112,19 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16},
         {"hold_weight": 0.3, "shift": 8},
     ),
+    # Eighth pass: the frame also turned back by the table's angle (`table_frame`), so the
+    # scene stands still in it while the table turns: the angle to turn to is one function of
+    # the scene (the default's failures stop turning short or turn the wrong way).
+    "keypoint, 16 channels, hold weight 0.3, shift 4, table frame": (
+        {"channels": 16, "table_frame": True},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
+    # The default's failures also stall (near-zero controls where the expert would turn):
+    # "hold" frames weigh less still.
+    "keypoint, 16 channels, hold weight 0.1, shift 4": (
+        {"channels": 16},
+        {"hold_weight": 0.1, "shift": 4},
+    ),
 }
 # The demonstrations a candidate trains on, where not the unperturbed ones (`run.py data --noise`).
 CANDIDATE_NOISE = {

@@ -11,9 +11,13 @@ This study isolates that one step on the validation configurations (training sha
 3. retrained on demonstrations + on-policy labels, from the BC weights (`warm`) and from a fresh
    initialisation (`fresh`); each scored on the validation set.
 
-    onpolicy.py [--seeds 1] [--first-seed 0] [--rollouts 10] [--jobs 2]   # resumes per seed
+    onpolicy.py [--seeds 1] [--first-seed 0] [--rollouts 10] [--jobs 2] [--variant NAME]
+                [--retrain warm fresh]
 
-Results per seed go to onpolicy-SEED.json as each finishes; onpolicy.md is the table.
+Variants (VARIANTS): "shift 0" (today's network trained without random shifts, as before they
+became the default; files onpolicy-SEED.json), "default", "table frame" (the network also reads
+the frame turned back by the table's angle). Results per seed and variant go to PREFIX-SEED.json
+as each finishes, so a run resumes per seed; onpolicy.md is the table.
 """
 
 from __future__ import annotations
@@ -60,16 +64,25 @@ def _labelled_rollout(
     return packed, r.states, r.supervisor_controls, r.outcome
 
 
-def run_seed(seed: int, rollouts: int, jobs: int) -> dict:
+# Each variant: its build_policy settings, its TrainingConfig settings, its files' prefix.
+VARIANTS: dict[str, tuple[dict, dict, str]] = {
+    "shift 0": ({}, {"shift": 0}, "onpolicy"),
+    "default": ({}, {}, "onpolicy-default"),
+    "table frame": ({"table_frame": True}, {}, "onpolicy-table-frame"),
+}
+
+
+def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[str, ...]) -> dict:
     import multiprocessing
     import pickle
 
     full = LabelledDataset.load(DEMOS)
     demos = full.subset(full.rollout_ids < 20)
     torch.manual_seed(seed)
-    policy = build_policy("keypoint", members=1)
+    settings, training, _ = VARIANTS[variant]
+    policy = build_policy("keypoint", members=1, **settings)
     t0 = time.perf_counter()
-    train(policy, demos, TrainingConfig(seed=seed, progress=False))
+    train(policy, demos, TrainingConfig(seed=seed, progress=False, **training))
     scores = {"bc": evaluate(PolicyController(policy), VALIDATION_SET, processes=jobs).outcomes}
     print(f"seed {seed}: BC {np.mean(scores['bc']):.2f}", flush=True)
 
@@ -90,19 +103,20 @@ def run_seed(seed: int, rollouts: int, jobs: int) -> dict:
             tier="sim_expert",
             rollout_id=100 + i,
         )
-    for name in ("warm", "fresh"):
+    for name in retrains:
         if name == "warm":
             retrained = pickle.loads(payload)
         else:
             torch.manual_seed(seed + 1)
-            retrained = build_policy("keypoint", members=1)
-        train(retrained, aggregate, TrainingConfig(seed=seed + 1, progress=False))
+            retrained = build_policy("keypoint", members=1, **settings)
+        train(retrained, aggregate, TrainingConfig(seed=seed + 1, progress=False, **training))
         scores[name] = evaluate(
             PolicyController(retrained), VALIDATION_SET, processes=jobs
         ).outcomes
         print(f"seed {seed}: + on-policy, {name} {np.mean(scores[name]):.2f}", flush=True)
     return {
         "seed": seed,
+        "variant": variant,
         "rollouts": rollouts,
         "onpolicy_outcomes": [d[3] for d in done],
         "outcomes": scores,
@@ -111,7 +125,7 @@ def run_seed(seed: int, rollouts: int, jobs: int) -> dict:
 
 
 def report() -> str:
-    runs = [json.loads(p.read_text()) for p in sorted(HERE.glob("onpolicy-*.json"))]
+    runs = [json.loads(p.read_text()) for p in sorted(HERE.glob("onpolicy*-[0-9]*.json"))]
     lines = [
         "# On-policy labels from sim_expert added to behaviour cloning — SIMULATION results",
         "",
@@ -119,24 +133,32 @@ def report() -> str:
         "then the BC policy's own roll-outs labelled by sim_expert are added and the policy "
         "retrained. 95% CI: bootstrap over the episodes of all seeds.",
         "",
-        "| policy | labelled roll-outs | scores per seed (seed) | mean | 95% CI |",
-        "|---|---|---|---|---|",
+        "| variant | policy | labelled roll-outs | scores per seed (seed) | mean | 95% CI |",
+        "|---|---|---|---|---|---|",
     ]
-    for name, label in (
-        ("bc", "BC"),
-        ("warm", "+ on-policy, warm"),
-        ("fresh", "+ on-policy, fresh"),
-    ):
-        outcomes = [o for r in runs for o in r["outcomes"][name]]
-        if not outcomes:
-            continue
-        lo, hi = score_confidence_interval(outcomes)
-        per_seed = ", ".join(f"{np.mean(r['outcomes'][name]):.2f} ({r['seed']})" for r in runs)
-        n = 20 + (0 if name == "bc" else runs[0]["rollouts"])
-        lines.append(
-            f"| {label} | {n} | {per_seed} | {np.mean(outcomes):.2f} | [{lo:.2f}, {hi:.2f}] |"
-        )
-    lines += ["", "Command: `.venv/bin/python experiments/targets/onpolicy.py --seeds N`", ""]
+    for variant in VARIANTS:
+        mine = [r for r in runs if r.get("variant", "shift 0") == variant]
+        for name, label in (
+            ("bc", "BC"),
+            ("warm", "+ on-policy, warm"),
+            ("fresh", "+ on-policy, fresh"),
+        ):
+            have = [r for r in mine if name in r["outcomes"]]
+            if not have:
+                continue
+            outcomes = [o for r in have for o in r["outcomes"][name]]
+            lo, hi = score_confidence_interval(outcomes)
+            per_seed = ", ".join(f"{np.mean(r['outcomes'][name]):.2f} ({r['seed']})" for r in have)
+            n = 20 + (0 if name == "bc" else have[0]["rollouts"])
+            lines.append(
+                f"| {variant} | {label} | {n} | {per_seed} | {np.mean(outcomes):.2f} "
+                f"| [{lo:.2f}, {hi:.2f}] |"
+            )
+    lines += [
+        "",
+        "Command: `.venv/bin/python experiments/targets/onpolicy.py --seeds N --variant NAME`",
+        "",
+    ]
     text = "\n".join(lines)
     (HERE / "onpolicy.md").write_text(text)
     return text
@@ -150,16 +172,22 @@ def main() -> None:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--rollouts", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--variant", choices=list(VARIANTS), default="default")
+    parser.add_argument(
+        "--retrain", nargs="+", choices=("warm", "fresh"), default=["warm", "fresh"]
+    )
     parser.add_argument("--report", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
     if not args.report:
         if not DEMOS.is_file():
             parser.error(f"{DEMOS} is missing: run experiments/architecture/run.py data first")
+        prefix = VARIANTS[args.variant][2]
         for seed in range(args.first_seed, args.seeds):
-            path = HERE / f"onpolicy-{seed}.json"
+            path = HERE / f"{prefix}-{seed}.json"
             if not path.is_file():
-                path.write_text(json.dumps(run_seed(seed, args.rollouts, args.jobs)) + "\n")
+                result = run_seed(seed, args.rollouts, args.jobs, args.variant, tuple(args.retrain))
+                path.write_text(json.dumps(result) + "\n")
     print(report())
 
 

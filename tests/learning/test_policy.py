@@ -458,3 +458,35 @@ def test_a_one_member_file_from_before_ensembles_still_loads(tmp_path) -> None:
     assert back.architecture.members == 1
     frames, states = _frames(2, seed=13), _states(2, seed=13)
     np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
+
+
+def test_the_table_frame_view_turns_the_scene_back_to_where_it_stands_at_angle_zero() -> None:
+    """A goal on the table seen after the table turned by φ sits, in the view, where it was."""
+    from backend.learning.policy import table_frame_view
+    from backend.sim import camera
+    from backend.sim.render import render_state
+
+    goal, phi = np.array([0.12, 0.1]), 1.1
+    turned = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]]) @ goal
+    retracted = np.array([0.0, JOINT_LIMITS[1, 0], JOINT_LIMITS[2, 0], 0.0])
+    at_zero = render_state(retracted, goal, 0.03)
+    at_phi = render_state(retracted + np.array([0, 0, 0, phi]), turned, 0.03)
+    x = preprocess.frames_to_tensor(np.stack([at_zero, at_phi]))
+    states = np.stack([retracted, retracted + np.array([0, 0, 0, phi])])
+    view = table_frame_view(x, preprocess.state_features(states))
+    u, v = np.round(camera.world_to_pixel(goal)).astype(int)
+    window = (slice(None), slice(v - 12, v + 13), slice(u - 12, u + 13))
+    raw_change = (x[1][window] - x[0][window]).abs().mean()
+    view_change = (view[1][window] - x[0][window]).abs().mean()
+    assert raw_change > 0.1
+    assert view_change < 0.2 * raw_change
+    torch.testing.assert_close(view[0], x[0], atol=1e-4, rtol=0)  # at φ = 0: the frame itself
+
+
+def test_a_table_frame_network_reads_six_channels_and_needs_the_state() -> None:
+    p = keypoint_policy(table_frame=True)
+    assert p.trunk[0].in_channels == 6
+    frames, states = _frames(2, seed=12), _states(2, seed=12)
+    assert p.act_batch(frames, states).shape == (2, 4)
+    with pytest.raises(ValueError, match="table_frame needs use_state"):
+        KeypointArchitecture(table_frame=True, use_state=False)
