@@ -84,11 +84,22 @@ class KeypointArchitecture:
     # channels: what stands on the table then keeps its place while the table turns, so the
     # table angle to turn to is one function of the scene (needs use_state: the angle).
     table_frame: bool = False
+    # A glimpse of the scene around the goal in polar coordinates, angles measured from the
+    # lane toward the arm's base (policy.lane_glimpse), read by circular convolutions over the
+    # angle: which way round the nearest clear lane lies is then the same pattern in any scene.
+    lane_glimpse: bool = False
+    # The conv trunk's keypoints; without them (with lane_glimpse) the network reads the glimpse,
+    # the goal's centre and the arm's state alone.
+    image_keypoints: bool = True
 
     network: ClassVar[Network] = Network.KEYPOINT
 
     def __post_init__(self) -> None:
         _check_positive_ints(self)
+        if not self.image_keypoints and not self.lane_glimpse:
+            raise ValueError(
+                "architecture image_keypoints false needs lane_glimpse (else no image)"
+            )
         if self.table_frame and not self.use_state:
             raise ValueError("architecture table_frame needs use_state (the table's angle)")
         if self.pool > 8:

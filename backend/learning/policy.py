@@ -20,6 +20,7 @@ A policy file records its preset and shape, so `Policy.load` rebuilds the right 
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,7 @@ from backend.learning.architecture import (
     architecture_to_dict,
     saved_architecture,
 )
-from backend.sim import camera
+from backend.sim import camera, limits
 from backend.sim.limits import STEP_BOUNDS, denormalise_action
 from backend.supervisors.base import Observation
 
@@ -257,6 +258,57 @@ def table_frame_view(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+# The lane glimpse: GLIMPSE_ANGLES directions all round the goal, GLIMPSE_RADII distances out to
+# past the table's far side, in normalised image units (1 = half the view, 0.38 m).
+GLIMPSE_ANGLES, GLIMPSE_RADII, GLIMPSE_CHANNELS = 32, 16, 8
+_GLIMPSE_R = torch.linspace(0.05, 0.62, GLIMPSE_RADII) / (camera.VIEW_SIZE / 2)
+_GLIMPSE_THETA = torch.arange(GLIMPSE_ANGLES) * (2 * math.pi / GLIMPSE_ANGLES)
+_BASE_PIXEL = camera.world_to_pixel(np.array(limits.ARM_BASE))
+_BASE = torch.tensor((2 * _BASE_PIXEL + 1) / limits.IMAGE_SIZE - 1, dtype=torch.float32)
+
+
+def colour_masks(x: torch.Tensor) -> torch.Tensor:
+    """(N, 3, s, s) binarised (or pooled) RGB -> (N, 4, s, s): clutter, goal, arm, wall.
+
+    The renderer's colours binarise to distinct codes (render.py): clutter 100, goal 110,
+    the arm's shaft 010 and gripper 011, the wall 111.
+    """
+    r, g, b = x[:, 0], x[:, 1], x[:, 2]
+    return torch.stack([r * (1 - g) * (1 - b), r * g * (1 - b), (1 - r) * g, r * g * b], dim=1)
+
+
+def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The scene around the goal in polar coordinates, and the goal's centre.
+
+    x: (N, 3, s, s) binarised or pooled frame. The goal's centre is its pixels' centroid (the
+    image's centre where none is seen), in affine_grid's normalised coordinates (goals are
+    0.025-0.035 m in radius; the first ring is at 0.05 m). Angle 0 points from it toward the
+    arm's base, so the lane the arm would reach along now is angle 0 and a
+    turn of the table moves clutter across the angles. Returns (N, 1, angles, radii), the clutter
+    mask (colour_masks) sampled there, and the (N, 2) centre: what blocks a lane is clutter.
+    """
+    masks = colour_masks(x)
+    n, _, h, w = masks.shape
+    # Pooled blends of red and green neighbours read as a little goal: count only goal blocks.
+    goal = (masks[:, 1] - 0.5).clamp_min(0)
+    mass = goal.sum(dim=(1, 2)).clamp_min(1e-6)
+    xs = (2 * torch.arange(w, dtype=x.dtype) + 1) / w - 1
+    ys = (2 * torch.arange(h, dtype=x.dtype) + 1) / h - 1
+    centre = torch.stack([(goal.sum(1) @ xs) / mass, (goal.sum(2) @ ys) / mass], dim=1)
+    toward = _BASE.to(x.dtype) - centre
+    e = toward / toward.norm(dim=1, keepdim=True).clamp_min(1e-6)
+    side = torch.stack([-e[:, 1], e[:, 0]], dim=1)
+    cos, sin = _GLIMPSE_THETA.cos().to(x.dtype), _GLIMPSE_THETA.sin().to(x.dtype)
+    direction = cos[None, :, None] * e[:, None, :] + sin[None, :, None] * side[:, None, :]
+    grid = centre[:, None, None, :] + (
+        direction[:, :, None, :] * _GLIMPSE_R.to(x.dtype)[None, None, :, None]
+    )  # (N, angles, radii, 2)
+    polar = F.grid_sample(
+        masks[:, :1], grid, mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+    return polar, centre
+
+
 def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
     """(N, K, H, W) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] of each map."""
     n, k, h, w = maps.shape
@@ -281,22 +333,34 @@ class KeypointPolicy(Policy):
         self.architecture = architecture or KeypointArchitecture()
         a = self.architecture
         m, c, half = a.members, a.channels, a.channels // 2 or 1
-        self.trunk = nn.Sequential(
-            nn.Conv2d(
-                6 if a.table_frame else 3, m * half, 5, stride=2, padding=2
-            ),  # each output channel its own
-            nn.ReLU(),
-            nn.Conv2d(m * half, m * c, 3, stride=2, padding=1, groups=m),
-            nn.ReLU(),
-            nn.Conv2d(m * c, m * c, 3, padding=1, groups=m),
-            nn.ReLU(),
-            nn.Conv2d(m * c, m * a.keypoints, 1, groups=m),
+        if a.image_keypoints:
+            self.trunk = nn.Sequential(
+                # each output channel its own
+                nn.Conv2d(6 if a.table_frame else 3, m * half, 5, stride=2, padding=2),
+                nn.ReLU(),
+                nn.Conv2d(m * half, m * c, 3, stride=2, padding=1, groups=m),
+                nn.ReLU(),
+                nn.Conv2d(m * c, m * c, 3, padding=1, groups=m),
+                nn.ReLU(),
+                nn.Conv2d(m * c, m * a.keypoints, 1, groups=m),
+            )
+            # oneDNN's convolutions, their backward pass above all, take fewer CPU seconds on
+            # channels-last tensors (benchmarks/train.py); forward_members makes the input so too.
+            self.trunk.to(memory_format=torch.channels_last)
+            self.log_temperature = nn.Parameter(torch.zeros(() if m == 1 else (m, 1)))
+        inputs = (2 * a.keypoints if a.image_keypoints else 0) + (
+            preprocess.STATE_FEATURES if a.use_state else 0
         )
-        # oneDNN's convolutions, their backward pass above all, take fewer CPU seconds on
-        # channels-last tensors (benchmarks/train.py); forward_members makes the input so too.
-        self.trunk.to(memory_format=torch.channels_last)
-        self.log_temperature = nn.Parameter(torch.zeros(() if m == 1 else (m, 1)))
-        inputs = 2 * a.keypoints + (preprocess.STATE_FEATURES if a.use_state else 0)
+        if a.lane_glimpse:
+            g = GLIMPSE_CHANNELS
+            # (N, radii, angles): each layer circular over the angle.
+            self.glimpse = nn.Sequential(
+                nn.Conv1d(GLIMPSE_RADII, m * g, 3, padding=1, padding_mode="circular"),
+                nn.ReLU(),
+                nn.Conv1d(m * g, m * g, 3, padding=1, padding_mode="circular", groups=m),
+                nn.ReLU(),
+            )
+            inputs += g * GLIMPSE_ANGLES + 2  # and where the goal is
         if m == 1:
             self.head = nn.Sequential(
                 nn.Linear(inputs, a.hidden),
@@ -338,16 +402,23 @@ class KeypointPolicy(Policy):
         """Each member's normalised control (N, M, 4) for the average-pooled input."""
         a = self.architecture
         m, n = a.members, x.shape[0]
-        temperature = self.log_temperature.exp()
-        if m > 1:
-            temperature = temperature.repeat_interleave(a.keypoints, dim=0)  # (M * K, 1)
-        if a.table_frame:
-            if state is None:
-                raise ValueError("this keypoint network reads the robot's state: pass state")
-            x = torch.cat([x, table_frame_view(x, state)], dim=1)
-        x = x.contiguous(memory_format=torch.channels_last)
-        points = spatial_softmax(self.trunk(x), temperature)  # (N, 2 * M * K): xs, then ys
-        points = points.view(n, 2, m, a.keypoints).transpose(1, 2).reshape(n, m, -1)
+        points = x.new_zeros(n, m, 0)
+        if a.image_keypoints:
+            temperature = self.log_temperature.exp()
+            if m > 1:
+                temperature = temperature.repeat_interleave(a.keypoints, dim=0)  # (M * K, 1)
+            image = x
+            if a.table_frame:
+                if state is None:
+                    raise ValueError("this keypoint network reads the robot's state: pass state")
+                image = torch.cat([x, table_frame_view(x, state)], dim=1)
+            image = image.contiguous(memory_format=torch.channels_last)
+            points = spatial_softmax(self.trunk(image), temperature)  # (N, 2MK): xs, then ys
+            points = points.view(n, 2, m, a.keypoints).transpose(1, 2).reshape(n, m, -1)
+        if a.lane_glimpse:
+            polar, goal = lane_glimpse(x)
+            seen = self.glimpse(polar.transpose(2, 3).flatten(1, 2)).view(n, m, -1)
+            points = torch.cat([points, seen, goal[:, None, :].expand(n, m, 2)], dim=2)
         if self.uses_state:
             if state is None:
                 raise ValueError("this keypoint network reads the robot's state: pass state")

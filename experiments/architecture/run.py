@@ -119,6 +119,30 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16, "table_frame": True},
         {"hold_weight": 0.3, "shift": 4},
     ),
+    # Ninth pass: a polar glimpse around the goal, angle 0 toward the arm's base, read by
+    # circular convolutions over the angle (`lane_glimpse`): "which way round is the nearest
+    # clear lane" becomes one pattern in every scene instead of a new layout of keypoints.
+    "keypoint, 16 channels, hold weight 0.3, shift 4, lane glimpse": (
+        {"channels": 16, "lane_glimpse": True},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
+    # The glimpse fitted the demonstrations 3x closer (loss 0.015 against 0.05) and scored less:
+    # fewer inputs to overfit. Clutter only (the first run above read clutter, goal, arm and wall),
+    # and without the trunk's keypoints: the goal's centre, the glimpse and the arm's state.
+    "lane glimpse of clutter, no keypoints, hold weight 0.3, shift 4": (
+        {"channels": 16, "lane_glimpse": True, "image_keypoints": False},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
+    "keypoint, 16 channels, hold weight 0.3, shift 4, lane glimpse of clutter": (
+        {"channels": 16, "lane_glimpse": True},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
+    # Does the default learn more from more demonstrations (twice the labels: not the BC target's
+    # budget, a measure of where the limit is)? Needs `run.py data --demos 40`.
+    "keypoint, 16 channels, hold weight 0.3, shift 4, 40 demos": (
+        {"channels": 16},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
     # The default's failures also stall (near-zero controls where the expert would turn):
     # "hold" frames weigh less still.
     "keypoint, 16 channels, hold weight 0.1, shift 4": (
@@ -126,10 +150,12 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"hold_weight": 0.1, "shift": 4},
     ),
 }
-# The demonstrations a candidate trains on, where not the unperturbed ones (`run.py data --noise`).
-CANDIDATE_NOISE = {
-    "keypoint, 16 channels, hold weight 0.3, DART noise 0.2": 0.2,
-    "keypoint, 16 channels, hold weight 0.3, DART noise 0.4": 0.4,
+# The demonstrations a candidate trains on, where not the first SEARCH_DEMOS unperturbed ones:
+# (the perturbation of `run.py data --noise`, how many demonstrations).
+CANDIDATE_DATA: dict[str, tuple[float, int]] = {
+    "keypoint, 16 channels, hold weight 0.3, DART noise 0.2": (0.2, SEARCH_DEMOS),
+    "keypoint, 16 channels, hold weight 0.3, DART noise 0.4": (0.4, SEARCH_DEMOS),
+    "keypoint, 16 channels, hold weight 0.3, shift 4, 40 demos": (0.0, 40),
 }
 
 
@@ -182,14 +208,18 @@ def cmd_data(args: argparse.Namespace) -> None:
 
 
 def cmd_search(args: argparse.Namespace) -> None:
-    datasets: dict[float, LabelledDataset] = {}
+    datasets: dict[tuple[float, int], LabelledDataset] = {}
 
     def dataset_of(name: str) -> LabelledDataset:
-        noise = CANDIDATE_NOISE.get(name, 0.0)
-        if noise not in datasets:
+        noise, demos = key = CANDIDATE_DATA.get(name, (0.0, SEARCH_DEMOS))
+        if key not in datasets:
             full = LabelledDataset.load(DATA / f"{_data_name(noise)}.npz")
-            datasets[noise] = full.subset(full.rollout_ids < SEARCH_DEMOS)
-        return datasets[noise]
+            if int(full.rollout_ids.max()) + 1 < demos:
+                raise SystemExit(
+                    f"{name} needs {demos} demonstrations: run.py data --demos {demos}"
+                )
+            datasets[key] = full.subset(full.rollout_ids < demos)
+        return datasets[key]
 
     part, parts = (int(x) for x in args.part.split("/"))
     path = _results_path(part, parts)

@@ -16,13 +16,17 @@ This study isolates that one step on the validation configurations (training sha
 
 Variants (VARIANTS): "shift 0" (today's network trained without random shifts, as before they
 became the default; files onpolicy-SEED.json), "default", "table frame" (the network also reads
-the frame turned back by the table's angle). Results per seed and variant go to PREFIX-SEED.json
-as each finishes, so a run resumes per seed; onpolicy.md is the table.
+the frame turned back by the table's angle), "default, still frames once" (of each run of
+on-policy frames where the robot stands still, only the first is kept: a policy that stalls
+otherwise adds the same state with the same label dozens of times). Results per seed and
+variant go to PREFIX-SEED.json as each finishes, so a run resumes per seed; onpolicy.md is the
+table.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -38,7 +42,7 @@ from backend.learning import preprocess  # noqa: E402
 from backend.learning.dataset import LabelledDataset  # noqa: E402
 from backend.learning.demos import demo_configs  # noqa: E402
 from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
-from backend.learning.policy import PolicyController, build_policy  # noqa: E402
+from backend.learning.policy import Policy, PolicyController, build_policy  # noqa: E402
 from backend.learning.rollouts import rollout  # noqa: E402
 from backend.learning.training import TrainingConfig, train  # noqa: E402
 from backend.sim.scenes import VALIDATION_SET  # noqa: E402
@@ -69,7 +73,23 @@ VARIANTS: dict[str, tuple[dict, dict, str]] = {
     "shift 0": ({}, {"shift": 0}, "onpolicy"),
     "default": ({}, {}, "onpolicy-default"),
     "table frame": ({"table_frame": True}, {}, "onpolicy-table-frame"),
+    "default, still frames once": ({}, {}, "onpolicy-default-still-once"),
 }
+STILL_ONCE = {"default, still frames once"}
+# A frame is "still" when no joint moved by more than this since the last kept frame.
+STILL_TOLERANCE = np.array([1e-3, 1e-4, 1e-4, 1e-3])  # rad, m, m, rad
+BC_POLICIES = DEMOS.parent / "policies"  # the BC policy of a seed, shared by same-network variants
+
+
+def moving_frames(states: np.ndarray) -> np.ndarray:
+    """Mask of a roll-out's frames to keep: the first, and each where the robot has moved since
+    the last kept one."""
+    keep = np.zeros(len(states), dtype=bool)
+    last = None
+    for t, state in enumerate(states):
+        if last is None or np.any(np.abs(state - last) > STILL_TOLERANCE):
+            keep[t], last = True, state
+    return keep
 
 
 def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[str, ...]) -> dict:
@@ -80,9 +100,15 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
     demos = full.subset(full.rollout_ids < 20)
     torch.manual_seed(seed)
     settings, training, _ = VARIANTS[variant]
-    policy = build_policy("keypoint", members=1, **settings)
     t0 = time.perf_counter()
-    train(policy, demos, TrainingConfig(seed=seed, progress=False, **training))
+    key = hashlib.sha1(json.dumps([settings, training], sort_keys=True).encode()).hexdigest()
+    cached = BC_POLICIES / f"onpolicy-bc-{key[:10]}-{seed}.pt"
+    if cached.is_file():
+        policy = Policy.load(cached)
+    else:
+        policy = build_policy("keypoint", members=1, **settings)
+        train(policy, demos, TrainingConfig(seed=seed, progress=False, **training))
+        policy.save(cached, version=0)
     scores = {"bc": evaluate(PolicyController(policy), VALIDATION_SET, processes=jobs).outcomes}
     print(f"seed {seed}: BC {np.mean(scores['bc']):.2f}", flush=True)
 
@@ -96,10 +122,11 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
         rollout_id=demos.rollout_ids,
     )  # fmt: skip
     for i, (packed, states, labels, _) in enumerate(done):
+        keep = moving_frames(states) if variant in STILL_ONCE else slice(None)
         aggregate.add_packed(
-            packed,
-            LabelledDataset.normalised(labels, len(labels)),
-            states=states,
+            packed[keep],
+            LabelledDataset.normalised(labels[keep], len(states[keep])),
+            states=states[keep],
             tier="sim_expert",
             rollout_id=100 + i,
         )

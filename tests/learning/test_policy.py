@@ -9,6 +9,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from backend.learning import fastpath, preprocess
 from backend.learning.policy import (
@@ -490,3 +491,44 @@ def test_a_table_frame_network_reads_six_channels_and_needs_the_state() -> None:
     assert p.act_batch(frames, states).shape == (2, 4)
     with pytest.raises(ValueError, match="table_frame needs use_state"):
         KeypointArchitecture(table_frame=True, use_state=False)
+
+
+@pytest.mark.parametrize(
+    ("clutter_at", "angle_bin"),
+    [((0.0, -0.1), 0), ((0.15, 0.05), 24), ((-0.15, 0.05), 8)],  # on the lane, to +x, to -x
+)
+def test_the_lane_glimpse_centres_on_the_goal_with_angle_zero_toward_the_arm(
+    clutter_at: tuple[float, float], angle_bin: int
+) -> None:
+    """Angle 0 points from the goal toward the arm's base; angles grow toward the image's left
+    of that direction (the world's +x is a quarter turn the other way round)."""
+    from backend.learning.policy import GLIMPSE_ANGLES, lane_glimpse
+    from backend.sim import camera
+    from backend.sim.render import render_state
+
+    goal = np.array([0.0, 0.05])
+    square = np.array([[-0.02, -0.02], [0.02, -0.02], [0.02, 0.02], [-0.02, 0.02]]) + clutter_at
+    retracted = np.array([0.0, JOINT_LIMITS[1, 0], JOINT_LIMITS[2, 0], 0.0])
+    frame = render_state(retracted, goal, 0.03, square, [4])
+    x = F.avg_pool2d(preprocess.frames_to_tensor(frame[None]), 2)
+    polar, centre = lane_glimpse(x)
+    assert polar.shape == (1, 1, GLIMPSE_ANGLES, 16)
+    expected = (2 * camera.world_to_pixel(goal) + 1) / 250 - 1
+    np.testing.assert_allclose(centre[0].numpy(), expected, atol=0.02)
+    clutter_by_angle = polar[0, 0].sum(dim=1)
+    assert int(clutter_by_angle.argmax()) in {(angle_bin + d) % GLIMPSE_ANGLES for d in (-1, 0, 1)}
+
+
+def test_a_lane_glimpse_network_acts_and_round_trips(tmp_path) -> None:
+    frames, states = _frames(2, seed=13), _states(2, seed=13)
+    for settings in ({}, {"image_keypoints": False}):
+        p = keypoint_policy(lane_glimpse=True, **settings) if settings == {} else None
+        if p is None:
+            torch.manual_seed(0)
+            p = build_policy("keypoint", lane_glimpse=True, **SMALL_KEYPOINT, **settings).eval()
+        controls = p.act_batch(frames, states)
+        back = Policy.load(p.save(tmp_path / "glimpse.pt", version=1))
+        np.testing.assert_array_equal(back.act_batch(frames, states), controls)
+    assert not hasattr(p, "trunk")  # without image keypoints there is no conv trunk
+    with pytest.raises(ValueError, match="image_keypoints false needs lane_glimpse"):
+        KeypointArchitecture(image_keypoints=False)
