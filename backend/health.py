@@ -1,11 +1,20 @@
-"""Waiting for a Ladder server to answer (`ladder up`, the local system, tests, benchmarks)."""
+"""Starting a Ladder server in its own process and waiting for it to answer (`ladder up`, the local
+system, tests, benchmarks)."""
 
 from __future__ import annotations
 
+import os
+import socket
 import subprocess
+import sys
 import time
+from collections.abc import Mapping
+from typing import IO, TYPE_CHECKING
 
 import httpx
+
+if TYPE_CHECKING:
+    from backend.settings import Settings
 
 
 def wait_until_healthy(
@@ -28,3 +37,56 @@ def wait_until_healthy(
             pass  # not listening yet
         time.sleep(interval)
     return False
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def server_env(settings: Settings, **extra: str) -> dict[str, str]:
+    """This process's environment with `settings`' data folder, database, secret, password
+    hashing and assignment lease, and `extra`: what makes `ladder serve` run on those settings."""
+    return {
+        **os.environ,
+        "LADDER_DATA_DIR": str(settings.data_dir),
+        "DATABASE_URL": settings.sqlalchemy_url,
+        "LADDER_SECRET_KEY": settings.secret,
+        "LADDER_ARGON2_TIME_COST": str(settings.argon2_time_cost),
+        "LADDER_ARGON2_MEMORY_KIB": str(settings.argon2_memory_kib),
+        "LADDER_ARGON2_PARALLELISM": str(settings.argon2_parallelism),
+        "LADDER_ASSIGNMENT_LEASE_SECONDS": str(settings.assignment_lease_seconds),
+        **extra,
+    }
+
+
+def start_server(
+    env: Mapping[str, str],
+    port: int,
+    *,
+    log_level: str = "warning",
+    stdout: int | IO[bytes] | None = subprocess.DEVNULL,
+    timeout: float = 60.0,
+) -> subprocess.Popen:
+    """`ladder serve` on 127.0.0.1:`port` with `env`, its output (and errors) to `stdout`; the
+    process, once it answers. RuntimeError, the process stopped, if it does not in `timeout`
+    seconds (with its output, where `stdout` is subprocess.PIPE)."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "backend", "serve", "--port", str(port), "--log-level", log_level],
+        env=dict(env),
+        stdout=stdout,
+        stderr=subprocess.STDOUT,
+    )
+    if wait_until_healthy(f"http://127.0.0.1:{port}", timeout=timeout, process=process):
+        return process
+    code = process.poll()
+    if code is None:
+        process.kill()
+        process.wait()
+    output = process.stdout.read().decode(errors="replace") if process.stdout else ""
+    if process.stdout:
+        process.stdout.close()
+    why = f"exited with {code}" if code is not None else f"did not answer within {timeout:.0f} s"
+    raise RuntimeError(f"the server on port {port} {why}" + (f":\n{output}" if output else ""))

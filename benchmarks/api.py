@@ -46,6 +46,7 @@ import psycopg
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from backend import health  # noqa: E402
 from backend.db.frames import FrameStore  # noqa: E402
 from backend.db.migrate import upgrade  # noqa: E402
 from backend.db.models import Frame, LabelTask, Rollout  # noqa: E402
@@ -54,7 +55,6 @@ from backend.db.rollouts import create_rollout, frames_of, random_frames  # noqa
 from backend.db.runs import create_run  # noqa: E402
 from backend.db.schemas import RunCreate  # noqa: E402
 from backend.db.session import Database  # noqa: E402
-from backend.health import wait_until_healthy  # noqa: E402
 from backend.settings import Settings  # noqa: E402
 from backend.sim.limits import T  # noqa: E402
 
@@ -118,28 +118,6 @@ def prepare(db: Database, settings: Settings, n_rollouts: int, n_clients: int) -
         create_person(session, "bench-admin", PASSWORD, "admin", settings)
         frame_ids = [f.id for f in frames_of(session, first.id)]
     return frame_ids
-
-
-def start_server(settings: Settings, port: int) -> subprocess.Popen:
-    env = dict(os.environ)
-    env.update(
-        LADDER_DATA_DIR=str(settings.data_dir),
-        DATABASE_URL=settings.sqlalchemy_url,
-        LADDER_SECRET_KEY=settings.secret,
-        LADDER_ARGON2_TIME_COST=str(settings.argon2_time_cost),
-        LADDER_ARGON2_MEMORY_KIB=str(settings.argon2_memory_kib),
-        LADDER_ARGON2_PARALLELISM=str(settings.argon2_parallelism),
-    )
-    process = subprocess.Popen(
-        [str(REPO / ".venv/bin/ladder"), "serve", "--port", str(port), "--log-level", "warning"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    if wait_until_healthy(f"http://127.0.0.1:{port}", timeout=60, process=process):
-        return process
-    process.kill()
-    raise RuntimeError("the server did not start")
 
 
 def cpu_seconds(pid: int) -> float:
@@ -476,7 +454,7 @@ def bench_backend(backend: str, args: argparse.Namespace, port: int) -> list[Res
         print(f"[{backend}] preparing {n_rollouts} roll-outs of {T} frames ...", file=sys.stderr)
         frame_ids = prepare(db, settings, n_rollouts, args.clients)
         db.dispose()
-        server = start_server(settings, port)
+        server = health.start_server(health.server_env(settings), port)
         base = f"http://127.0.0.1:{port}"
         tokens = [login(base, f"bench{i}") for i in range(args.clients)]
         frame_paths = [f"/api/v1/frames/{f}.png" for f in frame_ids]

@@ -52,6 +52,7 @@ from schemathesis.specs.openapi.checks import (
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from backend import health  # noqa: E402
 from backend.api.security import create_access_token  # noqa: E402
 from backend.db.frames import FrameStore  # noqa: E402
 from backend.db.labelling import record_programmatic_labels  # noqa: E402
@@ -62,7 +63,6 @@ from backend.db.rollouts import create_rollout, queue_for_labelling, random_fram
 from backend.db.runs import create_run  # noqa: E402
 from backend.db.schemas import RunCreate  # noqa: E402
 from backend.db.session import Database  # noqa: E402
-from backend.health import wait_until_healthy  # noqa: E402
 from backend.settings import Settings  # noqa: E402
 
 CALLERS = ("nobody", "crowd", "expert", "admin")
@@ -152,16 +152,10 @@ def start_server(data_dir: Path, url: str, port: int, log: Path) -> subprocess.P
     if url:
         env["DATABASE_URL"] = url
     with log.open("wb") as out:
-        process = subprocess.Popen(
-            [str(REPO / ".venv/bin/ladder"), "serve", "--port", str(port)],
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    if not wait_until_healthy(f"http://127.0.0.1:{port}", timeout=300, process=process):
-        process.kill()
-        raise SystemExit(f"the server did not start: {log.read_text()[-2000:]}")
-    return process
+        try:
+            return health.start_server(env, port, log_level="info", stdout=out, timeout=300)
+        except RuntimeError:
+            raise SystemExit(f"the server did not start: {log.read_text()[-2000:]}") from None
 
 
 def with_inclusive_bounds(node):
@@ -292,7 +286,7 @@ def main() -> int:
                 statuses = ", ".join(f"{s}: {n}" for s, n in sorted(tally.statuses.items()))
                 print(f"  {caller:7s} {tally.requests:6,d} requests, {len(tally.failures)} failing")
                 print(f"          ({statuses})")
-            alive = wait_until_healthy(base_url, timeout=5)
+            alive = health.wait_until_healthy(base_url, timeout=5)
         finally:
             server.terminate()
             server.wait(timeout=20)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,16 +20,10 @@ from typing import Any
 
 import httpx
 
-from backend.health import wait_until_healthy
+from backend.health import free_port, wait_until_healthy
 
 ADMIN = ("admin", "admin-password-1")
 BOT_PASSWORD = "bot-password-1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def system_env(data_dir: Path, database_url: str, **extra: str) -> dict[str, str]:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import itertools
-import os
-import socket
 import subprocess
 from dataclasses import dataclass
 from functools import lru_cache
@@ -12,13 +10,14 @@ from pathlib import Path
 
 from fastapi.testclient import TestClient
 
+from backend import health
 from backend.db.frames import FrameStore
 from backend.db.people import create_person
 from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling, random_frames
 from backend.db.runs import create_run
 from backend.db.schemas import FrameIn, RunCreate
 from backend.db.session import Database
-from backend.health import wait_until_healthy
+from backend.health import free_port
 from backend.settings import Settings
 from backend.sim.limits import T
 
@@ -97,12 +96,6 @@ def labels_body(frame_ids: list[int], control: list[float] | None = None) -> dic
     return {"labels": [{"frame_id": f, "control": list(control)} for f in frame_ids]}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @dataclass
 class Server:
     url: str
@@ -117,33 +110,16 @@ def start_server(
     **env_extra: str,
 ) -> Server:
     """`ladder serve` in its own process against `settings`' database and data folder (more
-    environment in `env_extra`)."""
+    environment in `env_extra`); its output in `server.process.stdout`."""
     port = port or free_port()
-    env = dict(os.environ)
-    env.update(
-        LADDER_DATA_DIR=str(settings.data_dir),
-        DATABASE_URL=settings.sqlalchemy_url,
-        LADDER_SECRET_KEY=settings.secret,
-        LADDER_ARGON2_TIME_COST=str(settings.argon2_time_cost),
-        LADDER_ARGON2_MEMORY_KIB=str(settings.argon2_memory_kib),
-        LADDER_ARGON2_PARALLELISM=str(settings.argon2_parallelism),
-        LADDER_ASSIGNMENT_LEASE_SECONDS=str(settings.assignment_lease_seconds),
-        **env_extra,
-    )
-    process = subprocess.Popen(
-        [str(REPO / ".venv/bin/ladder"), "serve", "--port", str(port), "--log-level", log_level],
-        env=env,
+    process = health.start_server(
+        health.server_env(settings, **env_extra),
+        port,
+        log_level=log_level,
         stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
+        timeout=timeout,
     )
-    url = f"http://127.0.0.1:{port}"
-    if wait_until_healthy(url, timeout=timeout, process=process):
-        return Server(url, process)
-    if process.poll() is not None:
-        out = process.stdout.read().decode() if process.stdout else ""
-        raise RuntimeError(f"server exited with {process.returncode}: {out}")
-    stop_server(Server(url, process))
-    raise RuntimeError("server did not answer within the timeout")
+    return Server(f"http://127.0.0.1:{port}", process)
 
 
 def stop_server(server: Server) -> None:

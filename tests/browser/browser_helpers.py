@@ -4,10 +4,7 @@ because tests/ folders are not packages)."""
 from __future__ import annotations
 
 import itertools
-import os
-import socket
 import subprocess
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -17,7 +14,7 @@ import httpx
 import numpy as np
 from sqlalchemy import update
 
-from backend.health import wait_until_healthy
+from backend.health import free_port, server_env, start_server
 from backend.sim import camera, limits
 
 REPO = Path(__file__).resolve().parents[2]
@@ -93,12 +90,6 @@ PAGE_TIMINGS = {
 }
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @dataclass
 class Server:
     """A running server, and its database and frame store opened in this process."""
@@ -131,7 +122,7 @@ class Server:
 def running_server(
     data_dir: Path, secret_key: str, *, timeout: float = 60.0, **env_extra: str
 ) -> Iterator[Server]:
-    """uvicorn running the app on a free port with `data_dir` as LADDER_DATA_DIR and its SQLite
+    """`ladder serve` on a free port with `data_dir` as LADDER_DATA_DIR and its SQLite
     database migrated to head: cheap password hashing (the tests sign in many times), the short
     PAGE_TIMINGS, more environment in `env_extra`. Its log is data_dir/server.log."""
     from backend.db.frames import FrameStore
@@ -139,23 +130,11 @@ def running_server(
     from backend.db.session import Database
     from backend.settings import Settings
 
-    env = {
-        **os.environ,
-        "LADDER_DATA_DIR": str(data_dir),
-        "LADDER_SECRET_KEY": secret_key,
-        "LADDER_ARGON2_TIME_COST": "1",
-        "LADDER_ARGON2_MEMORY_KIB": "256",
-        "LADDER_ARGON2_PARALLELISM": "1",
-        **PAGE_TIMINGS,
-        **env_extra,
-    }
-    env.pop("DATABASE_URL", None)
-    env.pop("LADDER_DATABASE_URL", None)
-    # The same settings as the server's, built here without touching this process's environment
-    # (other tests in the session read it).
+    # The server's settings, built here without touching this process's environment (other tests
+    # in the session read it).
     settings = Settings(
         data_dir=data_dir,
-        database_url=f"sqlite:///{data_dir / 'ladder.db'}",  # the server's default there
+        database_url=f"sqlite:///{data_dir / 'ladder.db'}",
         secret_key=secret_key,
         argon2_time_cost=1,
         argon2_memory_kib=256,
@@ -163,24 +142,17 @@ def running_server(
     )
     upgrade(settings.sqlalchemy_url)
     port = free_port()
-    log = open(data_dir / "server.log", "w")  # noqa: SIM115  (closed below)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "--factory", "backend.api.app:create_app"]
-        + ["--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        cwd=REPO,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    db = None
+    log = open(data_dir / "server.log", "wb")  # noqa: SIM115  (closed below)
     try:
-        base = f"http://127.0.0.1:{port}"
-        if not wait_until_healthy(base, timeout=timeout, process=proc):
-            raise RuntimeError(
-                f"the server did not start:\n{(data_dir / 'server.log').read_text()}"
-            )
-        db = Database(settings.sqlalchemy_url)
-        yield Server(base, settings, db, FrameStore(settings.frames_dir))
+        proc = start_server(
+            server_env(settings, **PAGE_TIMINGS, **env_extra), port, stdout=log, timeout=timeout
+        )
+    except RuntimeError as exc:
+        log.close()
+        raise RuntimeError(f"{exc}:\n{(data_dir / 'server.log').read_text()}") from None
+    db = Database(settings.sqlalchemy_url)
+    try:
+        yield Server(f"http://127.0.0.1:{port}", settings, db, FrameStore(settings.frames_dir))
     finally:
         proc.terminate()
         try:
@@ -188,8 +160,7 @@ def running_server(
         except subprocess.TimeoutExpired:
             proc.kill()
         log.close()
-        if db is not None:
-            db.dispose()
+        db.dispose()
 
 
 _names = itertools.count(1)

@@ -6,24 +6,14 @@ from the keyboard."""
 from __future__ import annotations
 
 import json
-import os
 import re
-import socket
-import subprocess
-import sys
 
 import pytest
-from browser_helpers import REPO, open_label_page, screenshot, sign_in
+from browser_helpers import open_label_page, screenshot, sign_in
 
-from backend.health import wait_until_healthy
+from backend.health import free_port, server_env, start_server
 
 pytestmark = pytest.mark.browser
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_the_instructions_open_from_the_keyboard_with_their_pictures(page, server, data):
@@ -132,30 +122,10 @@ def test_my_work_lists_my_rollouts_and_earnings_at_375_px(page, server, data):
 @pytest.fixture
 def tutorial_server(server):
     """A second server process on the same data, with LADDER_REQUIRE_TUTORIAL=1."""
-    env = {
-        **os.environ,
-        "LADDER_DATA_DIR": str(server.settings.data_dir),
-        "LADDER_SECRET_KEY": server.settings.secret_key,
-        "LADDER_ARGON2_TIME_COST": "1",
-        "LADDER_ARGON2_MEMORY_KIB": "256",
-        "LADDER_ARGON2_PARALLELISM": "1",
-        "LADDER_REQUIRE_TUTORIAL": "1",
-    }
-    env.pop("DATABASE_URL", None)
-    env.pop("LADDER_DATABASE_URL", None)
-    port = _free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "--factory", "backend.api.app:create_app",
-         "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    base = f"http://127.0.0.1:{port}"
+    port = free_port()
+    proc = start_server(server_env(server.settings, LADDER_REQUIRE_TUTORIAL="1"), port)
     try:
-        assert wait_until_healthy(base, timeout=60, process=proc), "the server did not start"
-        yield type(server)(base, server.settings, server.db, server.store)
+        yield type(server)(f"http://127.0.0.1:{port}", server.settings, server.db, server.store)
     finally:
         proc.terminate()
         proc.wait(10)

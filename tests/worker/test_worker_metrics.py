@@ -5,10 +5,6 @@ parse line by line."""
 from __future__ import annotations
 
 import json
-import os
-import socket
-import subprocess
-import sys
 
 import httpx
 import pytest
@@ -19,31 +15,16 @@ from test_signals import run_to_the_end, start_worker
 from backend.db.jobs import enqueue_job
 from backend.db.models import Label
 from backend.db.runs import get_run
-from backend.health import wait_until_healthy
+from backend.health import free_port, server_env, start_server
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
 
 
 def scrape_through_a_server(settings) -> dict[tuple[str, frozenset], float]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {
-        **{k: v for k, v in os.environ.items() if not k.startswith("LADDER_")},
-        "DATABASE_URL": settings.sqlalchemy_url,
-        "LADDER_DATA_DIR": str(settings.data_dir),
-        "LADDER_SECRET_KEY": settings.secret,
-    }
-    server = subprocess.Popen(
-        [sys.executable, "-m", "backend", "serve", "--port", str(port), "--log-level", "warning"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    url = f"http://127.0.0.1:{port}"
+    port = free_port()
+    server = start_server(server_env(settings), port)
     try:
-        assert wait_until_healthy(url, timeout=60, process=server), "the server did not start"
-        text = httpx.get(f"{url}/metrics", timeout=10).text
+        text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
     finally:
         server.terminate()
         server.wait(timeout=30)
