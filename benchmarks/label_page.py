@@ -33,8 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,16 +41,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from backend.health import wait_until_healthy
+from backend.health import free_port, start_server
 
-REPO = Path(__file__).resolve().parents[1]
 PASSWORD = "benchmark-password"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def frames_of_an_episode(n: int, seed: int):
@@ -309,25 +300,9 @@ def main() -> int:
     os.environ.update(env)
     set_up(tmp, args.frames, rollouts=2)
     port = free_port()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--factory",
-            "backend.api.app:create_app",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-        ],
-        cwd=REPO,
-        env=env,
-    )
+    server = start_server(env, port, stdout=sys.stderr)  # its log with this one's
     base = f"http://127.0.0.1:{port}"
     try:
-        if not wait_until_healthy(base, timeout=60, process=server):
-            raise RuntimeError("the server did not start")
         from playwright.sync_api import sync_playwright
 
         with sync_playwright() as p:
