@@ -133,42 +133,8 @@ def demo(root: Path) -> dict[str, Any]:
         response.raise_for_status()
         run_id = response.json()["id"]
         system.start_worker("worker-1")
-        system.spawn(
-            "crowd-bots",
-            [
-                "bots",
-                "--tier",
-                "crowd",
-                "--count",
-                "2",
-                "--url",
-                system.url,
-                "--pace",
-                "fast",
-                "--until-done",
-                "--poll-seconds",
-                "0.3",
-            ],
-            LADDER_BOT_PASSWORD="bot-password-1",
-        )
-        system.spawn(
-            "expert-bots",
-            [
-                "bots",
-                "--tier",
-                "expert",
-                "--count",
-                "1",
-                "--url",
-                system.url,
-                "--pace",
-                "fast",
-                "--until-done",
-                "--poll-seconds",
-                "0.3",
-            ],
-            LADDER_BOT_PASSWORD="bot-password-1",
-        )
+        system.start_bots("crowd", 2, expert_effort=None)
+        system.start_bots("expert", 1, expert_effort=None)
         system.wait_for(
             lambda: admin.get(f"/api/v1/runs/{run_id}").json()["status"] in ("done", "failed"),
             3600,

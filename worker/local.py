@@ -143,25 +143,16 @@ class LocalSystem:
     def start_worker(self, name: str, **env: str) -> subprocess.Popen:
         return self.spawn(name, ["worker", "--log-level", "info"], **env)
 
-    def start_bots(self, tier: str, count: int = 1, *, pace: str = "fast") -> subprocess.Popen:
+    def start_bots(
+        self, tier: str, count: int = 1, *, pace: str = "fast", expert_effort: str | None = "quick"
+    ) -> subprocess.Popen:
+        """`count` bots of `tier` until the runs are done; the simulated expert's planning at
+        `expert_effort` (None: the bots' default)."""
+        effort = ["--expert-effort", expert_effort] if expert_effort else []
         return self.spawn(
             f"{tier}-bots",
-            [
-                "bots",
-                "--tier",
-                tier,
-                "--count",
-                str(count),
-                "--url",
-                self.url,
-                "--pace",
-                pace,
-                "--until-done",
-                "--expert-effort",
-                "quick",
-                "--poll-seconds",
-                "0.3",
-            ],
+            ["bots", "--tier", tier, "--count", str(count), "--url", self.url, "--pace", pace]
+            + ["--until-done", *effort, "--poll-seconds", "0.3"],
             LADDER_BOT_PASSWORD=BOT_PASSWORD,
         )
 
