@@ -46,32 +46,11 @@ from backend.health import free_port, start_server
 PASSWORD = "benchmark-password"
 
 
-def frames_of_an_episode(n: int, seed: int):
-    from backend.db.schemas import FrameIn
-    from backend.sim.render import render
-    from backend.sim.scenes import sample_scene
-    from backend.sim.world import World
-    from backend.supervisors.analytical import AnalyticalSupervisor
-    from backend.supervisors.base import Observation
-
-    world = World(sample_scene(np.random.default_rng(seed), clutter=(3, 6), shapes="train"))
-    supervisor = AnalyticalSupervisor()
-    out = []
-    for _ in range(n):
-        image = render(world)
-        control = supervisor.control(Observation(world.state, image))
-        out.append(
-            FrameIn(image=image, state=world.state.tolist(), policy_control=control.tolist())
-        )
-        world.step(control)
-    return out
-
-
 def set_up(data_dir: Path, n_frames: int, rollouts: int) -> None:
     from backend.db.frames import FrameStore
     from backend.db.migrate import upgrade
     from backend.db.people import create_person
-    from backend.db.rollouts import create_rollout, queue_for_labelling
+    from backend.db.rollouts import analytical_frames, create_rollout, queue_for_labelling
     from backend.db.runs import create_run, update_run_state
     from backend.db.schemas import RunCreate
     from backend.db.session import Database
@@ -88,7 +67,13 @@ def set_up(data_dir: Path, n_frames: int, rollouts: int) -> None:
         update_run_state(s, run.id, status="waiting_for_labels", current_tier="crowd", round=1)
         for k in range(rollouts):
             rollout = create_rollout(
-                s, run.id, 1, None, frames_of_an_episode(n_frames, k), store, tier="crowd"
+                s,
+                run.id,
+                1,
+                None,
+                analytical_frames(n_frames, k, clutter=(3, 6)),
+                store,
+                tier="crowd",
             )
             queue_for_labelling(s, rollout.id, "crowd")
     db.dispose()

@@ -94,6 +94,39 @@ def random_frames(n: int = T, seed: int = 0) -> list[FrameIn]:
     return frames
 
 
+def analytical_frames(
+    n: int, seed: int, *, clutter: tuple[int, int] = (2, 4), worlds: bool = False
+) -> list[FrameIn]:
+    """n frames of a real simulated episode (a seeded scene of training shapes with `clutter`
+    objects) driven by the analytical supervisor, a stand-in for a policy: images, states and the
+    driving control as policy_control; with `worlds`, each frame's world snapshot too (as the
+    worker stores them, so the simulated expert can answer frames)."""
+    import numpy as np
+
+    from backend.sim.render import render
+    from backend.sim.scenes import sample_scene
+    from backend.sim.world import World
+    from backend.supervisors.analytical import AnalyticalSupervisor
+    from backend.supervisors.base import Observation
+
+    world = World(sample_scene(np.random.default_rng(seed), clutter=clutter, shapes="train"))
+    supervisor = AnalyticalSupervisor()
+    frames = []
+    for _ in range(n):
+        image = render(world)
+        control = supervisor.control(Observation(world.state, image))
+        frames.append(
+            FrameIn(
+                image=image,
+                state=world.state.tolist(),
+                policy_control=control.tolist(),
+                world_snapshot=world.snapshot() if worlds else None,
+            )
+        )
+        world.step(control)
+    return frames
+
+
 def get_rollout(session: Session, rollout_id: int) -> Rollout:
     rollout = session.get(Rollout, rollout_id)
     if rollout is None:

@@ -14,6 +14,7 @@ import httpx
 import numpy as np
 from sqlalchemy import update
 
+from backend.db.rollouts import analytical_frames as simulated_frames
 from backend.health import free_port, server_env, start_server
 from backend.sim import camera, limits
 
@@ -51,35 +52,6 @@ def sign_in(page, server, username: str, password: str = PASSWORD, next_path: st
     page.get_by_label("Password").fill(password)
     page.get_by_role("button", name="Sign in").click()
     page.wait_for_url(lambda url: "/login" not in url)
-
-
-def simulated_frames(n: int, seed: int, *, worlds: bool = False):
-    """n frames of a real simulated episode driven by the analytical supervisor (a stand-in for a
-    policy): images, states and the driving control as policy_control; with `worlds`, each frame's
-    world snapshot too (as the worker stores them, so the simulated expert can answer frames)."""
-    from backend.db.schemas import FrameIn
-    from backend.sim.render import render
-    from backend.sim.scenes import sample_scene
-    from backend.sim.world import World
-    from backend.supervisors.analytical import AnalyticalSupervisor
-    from backend.supervisors.base import Observation
-
-    world = World(sample_scene(np.random.default_rng(seed), clutter=(2, 4), shapes="train"))
-    supervisor = AnalyticalSupervisor()
-    frames = []
-    for _ in range(n):
-        image = render(world)
-        control = supervisor.control(Observation(world.state, image))
-        frames.append(
-            FrameIn(
-                image=image,
-                state=world.state.tolist(),
-                policy_control=control.tolist(),
-                world_snapshot=world.snapshot() if worlds else None,
-            )
-        )
-        world.step(control)
-    return frames
 
 
 # Short page timings so polling, lease renewal and dashboard refresh happen within a test.
