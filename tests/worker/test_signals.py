@@ -79,17 +79,21 @@ def applied(db) -> tuple[int, int]:
         )
 
 
+def wait_until_start_run_is_held(db) -> None:
+    wait_until(
+        lambda: (j := start_job(db)) is not None and j.status == "running",
+        60,
+        "the worker to hold the start_run job",
+    )
+
+
 def test_sigterm_lets_the_job_in_hand_finish_then_the_worker_exits(
     db, settings, make_run, tmp_path
 ):
     make_run()
     worker = start_worker(settings, tmp_path, LADDER_WORKER_HOLD="start_run=2")
     try:
-        wait_until(
-            lambda: (j := start_job(db)) is not None and j.status == "running",
-            60,
-            "the worker to hold the start_run job",
-        )
+        wait_until_start_run_is_held(db)
         worker.send_signal(signal.SIGTERM)
         assert worker.wait(30) == 0
     finally:
@@ -116,11 +120,7 @@ def test_sigterm_past_the_grace_releases_the_job_and_applies_nothing(
         settings, tmp_path, LADDER_WORKER_HOLD="start_run=60", LADDER_WORKER_GRACE_SECONDS="0.5"
     )
     try:
-        wait_until(
-            lambda: (j := start_job(db)) is not None and j.status == "running",
-            60,
-            "the worker to hold the start_run job",
-        )
+        wait_until_start_run_is_held(db)
         worker.send_signal(signal.SIGTERM)
         assert worker.wait(15) == 0
     finally:
