@@ -310,13 +310,22 @@ def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
-    """(N, K, H, W) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] of each map."""
+    """(N, K, H, W) feature maps -> (N, 2K) expected (x, y) positions in [-1, 1] of each map.
+
+    temperature: a scalar, or (K, 1) one per map.
+    """
     n, k, h, w = maps.shape
-    # A product and matrix products rather than a division and broadcast sums: the same
-    # function, cheaper with its gradient on the CPU.
-    weights = F.softmax(maps.flatten(2) * temperature.reciprocal(), dim=-1).view(n, k, h, w)
     ys = torch.linspace(-1.0, 1.0, h, device=maps.device, dtype=maps.dtype)
     xs = torch.linspace(-1.0, 1.0, w, device=maps.device, dtype=maps.dtype)
+    # A product and matrix products rather than a division and broadcast sums: the same
+    # function, cheaper with its gradient on the CPU. The trunk's channels-last maps are read
+    # as (N, H * W, K) without a copy.
+    if maps.is_contiguous(memory_format=torch.channels_last):
+        flat = maps.permute(0, 2, 3, 1).reshape(n, h * w, k)
+        scale = temperature.reciprocal().reshape(1, 1, -1) if temperature.ndim else 1 / temperature
+        weights = F.softmax(flat * scale, dim=1).view(n, h, w, k)
+        return torch.cat([xs @ weights.sum(1), ys @ weights.sum(2)], dim=1)
+    weights = F.softmax(maps.flatten(2) * temperature.reciprocal(), dim=-1).view(n, k, h, w)
     return torch.cat([weights.sum(2) @ xs, weights.sum(3) @ ys], dim=1)
 
 
@@ -428,10 +437,11 @@ class KeypointPolicy(Policy):
             return torch.tanh(self.head(points))
         return torch.tanh(self.head(points.reshape(n, -1, 1)).view(n, m, N_CONTROLS))
 
-    def pooled_input(self, counts: np.ndarray) -> torch.Tensor:
-        """preprocess.pool_binary counts (N, 3, s, s) uint8 -> forward_pooled's float input."""
+    def pooled_input(self, counts: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """preprocess.pool_binary counts (N, 3, s, s) uint8 -> forward_pooled's float input
+        (in the counts' memory layout)."""
         k = self.architecture.pool
-        return torch.from_numpy(counts).to(self.device, torch.float32).mul_(1.0 / (k * k))
+        return torch.as_tensor(counts).to(self.device, torch.float32).mul_(1.0 / (k * k))
 
     def act_normalised(self, frames: np.ndarray, states: np.ndarray | None) -> torch.Tensor:
         counts = preprocess.pool_binary(preprocess.binarise(frames), self.architecture.pool)

@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from backend.learning import fastpath, preprocess
@@ -160,13 +159,27 @@ class BatchSampler:
 
 def random_shift(x: torch.Tensor, pixels: int, generator: torch.Generator) -> torch.Tensor:
     """Each image of (N, C, H, W) moved by its own random offset of up to `pixels` each way,
-    the edge pixels repeated into the gap."""
+    the edge pixels repeated into the gap; channels-last, the layout the keypoint trunk reads.
+
+    Training shifts the uint8 counts before they become floats, in a channels-last buffer:
+    a quarter of the bytes, and no separate layout change (benchmarks/train.py).
+    """
     if pixels == 0:
-        return x
-    n, _, h, w = x.shape
-    padded = F.pad(x, (pixels,) * 4, mode="replicate")
-    offsets = torch.randint(0, 2 * pixels + 1, (n, 2), generator=generator).tolist()
-    return torch.stack([padded[k, :, i : i + h, j : j + w] for k, (i, j) in enumerate(offsets)])
+        return x.contiguous(memory_format=torch.channels_last)
+    n, c, h, w = x.shape
+    p = pixels
+    image = x.permute(0, 2, 3, 1)  # (N, H, W, C)
+    padded = x.new_empty(n, h + 2 * p, w + 2 * p, c)
+    padded[:, p : p + h, p : p + w] = image
+    padded[:, :p, p : p + w] = image[:, :1]  # edges repeated: rows, then columns
+    padded[:, p + h :, p : p + w] = image[:, -1:]
+    padded[:, :, :p] = padded[:, :, p : p + 1]
+    padded[:, :, p + w :] = padded[:, :, p + w - 1 : p + w]
+    offsets = torch.randint(0, 2 * p + 1, (n, 2), generator=generator).tolist()
+    moved = x.new_empty(n, h, w, c)
+    for k, (i, j) in enumerate(offsets):
+        moved[k] = padded[k, i : i + h, j : j + w]
+    return moved.permute(0, 3, 1, 2)
 
 
 def surrogate_loss(outputs: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -282,8 +295,8 @@ def _train_portable(
         idx = sampler.next()
         s = states[idx].to(dev) if states is not None else None
         if pooled:
-            x = policy.pooled_input(frames[idx])
-            out = policy.forward_members(random_shift(x, config.shift, shifts), s)
+            counts = random_shift(torch.from_numpy(frames[idx]), config.shift, shifts)
+            out = policy.forward_members(policy.pooled_input(counts), s)
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
         loss = weights.loss(out, labels[idx].to(dev), idx)

@@ -396,6 +396,15 @@ def test_a_new_keypoint_policy_holds_still() -> None:
     assert (np.abs(controls) < 0.05 * STEP_BOUNDS).all()
 
 
+@pytest.mark.parametrize("temperature", [torch.tensor(0.7), torch.linspace(0.5, 2.0, 3)[:, None]])
+def test_spatial_softmax_reads_channels_last_maps_alike(temperature: torch.Tensor) -> None:
+    maps = torch.randn(4, 3, 6, 9)
+    last = maps.contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(
+        spatial_softmax(last, temperature), spatial_softmax(maps, temperature)
+    )
+
+
 def test_spatial_softmax_finds_a_peak() -> None:
     maps = torch.zeros(1, 2, 5, 7)
     maps[0, 0, 0, 6] = 50.0  # top right

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from backend.learning import fastpath, preprocess
 from backend.learning.dataset import LabelledDataset
@@ -527,6 +528,14 @@ def test_random_shift_moves_each_frame_by_its_own_bounded_offset() -> None:
     where = [tuple(torch.nonzero(m[0])[0].tolist()) for m in moved]
     assert all(abs(r - 10) <= 3 and abs(c - 10) <= 3 for r, c in where)
     assert len(set(where)) > 1  # each frame its own offset
-    assert random_shift(x, 0, g) is x
+    assert torch.equal(random_shift(x, 0, g), x)
+    # the same as padding with the edges repeated and cutting each frame out at its offset
+    counts = torch.randint(0, 5, (4, 3, 9, 11), dtype=torch.uint8)
+    moved = random_shift(counts, 2, torch.Generator().manual_seed(1))
+    assert moved.dtype == torch.uint8 and moved.is_contiguous(memory_format=torch.channels_last)
+    padded = F.pad(counts.float(), (2,) * 4, mode="replicate")
+    offsets = torch.randint(0, 5, (4, 2), generator=torch.Generator().manual_seed(1)).tolist()
+    for k, (i, j) in enumerate(offsets):
+        assert torch.equal(moved[k].float(), padded[k, :, i : i + 9, j : j + 11]), k
     with pytest.raises(ValueError, match="shift must be an integer in 0-16"):
         TrainingConfig(shift=-1)
