@@ -13,6 +13,7 @@ from fastapi.testclient import TestClient
 from backend import health
 from backend.db.frames import FrameStore
 from backend.db.people import create_person
+from backend.db.policies import add_policy_version, policy_store
 from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling, random_frames
 from backend.db.runs import create_run
 from backend.db.schemas import FrameIn, RunCreate
@@ -89,6 +90,13 @@ class World:
             if tier in ("crowd", "expert"):
                 queue_for_labelling(session, rollout.id, tier)
             return rollout.id, [f.id for f in frames_of(session, rollout.id)]
+
+    def policy_version(self, run_id: int, weights: bytes = b"w") -> None:
+        """The run's first policy version (analytical, round 0) with `weights` as its file."""
+        with self.db.session() as session:
+            add_policy_version(
+                session, run_id, "analytical", 0, weights, policy_store(self.settings.policies_dir)
+            )
 
 
 def labels_body(frame_ids: list[int], control: list[float] | None = None) -> dict:

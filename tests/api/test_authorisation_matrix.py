@@ -24,7 +24,6 @@ from backend.api.deps import get_current_user, require_role
 from backend.api.security import ALGORITHM, create_access_token
 from backend.db.models import Role
 from backend.db.people import create_person
-from backend.db.policies import add_policy_version, policy_store
 
 # Operations anyone may call, signed in or not: the only hand-written part of the matrix.
 PUBLIC = frozenset({("GET", "/api/v1/health"), ("POST", "/api/v1/auth/token"), ("GET", "/metrics")})
@@ -86,10 +85,8 @@ def matrix(world):
     _, crowd_frames = world.rollout(run_id, "crowd", n=5)
     world.rollout(run_id, "expert", n=5, seed=1)
     people = {}
+    world.policy_version(run_id)
     with world.db.session() as session:
-        add_policy_version(
-            session, run_id, "analytical", 0, b"w", policy_store(world.settings.policies_dir)
-        )
         for name, role in [(r.value, r) for r in Role] + [
             ("disabled_admin", "admin"),
             ("target", "crowd"),

@@ -5,8 +5,6 @@ from __future__ import annotations
 import pytest
 from api_support import labels_body
 
-from backend.db.policies import add_policy_version, policy_store
-
 ROLES = ("anonymous", "crowd", "expert", "admin")
 
 
@@ -16,10 +14,7 @@ def setup(world):
     run_id = world.run()
     world.rollout(run_id, "crowd", n=5)
     world.rollout(run_id, "expert", n=5, seed=1)
-    with world.db.session() as session:
-        add_policy_version(
-            session, run_id, "analytical", 0, b"w", policy_store(world.settings.policies_dir)
-        )
+    world.policy_version(run_id)
     headers = {"anonymous": {}, **{r: world.user(r) for r in ("crowd", "expert", "admin")}}
     return run_id, headers
 

@@ -32,7 +32,6 @@ from backend.db.models import (
     Run,
 )
 from backend.db.people import get_person_by_username
-from backend.db.policies import add_policy_version, policy_store
 
 # What a person may type, meant to run as script wherever it is shown unescaped: in text, in a
 # double- or single-quoted attribute, and inside a <script> element.
@@ -99,10 +98,7 @@ def site(world):
     run_id = world.run()
     world.rollout(run_id, "crowd", n=5)
     world.rollout(run_id, "crowd", n=5, seed=1)
-    with world.db.session() as session:
-        add_policy_version(
-            session, run_id, "analytical", 0, b"w", policy_store(world.settings.policies_dir)
-        )
+    world.policy_version(run_id)
     crowd = world.user("crowd", "carla")
     taken = world.client.post("/api/v1/assignments", headers=crowd).json()
     frame_ids = [f["frame_id"] for f in taken["frames"]]
