@@ -234,6 +234,27 @@ def open_label_page(page, server, username: str) -> list[dict]:
     return page.evaluate("window.ladder.work.assignment.frames")
 
 
+def client_of_world(page, xy) -> np.ndarray:
+    """World metres -> client (CSS) pixels, by the page's own overlay."""
+    return np.array(
+        page.evaluate("xy => window.ladder.overlay.clientPoint(xy)", list(map(float, xy)))
+    )
+
+
+def drag(page, start, end, steps: int = 12, shift: bool = False) -> None:
+    """A mouse drag from `start` to `end` (client pixels) in `steps` moves, Shift held if asked."""
+    if shift:
+        page.keyboard.down("Shift")
+    page.mouse.move(*start)
+    page.mouse.down()
+    for k in range(1, steps + 1):
+        t = k / steps
+        page.mouse.move(start[0] + (end[0] - start[0]) * t, start[1] + (end[1] - start[1]) * t)
+    page.mouse.up()
+    if shift:
+        page.keyboard.up("Shift")
+
+
 def clamp(index: int, value: float, delta: float) -> float:
     """The page's rule, restated independently: the step bound narrowed by the joint limits."""
     b = float(limits.STEP_BOUNDS[index])

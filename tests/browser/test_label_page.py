@@ -9,7 +9,16 @@ import math
 
 import numpy as np
 import pytest
-from browser_helpers import clamp, open_label_page, rightward_sign, screenshot, sign_in, state_of
+from browser_helpers import (
+    clamp,
+    client_of_world,
+    drag,
+    open_label_page,
+    rightward_sign,
+    screenshot,
+    sign_in,
+    state_of,
+)
 
 from backend.sim import camera, limits
 
@@ -86,25 +95,12 @@ def page_label(page, i: int) -> list[float]:
     return page.evaluate(f"window.ladder.work.labels[{i}]")
 
 
-def client_of_world(page, xy) -> list[float]:
-    return page.evaluate("xy => window.ladder.overlay.clientPoint(xy)", list(map(float, xy)))
-
-
 def world_of_client(page, x: float, y: float) -> np.ndarray:
     """Client (CSS) pixels -> world metres through the Python camera (not the page's code)."""
     box = page.locator("#overlay").bounding_box()
     u = (x - box["x"]) / box["width"] * limits.IMAGE_SIZE - 0.5
     v = (y - box["y"]) / box["height"] * limits.IMAGE_SIZE - 0.5
     return camera.pixel_to_world(np.array([u, v]))
-
-
-def drag(page, start, end, steps: int = 12) -> None:
-    page.mouse.move(*start)
-    page.mouse.down()
-    for k in range(1, steps + 1):
-        t = k / steps
-        page.mouse.move(start[0] + (end[0] - start[0]) * t, start[1] + (end[1] - start[1]) * t)
-    page.mouse.up()
 
 
 def dataset(server, run_id: int, tier: str, admin: str) -> dict[int, dict]:

@@ -7,30 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from browser_helpers import open_label_page, screenshot, state_of
+from browser_helpers import client_of_world, drag, open_label_page, screenshot, state_of
 
 from backend.sim import camera, limits
 
 pytestmark = pytest.mark.browser
-
-
-def drag(page, start, end, steps: int = 12, shift: bool = False) -> None:
-    if shift:
-        page.keyboard.down("Shift")
-    page.mouse.move(*start)
-    page.mouse.down()
-    for k in range(1, steps + 1):
-        t = k / steps
-        page.mouse.move(start[0] + (end[0] - start[0]) * t, start[1] + (end[1] - start[1]) * t)
-    page.mouse.up()
-    if shift:
-        page.keyboard.up("Shift")
-
-
-def client_of_world(page, xy) -> np.ndarray:
-    return np.array(
-        page.evaluate("xy => window.ladder.overlay.clientPoint(xy)", list(map(float, xy)))
-    )
 
 
 def label0(page) -> list[float]:
