@@ -241,6 +241,15 @@ def client_of_world(page, xy) -> np.ndarray:
     )
 
 
+def ghost_palm(page, overlay: str = "window.ladder.overlay") -> list[float]:
+    """Where the ghost arm's palm is on `overlay` (the labelling page's, or the tutorial's
+    virtual robot's), in client pixels."""
+    return page.evaluate(
+        f"(() => {{ const o = {overlay};"
+        " return o.clientPoint(o.geom.arm(o.ghostState()).palmCentre); })()"
+    )
+
+
 def drag(page, start, end, steps: int = 12, shift: bool = False) -> None:
     """A mouse drag from `start` to `end` (client pixels) in `steps` moves, Shift held if asked."""
     if shift:

@@ -7,7 +7,15 @@ import math
 
 import numpy as np
 import pytest
-from browser_helpers import clamp, open_label_page, rightward_sign, screenshot, state_of
+from browser_helpers import (
+    clamp,
+    drag,
+    ghost_palm,
+    open_label_page,
+    rightward_sign,
+    screenshot,
+    state_of,
+)
 
 from backend.sim import camera, limits
 
@@ -79,15 +87,8 @@ def test_corrections_stop_at_the_per_step_bounds(page, server, data):
     assert abs(rotation) > 0.5 * rot_bound and extension > 0
     assert page.locator("#label-ext-value").inner_text() == f"+{extension * 1e3:.1f} mm"
     # A far drag sideways is clamped the same way.
-    start = page.evaluate(
-        "(() => { const o = window.ladder.overlay;"
-        " return o.clientPoint(o.geom.arm(o.ghostState()).palmCentre); })()"
-    )
-    page.mouse.move(*start)
-    page.mouse.down()
-    for k in range(1, 30):
-        page.mouse.move(start[0] + 12 * k, start[1])
-    page.mouse.up()
+    start = ghost_palm(page)
+    drag(page, start, (start[0] + 12 * 29, start[1]), steps=29)
     rotation_after, _, _ = page.evaluate("window.ladder.work.labels[0]")
     assert abs(rotation_after) <= rot_bound + 1e-12 and np.sign(rotation_after) != np.sign(rotation)
     screenshot(page, "label-at-bounds")

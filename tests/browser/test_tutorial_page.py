@@ -7,7 +7,7 @@ import json
 import re
 
 import pytest
-from browser_helpers import clamp, screenshot, sign_in
+from browser_helpers import clamp, drag, ghost_palm, screenshot, sign_in
 from sqlalchemy import select
 
 from backend.db.known_answers import KnownAnswerResponse
@@ -40,15 +40,8 @@ def test_a_crowd_worker_does_the_tutorial_then_labels_a_whole_rollout(page, serv
     assert state["extension"] == pytest.approx(start["extension"] + 3 * 0.005, abs=1e-9)
     assert state["rotation"] == pytest.approx(start["rotation"], abs=1e-9)
     # A sideways drag turns it: the next step rotates the arm.
-    drag_from = page.evaluate(
-        "(() => { const o = window.ladder.sim.overlay;"
-        " return o.clientPoint(o.geom.arm(o.ghostState()).palmCentre); })()"
-    )
-    page.mouse.move(*drag_from)
-    page.mouse.down()
-    for k in range(1, 11):
-        page.mouse.move(drag_from[0] + 3 * k, drag_from[1])
-    page.mouse.up()
+    drag_from = ghost_palm(page, "window.ladder.sim.overlay")
+    drag(page, drag_from, (drag_from[0] + 3 * 10, drag_from[1]), steps=10)
     page.get_by_role("button", name="Move the robot").click()
     page.wait_for_selector("#sim-counter:has-text('Step 4 of 100')")
     turned = page.evaluate("window.ladder.sim.frame.state")
@@ -97,15 +90,8 @@ def test_a_crowd_worker_does_the_tutorial_then_labels_a_whole_rollout(page, serv
     page.wait_for_url(re.compile(r"/label$"))
     page.wait_for_selector("#workspace:not([hidden])")
     frames = page.evaluate("window.ladder.work.assignment.frames")
-    start = page.evaluate(
-        "(() => { const o = window.ladder.overlay;"
-        " return o.clientPoint(o.geom.arm(o.ghostState()).palmCentre); })()"
-    )
-    page.mouse.move(*start)
-    page.mouse.down()
-    for k in range(1, 11):
-        page.mouse.move(start[0] - 4 * k, start[1])
-    page.mouse.up()
+    start = ghost_palm(page)
+    drag(page, start, (start[0] - 4 * 10, start[1]), steps=10)
     dragged = page.evaluate("window.ladder.work.labels[0]")
     page.locator("#overlay").focus()
     for i in range(len(frames)):
