@@ -7,6 +7,7 @@ import signal
 import subprocess
 
 import httpx
+import pytest
 from api_support import REPO, free_port
 
 from backend.health import wait_until_healthy
@@ -32,52 +33,28 @@ def _ladder(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
     return subprocess.run([LADDER, *args], env=env, capture_output=True, text=True, timeout=120)
 
 
+def _create_user(
+    username: str, password: str, role: str, env: dict[str, str]
+) -> subprocess.CompletedProcess:
+    return _ladder(
+        "users", "create", "--username", username, "--password", password, "--role", role, env=env
+    )
+
+
 def test_migrate_then_create_users_on_the_default_sqlite(tmp_path):
     env = _env(tmp_path / "data")
-    refused = _ladder(
-        "users",
-        "create",
-        "--username",
-        "ada",
-        "--password",
-        "long enough",
-        "--role",
-        "admin",
-        env=env,
-    )
+    refused = _create_user("ada", "long enough", "admin", env)
     assert refused.returncode == 2
     assert "ladder migrate" in refused.stderr
     migrated = _ladder("migrate", env=env)
     assert migrated.returncode == 0, migrated.stderr
     assert (tmp_path / "data" / "ladder.db").exists()
-    created = _ladder(
-        "users",
-        "create",
-        "--username",
-        "ada",
-        "--password",
-        "long enough",
-        "--role",
-        "admin",
-        env=env,
-    )
+    created = _create_user("ada", "long enough", "admin", env)
     assert created.returncode == 0, created.stderr
     assert "ada" in created.stdout
-    again = _ladder(
-        "users",
-        "create",
-        "--username",
-        "ada",
-        "--password",
-        "long enough",
-        "--role",
-        "crowd",
-        env=env,
-    )
+    again = _create_user("ada", "long enough", "crowd", env)
     assert again.returncode == 2 and "taken" in again.stderr
-    weak = _ladder(
-        "users", "create", "--username", "bob", "--password", "short", "--role", "crowd", env=env
-    )
+    weak = _create_user("bob", "short", "crowd", env)
     assert weak.returncode == 2 and "password" in weak.stderr
     assert "ada\tadmin" in _ladder("users", "list", env=env).stdout
     assert _ladder("migrate", env=env).returncode == 0  # idempotent
@@ -87,39 +64,13 @@ def test_migrate_on_the_given_database_url(db_url, tmp_path, backend):
     env = _env(tmp_path / "data", db_url)
     r = _ladder("migrate", env=env)
     assert r.returncode == 0, r.stderr
-    assert (
-        _ladder(
-            "users",
-            "create",
-            "--username",
-            "eve",
-            "--password",
-            "long enough",
-            "--role",
-            "expert",
-            env=env,
-        ).returncode
-        == 0
-    )
+    assert _create_user("eve", "long enough", "expert", env).returncode == 0
 
 
 def test_serve_starts_and_answers(tmp_path):
     env = _env(tmp_path / "data")
     assert _ladder("migrate", env=env).returncode == 0
-    assert (
-        _ladder(
-            "users",
-            "create",
-            "--username",
-            "ada",
-            "--password",
-            "long enough",
-            "--role",
-            "admin",
-            env=env,
-        ).returncode
-        == 0
-    )
+    assert _create_user("ada", "long enough", "admin", env).returncode == 0
     port = free_port()
     server = subprocess.Popen(
         [LADDER, "serve", "--host", "127.0.0.1", "--port", str(port)],
@@ -130,8 +81,9 @@ def test_serve_starts_and_answers(tmp_path):
     )
     try:
         url = f"http://127.0.0.1:{port}"
-        healthy = wait_until_healthy(url, timeout=30, process=server)
-        assert healthy and server.poll() is None, server.stdout.read()
+        if not wait_until_healthy(url, timeout=30, process=server):
+            server.kill()  # read its output once it has stopped: a live server's never ends
+            pytest.fail(f"the server did not answer: {server.communicate()[0]}")
         token = httpx.post(
             f"{url}/api/v1/auth/token", data={"username": "ada", "password": "long enough"}
         ).json()["access_token"]
