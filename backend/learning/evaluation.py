@@ -136,18 +136,29 @@ def score_confidence_interval(
     Resampling the per-configuration outcomes needs no normality (20 outcomes of 0/1/2 have
     none) and stays within [0, 2]; the fixed seed makes the interval reproducible.
     """
-    from scipy.stats import bootstrap  # scipy.stats takes a while to import: only when asked
-
     values = np.asarray(outcomes, dtype=np.float64)
     if values.ndim != 1 or values.size == 0:
         raise ValueError("score_confidence_interval needs a non-empty list of outcomes")
     if not np.all(np.isin(values, tuple(Outcome))):
         raise ValueError("outcomes must be 0, 1 or 2")
+    return mean_confidence_interval(values, confidence, resamples=resamples, seed=seed)
+
+
+def mean_confidence_interval(
+    values: Sequence[float], confidence: float = 0.95, *, resamples: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
+    """A percentile-bootstrap confidence interval of the mean of any values (per-configuration
+    means, differences), by `scipy.stats.bootstrap` with a fixed seed."""
+    from scipy.stats import bootstrap  # scipy.stats takes a while to import: only when asked
+
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 1 or values.size == 0 or not np.all(np.isfinite(values)):
+        raise ValueError("a confidence interval needs a non-empty list of finite values")
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     if not isinstance(resamples, int) or resamples < 1:
         raise ValueError(f"resamples must be a positive integer, got {resamples!r}")
-    if values.size == 1:  # every resample is that one outcome (scipy asks for two or more)
+    if values.size == 1:  # every resample is that one value (scipy asks for two or more)
         return float(values[0]), float(values[0])
     interval = bootstrap(
         (values,),

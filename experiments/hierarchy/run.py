@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
+from backend.learning.evaluation import mean_confidence_interval  # noqa: E402
 from backend.sim.limits import T  # noqa: E402
 from backend.sim.render import render  # noqa: E402
 from backend.sim.scenes import TEST_SET  # noqa: E402
@@ -109,17 +110,12 @@ def run_episode(job: Job) -> dict[str, Any]:
     }
 
 
-def bootstrap_ci(values: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
+def _ci(values: np.ndarray, args: argparse.Namespace) -> tuple[float, float]:
     """95% percentile-bootstrap interval of the mean over configurations."""
-    values = np.asarray(values, dtype=np.float64)
-    idx = rng.integers(0, len(values), size=(BOOTSTRAP_RESAMPLES, len(values)))
-    means = values[idx].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(lo), float(hi)
+    return mean_confidence_interval(values, resamples=BOOTSTRAP_RESAMPLES, seed=args.seed)
 
 
 def summarise(episodes: list[dict[str, Any]], args: argparse.Namespace) -> dict[str, Any]:
-    rng = np.random.default_rng(args.seed)
     by_tier = {
         tier: sorted((e for e in episodes if e["tier"] == tier), key=lambda e: e["index"])
         for tier in HIERARCHY
@@ -144,7 +140,7 @@ def summarise(episodes: list[dict[str, Any]], args: argparse.Namespace) -> dict[
             ],
             "outcomes": outcomes.tolist(),
             "score": float(outcomes.mean()),
-            "score_ci95": bootstrap_ci(outcomes, rng),
+            "score_ci95": _ci(outcomes, args),
             "fraction_of_2": float(outcomes.mean() / 2.0),
             "label_ms": {
                 "median": float(np.median(ms)),
@@ -170,7 +166,7 @@ def summarise(episodes: list[dict[str, Any]], args: argparse.Namespace) -> dict[
             "measured_on": f"states visited by {lower}'s own roll-outs (worker 0)",
             "disagreement": disagreement(a, b),
             "disagreement_corrected": disagreement(a, b, components=HUMAN_COMPONENTS),
-            "score_gain": {"mean": float(gain.mean()), "ci95": bootstrap_ci(gain, rng)},
+            "score_gain": {"mean": float(gain.mean()), "ci95": _ci(gain, args)},
         }
     return {
         "what": "SIMULATION results: the tiers sim_crowd and sim_expert are simulated supervisors",
