@@ -231,9 +231,9 @@ class PaperPolicy(Policy):
 
 
 # The table's centre (the world's origin) in affine_grid's normalised image coordinates (x right,
-# y down, -1 and 1 at the image's outer edges), and how many world metres one unit spans.
-_TABLE_CENTRE_Y = (camera.VIEW_CENTRE[1] - 0.0) / (camera.VIEW_SIZE / 2)
-_TABLE_CENTRE_X = (0.0 - camera.VIEW_CENTRE[0]) / (camera.VIEW_SIZE / 2)
+# y down, -1 and 1 at the image's outer edges; one unit is half the view).
+_TABLE_CENTRE_X = -camera.VIEW_CENTRE[0] / (camera.VIEW_SIZE / 2)
+_TABLE_CENTRE_Y = camera.VIEW_CENTRE[1] / (camera.VIEW_SIZE / 2)
 
 
 def table_frame_view(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -283,9 +283,9 @@ def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     x: (N, 3, s, s) binarised or pooled frame. The goal's centre is its pixels' centroid (the
     image's centre where none is seen), in affine_grid's normalised coordinates (goals are
     0.025-0.035 m in radius; the first ring is at 0.05 m). Angle 0 points from it toward the
-    arm's base, so the lane the arm would reach along now is angle 0 and a
-    turn of the table moves clutter across the angles. Returns (N, 1, angles, radii), the clutter
-    mask (colour_masks) sampled there, and the (N, 2) centre: what blocks a lane is clutter.
+    arm's base, so the lane the arm would reach along now is angle 0 and a turn of the table
+    moves clutter across the angles. Returns (N, 1, angles, radii), the clutter mask
+    (colour_masks) sampled there, and the (N, 2) centre: what blocks a lane is clutter.
     """
     masks = colour_masks(x)
     n, _, h, w = masks.shape
