@@ -45,7 +45,19 @@ def test_the_instructions_open_from_the_keyboard_with_their_pictures(page, serve
 def test_the_countdown_shows_the_reservation_by_the_servers_clock(page, server, data):
     crowd = data.person("crowd")
     data.rollout(data.run(), 3, "crowd", seed=62)
-    # The page renews the lease as it opens: read the countdown after that answer restarts it.
+    # The page renews the lease as it opens and then every 1.5 s here, and each answer restarts
+    # the countdown: let the first renewal through, read after its answer, and fail the later
+    # ones (the page keeps counting down by the last answer, as when the server is unreachable).
+    renewed: list[bool] = []
+
+    def first_renewal_only(route) -> None:
+        if renewed:
+            route.abort()
+        else:
+            renewed.append(True)
+            route.continue_()
+
+    page.route("**/renew", first_renewal_only)
     with page.expect_response(lambda r: r.url.endswith("/renew")):
         open_label_page(page, server, crowd)
     countdown = page.locator("#countdown")
