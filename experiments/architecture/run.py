@@ -137,6 +137,15 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16, "lane_glimpse": True},
         {"hold_weight": 0.3, "shift": 4},
     ),
+    # Weight decay (never searched before), on the default and on the glimpse that overfitted.
+    "keypoint, 16 channels, hold weight 0.3, shift 4, weight decay 1e-3": (
+        {"channels": 16},
+        {"hold_weight": 0.3, "shift": 4, "weight_decay": 1e-3},
+    ),
+    "keypoint, 16 channels, hold weight 0.3, shift 4, lane glimpse of clutter, weight decay 1e-3": (
+        {"channels": 16, "lane_glimpse": True},
+        {"hold_weight": 0.3, "shift": 4, "weight_decay": 1e-3},
+    ),
     # Does the default learn more from more demonstrations (twice the labels: not the BC target's
     # budget, a measure of where the limit is)? Needs `run.py data --demos 40`.
     "keypoint, 16 channels, hold weight 0.3, shift 4, 40 demos": (
