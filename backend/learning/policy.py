@@ -230,10 +230,13 @@ class PaperPolicy(Policy):
         return fast_act(self, frames)
 
 
-# The table's centre (the world's origin) in affine_grid's normalised image coordinates (x right,
-# y down, -1 and 1 at the image's outer edges; one unit is half the view).
-_TABLE_CENTRE_X = -camera.VIEW_CENTRE[0] / (camera.VIEW_SIZE / 2)
-_TABLE_CENTRE_Y = camera.VIEW_CENTRE[1] / (camera.VIEW_SIZE / 2)
+def grid_coordinates(xy: np.ndarray) -> np.ndarray:
+    """World points (..., 2) -> affine_grid's normalised image coordinates (x right, y down,
+    -1 and 1 at the image's outer edges; one unit is half the view)."""
+    return (2 * camera.world_to_pixel(xy) + 1) / limits.IMAGE_SIZE - 1
+
+
+_TABLE_CENTRE_X, _TABLE_CENTRE_Y = (float(v) for v in grid_coordinates(np.zeros(2)))
 
 
 def table_frame_view(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -263,8 +266,7 @@ def table_frame_view(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
 GLIMPSE_ANGLES, GLIMPSE_RADII, GLIMPSE_CHANNELS = 32, 16, 8
 _GLIMPSE_R = torch.linspace(0.05, 0.62, GLIMPSE_RADII) / (camera.VIEW_SIZE / 2)
 _GLIMPSE_THETA = torch.arange(GLIMPSE_ANGLES) * (2 * math.pi / GLIMPSE_ANGLES)
-_BASE_PIXEL = camera.world_to_pixel(np.array(limits.ARM_BASE))
-_BASE = torch.tensor((2 * _BASE_PIXEL + 1) / limits.IMAGE_SIZE - 1, dtype=torch.float32)
+_BASE = torch.tensor(grid_coordinates(np.array(limits.ARM_BASE)), dtype=torch.float32)
 
 
 def colour_masks(x: torch.Tensor) -> torch.Tensor:
@@ -411,6 +413,8 @@ class KeypointPolicy(Policy):
         """Each member's normalised control (N, M, 4) for the average-pooled input."""
         a = self.architecture
         m, n = a.members, x.shape[0]
+        if self.uses_state and state is None:
+            raise ValueError("this keypoint network reads the robot's state: pass state")
         points = x.new_zeros(n, m, 0)
         if a.image_keypoints:
             temperature = self.log_temperature.exp()
@@ -418,8 +422,6 @@ class KeypointPolicy(Policy):
                 temperature = temperature.repeat_interleave(a.keypoints, dim=0)  # (M * K, 1)
             image = x
             if a.table_frame:
-                if state is None:
-                    raise ValueError("this keypoint network reads the robot's state: pass state")
                 image = torch.cat([x, table_frame_view(x, state)], dim=1)
             image = image.contiguous(memory_format=torch.channels_last)
             points = spatial_softmax(self.trunk(image), temperature)  # (N, 2MK): xs, then ys
@@ -429,8 +431,6 @@ class KeypointPolicy(Policy):
             seen = self.glimpse(polar.transpose(2, 3).flatten(1, 2)).view(n, m, -1)
             points = torch.cat([points, seen, goal[:, None, :].expand(n, m, 2)], dim=2)
         if self.uses_state:
-            if state is None:
-                raise ValueError("this keypoint network reads the robot's state: pass state")
             state = state.to(points.dtype)[:, None, :].expand(n, m, state.shape[-1])
             points = torch.cat([points, state], dim=2)
         if m == 1:

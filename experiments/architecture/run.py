@@ -122,13 +122,9 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     # Ninth pass: a polar glimpse around the goal, angle 0 toward the arm's base, read by
     # circular convolutions over the angle (`lane_glimpse`): "which way round is the nearest
     # clear lane" becomes one pattern in every scene instead of a new layout of keypoints.
-    "keypoint, 16 channels, hold weight 0.3, shift 4, lane glimpse": (
-        {"channels": 16, "lane_glimpse": True},
-        {"hold_weight": 0.3, "shift": 4},
-    ),
-    # The glimpse fitted the demonstrations 3x closer (loss 0.015 against 0.05) and scored less:
-    # fewer inputs to overfit. Clutter only (the first run above read clutter, goal, arm and wall),
-    # and without the trunk's keypoints: the goal's centre, the glimpse and the arm's state.
+    # Its first version ("..., lane glimpse" in the results: clutter, goal, arm and wall masks;
+    # not committed) fitted the demonstrations 3x closer (loss 0.015 against 0.05) and scored
+    # less. Today's reads the clutter only, with and without the trunk's keypoints.
     "lane glimpse of clutter, no keypoints, hold weight 0.3, shift 4": (
         {"channels": 16, "lane_glimpse": True, "image_keypoints": False},
         {"hold_weight": 0.3, "shift": 4},

@@ -15,6 +15,7 @@ from backend.learning import fastpath, preprocess
 from backend.learning.policy import (
     DEFAULT_NETWORK,
     FORMAT,
+    GLIMPSE_ANGLES,
     KeypointArchitecture,
     KeypointPolicy,
     Network,
@@ -26,12 +27,18 @@ from backend.learning.policy import (
     architecture_to_dict,
     build_policy,
     device,
+    grid_coordinates,
+    lane_glimpse,
     spatial_softmax,
+    table_frame_view,
 )
+from backend.sim.camera import world_to_pixel
 from backend.sim.limits import JOINT_LIMITS, STEP_BOUNDS
+from backend.sim.render import render_state
 from backend.supervisors.base import Observation
 
 SMALL_KEYPOINT = {"channels": 8, "keypoints": 4, "hidden": 16}
+RETRACTED = np.array([0.0, JOINT_LIMITS[1, 0], JOINT_LIMITS[2, 0], 0.0])  # arm pulled back, gripper narrowest
 
 
 def _frames(n: int, seed: int = 0) -> np.ndarray:
@@ -472,19 +479,14 @@ def test_a_one_member_file_from_before_ensembles_still_loads(tmp_path) -> None:
 
 def test_the_table_frame_view_turns_the_scene_back_to_where_it_stands_at_angle_zero() -> None:
     """A goal on the table seen after the table turned by φ sits, in the view, where it was."""
-    from backend.learning.policy import table_frame_view
-    from backend.sim import camera
-    from backend.sim.render import render_state
-
     goal, phi = np.array([0.12, 0.1]), 1.1
     turned = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]]) @ goal
-    retracted = np.array([0.0, JOINT_LIMITS[1, 0], JOINT_LIMITS[2, 0], 0.0])
-    at_zero = render_state(retracted, goal, 0.03)
-    at_phi = render_state(retracted + np.array([0, 0, 0, phi]), turned, 0.03)
+    at_zero = render_state(RETRACTED, goal, 0.03)
+    at_phi = render_state(RETRACTED + np.array([0, 0, 0, phi]), turned, 0.03)
     x = preprocess.frames_to_tensor(np.stack([at_zero, at_phi]))
-    states = np.stack([retracted, retracted + np.array([0, 0, 0, phi])])
+    states = np.stack([RETRACTED, RETRACTED + np.array([0, 0, 0, phi])])
     view = table_frame_view(x, preprocess.state_features(states))
-    u, v = np.round(camera.world_to_pixel(goal)).astype(int)
+    u, v = np.round(world_to_pixel(goal)).astype(int)
     window = (slice(None), slice(v - 12, v + 13), slice(u - 12, u + 13))
     raw_change = (x[1][window] - x[0][window]).abs().mean()
     view_change = (view[1][window] - x[0][window]).abs().mean()
@@ -511,19 +513,13 @@ def test_the_lane_glimpse_centres_on_the_goal_with_angle_zero_toward_the_arm(
 ) -> None:
     """Angle 0 points from the goal toward the arm's base; angles grow toward the image's left
     of that direction (the world's +x is a quarter turn the other way round)."""
-    from backend.learning.policy import GLIMPSE_ANGLES, lane_glimpse
-    from backend.sim import camera
-    from backend.sim.render import render_state
-
     goal = np.array([0.0, 0.05])
     square = np.array([[-0.02, -0.02], [0.02, -0.02], [0.02, 0.02], [-0.02, 0.02]]) + clutter_at
-    retracted = np.array([0.0, JOINT_LIMITS[1, 0], JOINT_LIMITS[2, 0], 0.0])
-    frame = render_state(retracted, goal, 0.03, square, [4])
+    frame = render_state(RETRACTED, goal, 0.03, square, [4])
     x = F.avg_pool2d(preprocess.frames_to_tensor(frame[None]), 2)
     polar, centre = lane_glimpse(x)
     assert polar.shape == (1, 1, GLIMPSE_ANGLES, 16)
-    expected = (2 * camera.world_to_pixel(goal) + 1) / 250 - 1
-    np.testing.assert_allclose(centre[0].numpy(), expected, atol=0.02)
+    np.testing.assert_allclose(centre[0].numpy(), grid_coordinates(goal), atol=0.02)
     clutter_by_angle = polar[0, 0].sum(dim=1)
     assert int(clutter_by_angle.argmax()) in {(angle_bin + d) % GLIMPSE_ANGLES for d in (-1, 0, 1)}
 
@@ -531,10 +527,8 @@ def test_the_lane_glimpse_centres_on_the_goal_with_angle_zero_toward_the_arm(
 def test_a_lane_glimpse_network_acts_and_round_trips(tmp_path) -> None:
     frames, states = _frames(2, seed=13), _states(2, seed=13)
     for settings in ({}, {"image_keypoints": False}):
-        p = keypoint_policy(lane_glimpse=True, **settings) if settings == {} else None
-        if p is None:
-            torch.manual_seed(0)
-            p = build_policy("keypoint", lane_glimpse=True, **SMALL_KEYPOINT, **settings).eval()
+        torch.manual_seed(0)
+        p = build_policy("keypoint", lane_glimpse=True, **SMALL_KEYPOINT, **settings).eval()
         controls = p.act_batch(frames, states)
         back = Policy.load(p.save(tmp_path / "glimpse.pt", version=1))
         np.testing.assert_array_equal(back.act_batch(frames, states), controls)
