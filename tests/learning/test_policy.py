@@ -38,7 +38,8 @@ from backend.sim.render import render_state
 from backend.supervisors.base import Observation
 
 SMALL_KEYPOINT = {"channels": 8, "keypoints": 4, "hidden": 16}
-RETRACTED = np.array([0.0, JOINT_LIMITS[1, 0], JOINT_LIMITS[2, 0], 0.0])  # arm pulled back, gripper narrowest
+# The arm pulled back, the gripper at its narrowest.
+RETRACTED = np.array([0.0, JOINT_LIMITS[1, 0], JOINT_LIMITS[2, 0], 0.0])
 
 
 def _frames(n: int, seed: int = 0) -> np.ndarray:
