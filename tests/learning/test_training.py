@@ -336,7 +336,10 @@ def test_ladder_portable_forces_the_portable_path_and_training_still_works(
 @pytest.mark.usefixtures("fast_path")
 def test_fast_and_portable_paths_follow_the_same_trajectory() -> None:
     ds = dataset(32)
-    cfg = {"iterations": 4, "batch_size": 16, "progress": False}
+    # SGD, whose steps are proportional to the gradients: Adam divides each by its own size, so a
+    # near-zero gradient that bf16 rounds to the other sign moves that weight a whole step the other
+    # way (fc1 weights 0.005 apart after 4 Adam steps of 0.001, on an AMX machine).
+    cfg = {"iterations": 4, "batch_size": 16, "progress": False, "optimizer": "sgd"}
     fast, ref = paper_policy(), paper_policy()
     assert fastpath.supports(fast)
     lf = train(fast, ds, TrainingConfig(**cfg, path="fast"))
