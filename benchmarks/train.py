@@ -11,13 +11,13 @@ Prints (repetitions interleaved so every path sees the same machine load; median
     TrainingConfig rule (iterations_for(8000) batches; target <= 60 s on 2 cores, portable
     path): projected from its first iterations, or measured with --full-retrain;
   - single-frame act latency (and per frame of a batch of 32) of both networks, 1 and 2 threads.
-With --paper-full it also runs the paper's 400 x 200 run on the portable path (and on the fast
-path where available) and reports the minutes.
+With --paper-full it also runs the paper's 400 x 200 run on the portable path and on the fast
+path where available (`--paper-full fast`: that one only) and reports the minutes.
 
 The 2 cores are shared with other work, so numbers are noisy: the load average is printed, and
 CPU seconds per iteration (process time, less sensitive to other processes) are given too.
 
-    .venv/bin/python benchmarks/train.py [--reps 3] [--full-retrain] [--paper-full]
+    .venv/bin/python benchmarks/train.py [--reps 3] [--full-retrain] [--paper-full [fast]]
 """
 
 from __future__ import annotations
@@ -343,11 +343,14 @@ def act_figures(args: argparse.Namespace) -> None:
 
 
 def paper_full(args: argparse.Namespace) -> None:
-    """The paper's 400 x 200 run, once per path, measured."""
+    """The paper's 400 x 200 run, once per path asked for, measured."""
     torch.manual_seed(0)
     init = PaperPolicy().state_dict()
     big = make_dataset(4 * PAPER_BATCH, seed=2)
-    paths = ["portable"] + (["fast"] if fastpath.unavailable_reason() is None else [])
+    fast = fastpath.unavailable_reason() is None
+    paths = [p for p in args.paper_full if p == "portable" or (p == "fast" and fast)]
+    if "fast" in args.paper_full and not fast:
+        print(f"paper 400x200, fast path: {fastpath.unavailable_reason()}")
     for path in paths:
         cfg = TrainingConfig(
             iterations=PAPER_ITERATIONS, batch_size=PAPER_BATCH, optimizer="sgd", path=path
@@ -388,9 +391,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--paper-full",
-        action="store_true",
-        help="also run the paper's 400 x 200 training on the portable path (and the fast one "
-        "where available): about 15-25 minutes on 2 AVX2 cores",
+        nargs="*",
+        choices=("portable", "fast"),
+        help="also run the paper's 400 x 200 training on these paths (none named: both, the "
+        "fast one where available): the portable one takes 12-25 minutes on 2 cores",
     )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=64, help="simulator frames for acting")
@@ -416,7 +420,8 @@ def main(argv: list[str] | None = None) -> int:
     training_figures(args)
     retrain_figures(args)
     act_figures(args)
-    if args.paper_full:
+    if args.paper_full is not None:
+        args.paper_full = args.paper_full or ["portable", "fast"]
         paper_full(args)
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
     return 0

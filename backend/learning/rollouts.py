@@ -59,7 +59,8 @@ class Rollout:
 
     frames: (T, 250, 250, 3) uint8. states: (T, 4) float64.
     policy_controls: the rolled-out controller's own control at each step (physical units).
-    executed_controls: what the robot executed (the supervisor's control on β-mixed steps).
+    executed_controls: what the robot executed (the supervisor's control on β-mixed steps and
+      from a takeover on).
     supervisor_controls: the supervisor's control at every step when one rode along, else None.
     snapshots: World.snapshot() at each step when kept (keep_worlds=True), else None.
     outcome: 0/1/2 at the end of the episode.
@@ -76,6 +77,7 @@ class Rollout:
     snapshots: list[Any] | None = None
     beta: float = 0.0
     mixed_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    takeover_step: int | None = None  # the step from which the supervisor drove, if it took over
 
     def __len__(self) -> int:
         return int(self.frames.shape[0])
@@ -110,6 +112,7 @@ def rollout(
     steps: int = T,
     env: gymnasium.Env | None = None,
     action_noise: float = 0.0,
+    takeover: float | None = None,
 ) -> Rollout:
     """Run `controller` for `steps` steps from `config` in the gym env (a new one unless given).
 
@@ -124,6 +127,13 @@ def rollout(
     controls) by Gaussian noise of that standard deviation in the env's [-1, 1] action units, on
     every joint but the gripper: demonstrations so perturbed (DART, Laskey et al. 2017) show the
     supervisor recovering from the small errors a learner will make, at the same labels' cost.
+
+    `takeover` (with a supervisor): at the first step where the supervisor's label differs from
+    the controller's control by more than this on some joint (in the env's [-1, 1] action units),
+    the supervisor takes the controls and drives to the episode's end, as an expert intervenes in
+    HG-DAgger (Kelly et al. 2019). The labels then hold the states where the learner went wrong
+    and the supervisor's recovery from them, not a long tail of corrections from states that the
+    learner's own mistakes led to; `takeover_step` and `mixed_steps` record where it began.
     """
     if not 0.0 <= action_noise <= 2.0:
         raise ValueError(f"action_noise must be in [0, 2], got {action_noise}")
@@ -133,6 +143,8 @@ def rollout(
         raise ValueError("beta > 0 mixes in a supervisor's controls: pass supervisor=")
     if not 1 <= steps <= T:
         raise ValueError(f"steps must be in [1, {T}], got {steps}")
+    if takeover is not None and (supervisor is None or not 0.0 <= takeover <= 2.0):
+        raise ValueError(f"takeover needs supervisor= and a threshold in [0, 2], got {takeover}")
     own_env = env is None
     env = make_env() if own_env else env
     try:
@@ -150,6 +162,7 @@ def rollout(
         executed = np.empty((steps, 4), dtype=np.float64)
         labels = np.empty((steps, 4), dtype=np.float64) if supervisor is not None else None
         snapshots: list[Any] | None = [] if keep_worlds else None
+        takeover_step = None
 
         for t in range(steps):
             frame = obs["image"]
@@ -166,6 +179,11 @@ def rollout(
             elif supervisor is not None:
                 control = supervisor.control(Observation(state.copy(), frame, world=world))
                 labels[t] = as_label(supervisor, checked_control(control, "supervisor"), own[t])
+            if takeover is not None and takeover_step is None:
+                gap = np.abs(normalise_control(labels[t]) - normalise_control(own[t]))
+                if gap.max() > takeover:
+                    takeover_step = t
+                    mixed[t:] = True
             # The env's action is the control scaled to [-1, 1] in float32; record what the
             # world was given.
             action = normalise_control(labels[t] if mixed[t] else own[t])
@@ -190,6 +208,7 @@ def rollout(
         snapshots=snapshots,
         beta=beta,
         mixed_steps=mixed,
+        takeover_step=takeover_step,
     )
 
 

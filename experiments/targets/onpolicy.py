@@ -18,7 +18,11 @@ Variants (VARIANTS): "shift 0" (today's network trained without random shifts, a
 became the default; files onpolicy-SEED.json), "default", "table frame" (the network also reads
 the frame turned back by the table's angle), "default, still frames once" (of each run of
 on-policy frames where the robot stands still, only the first is kept: a policy that stalls
-otherwise adds the same state with the same label dozens of times). Results per seed and
+otherwise adds the same state with the same label dozens of times), "default, expert takes
+over at E" (the expert drives from the first step where its label and the policy's control
+differ by more than E on a joint, as in HG-DAgger: the labels are where the policy went wrong and
+the expert's recovery), "default, retrained on the demonstrations alone" (the control: no
+roll-outs added). Results per seed and
 variant go to PREFIX-SEED.json as each finishes, so a run resumes per seed; onpolicy.md is the
 table.
 """
@@ -53,19 +57,23 @@ SCENE_SEED = 7000  # the on-policy roll-outs' scenes (training shapes), apart fr
 
 
 def _labelled_rollout(
-    job: tuple[bytes, int, int],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    job: tuple[bytes, int, int, float | None],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int | None]:
     import pickle
 
     torch.set_num_threads(1)
-    payload, i, seed = job
+    payload, i, seed, takeover = job
     policy = pickle.loads(payload)
     config = demo_configs(i + 1, seed)[i]
     r = rollout(
-        PolicyController(policy), config, seed=seed + i, supervisor=make_supervisor("sim_expert")
+        PolicyController(policy),
+        config,
+        seed=seed + i,
+        supervisor=make_supervisor("sim_expert"),
+        takeover=takeover,
     )
     packed = preprocess.pack_frames(preprocess.binarise(r.frames))
-    return packed, r.states, r.supervisor_controls, r.outcome
+    return packed, r.states, r.supervisor_controls, r.outcome, r.takeover_step
 
 
 # Each variant: its build_policy settings, its TrainingConfig settings, its files' prefix.
@@ -74,8 +82,17 @@ VARIANTS: dict[str, tuple[dict, dict, str]] = {
     "default": ({}, {}, "onpolicy-default"),
     "table frame": ({"table_frame": True}, {}, "onpolicy-table-frame"),
     "default, still frames once": ({}, {}, "onpolicy-default-still-once"),
+    "default, expert takes over at 0.5": ({}, {}, "onpolicy-takeover-0.5"),
+    "default, expert takes over at 1.0": ({}, {}, "onpolicy-takeover-1.0"),
+    "default, retrained on the demonstrations alone": ({}, {}, "onpolicy-no-rollouts"),
 }
+# The control: retrained as the others are, but with no roll-outs added (what retraining alone
+# does to the score).
+NO_ROLLOUTS = {"default, retrained on the demonstrations alone"}
 STILL_ONCE = {"default, still frames once"}
+# The roll-out's takeover threshold (rollouts.rollout): the expert drives from the first step
+# where its label and the policy's control differ by more than this on a joint.
+TAKEOVER = {"default, expert takes over at 0.5": 0.5, "default, expert takes over at 1.0": 1.0}
 # A frame is "still" when no joint moved by more than this since the last kept frame.
 STILL_TOLERANCE = np.array([1e-3, 1e-4, 1e-4, 1e-3])  # rad, m, m, rad
 BC_POLICIES = DEMOS.parent / "policies"  # the BC policy of a seed, shared by same-network variants
@@ -113,7 +130,9 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
     print(f"seed {seed}: BC {np.mean(scores['bc']):.2f}", flush=True)
 
     payload = pickle.dumps(policy)
-    work = [(payload, i, SCENE_SEED + 100 * seed) for i in range(rollouts)]
+    takeover = TAKEOVER.get(variant)
+    rollouts = 0 if variant in NO_ROLLOUTS else rollouts
+    work = [(payload, i, SCENE_SEED + 100 * seed, takeover) for i in range(rollouts)]
     with multiprocessing.get_context("spawn").Pool(jobs) as pool:
         done = pool.map(_labelled_rollout, work)
     aggregate = LabelledDataset(capacity=len(demos) + sum(len(d[0]) for d in done))
@@ -121,7 +140,7 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
         demos.packed, demos.controls, states=demos.states, tier="sim_expert",
         rollout_id=demos.rollout_ids,
     )  # fmt: skip
-    for i, (packed, states, labels, _) in enumerate(done):
+    for i, (packed, states, labels, *_) in enumerate(done):
         keep = moving_frames(states) if variant in STILL_ONCE else slice(None)
         aggregate.add_packed(
             packed[keep],
@@ -146,6 +165,7 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
         "variant": variant,
         "rollouts": rollouts,
         "onpolicy_outcomes": [d[3] for d in done],
+        "takeover_steps": [d[4] for d in done],
         "outcomes": scores,
         "seconds": time.perf_counter() - t0,
     }

@@ -64,6 +64,50 @@ def test_under_beta_mixing_the_gripper_executed_is_the_policys():
     np.testing.assert_allclose(done.executed_controls[:, 2], -STEP_BOUNDS[2])
 
 
+class DelayedPolicy:
+    """Agrees with a supervisor (the policy's own controls are its) for `agree` steps, then
+    turns the turntable the wrong way at full speed."""
+
+    def __init__(self, supervisor, agree: int) -> None:
+        self.supervisor, self.agree, self.t = supervisor, agree, 0
+
+    def control(self, obs: Observation) -> np.ndarray:
+        self.t += 1
+        if self.t <= self.agree:
+            return self.supervisor.control(obs)
+        return np.array([0.0, 0.0, 0.0, -STEP_BOUNDS[3]])
+
+
+def test_the_supervisor_takes_over_where_the_policy_first_goes_wrong():
+    analytical = AnalyticalSupervisor()
+    done = rollout(
+        DelayedPolicy(AnalyticalSupervisor(), agree=3),
+        TEST_SET[0],
+        seed=1,
+        supervisor=analytical,
+        steps=STEPS,
+        takeover=0.5,
+    )
+    assert done.takeover_step == 3
+    assert done.mixed_steps.tolist() == [False] * 3 + [True] * (STEPS - 3)
+    # from the takeover on the supervisor drives: what ran is its label, not the policy's turn
+    np.testing.assert_allclose(
+        done.executed_controls[3:], done.supervisor_controls[3:], atol=1e-6 * STEP_BOUNDS.max()
+    )
+    assert np.all(done.policy_controls[3:, 3] == -STEP_BOUNDS[3])
+    untouched = rollout(
+        DelayedPolicy(AnalyticalSupervisor(), agree=STEPS),
+        TEST_SET[0],
+        seed=1,
+        supervisor=analytical,
+        steps=STEPS,
+        takeover=0.5,
+    )
+    assert untouched.takeover_step is None and not untouched.mixed_steps.any()
+    with pytest.raises(ValueError, match="takeover needs supervisor"):
+        rollout(ClosingPolicy(), TEST_SET[0], seed=1, steps=STEPS, takeover=0.5)
+
+
 def test_the_analytical_tier_keeps_its_own_gripper_control():
     done = rollout(
         ClosingPolicy(), TEST_SET[0], seed=1, supervisor=AnalyticalSupervisor(), steps=STEPS
