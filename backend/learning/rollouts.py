@@ -6,10 +6,10 @@ and optionally a snapshot of the physics world, so that a programmatic tier can 
 frames later, long after the roll-out ran (`label_rollout`). That is how the worker labels: it rolls
 out the policy in one job and labels or hands out the frames in others.
 
-Roll-outs run in the gym env `Ladder/GraspInClutter-v0` exactly as `ladder sim evaluate` runs a
-supervisor (backend.supervisors.evaluate.run_episode): reset with the configuration and the seed,
-the controller shown Observation(state, frame, world) at each step, its control sent as the env's
-float32 action. So a supervisor scores the same here as there, episode for episode.
+Roll-outs run in the gym env `Ladder/GraspInClutter-v0` through the episode loop that `ladder sim
+evaluate` runs a supervisor with (backend.supervisors.evaluate.drive): reset with the configuration
+and the seed, the controller shown Observation(state, frame, world) at each step, its control sent
+as the env's float32 action. So a supervisor scores the same here as there, episode for episode.
 
 A label for a policy's frame is what the tier corrects and the policy's own control elsewhere
 (backend.supervisors.base.as_label): the simulated people correct rotation, extension and the
@@ -37,7 +37,7 @@ from backend.sim.limits import (
 )
 from backend.sim.world import World
 from backend.supervisors.base import Observation, as_label
-from backend.supervisors.evaluate import make_env
+from backend.supervisors.evaluate import drive, env_action, make_env, reset_for_episode
 
 # Perturbed by `action_noise`: rotation, extension and the turntable; a dropped grasp is not a
 # small error a learner makes.
@@ -94,13 +94,6 @@ def checked_control(control: np.ndarray, who: str) -> np.ndarray:
     return clip_control(array)
 
 
-def reset_for_episode(controller: Controller, seed: int) -> None:
-    """Start a controller's episode from `seed` if it keeps per-episode state (noise, plans)."""
-    reset = getattr(controller, "reset", None)
-    if callable(reset):
-        reset(seed=int(seed))
-
-
 def rollout(
     controller: Controller,
     config: SceneConfig,
@@ -145,53 +138,48 @@ def rollout(
         raise ValueError(f"steps must be in [1, {T}], got {steps}")
     if takeover is not None and (supervisor is None or not 0.0 <= takeover <= 2.0):
         raise ValueError(f"takeover needs supervisor= and a threshold in [0, 2], got {takeover}")
+    rng = np.random.default_rng(seed)
+    mixed = rng.random(steps) < beta if beta > 0.0 else np.zeros(steps, dtype=bool)
+    noise = rng.normal(0.0, action_noise, (steps, 4)) * NOISY_JOINTS if action_noise else None
+    frames = np.empty((steps, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+    states = np.empty((steps, 4), dtype=np.float64)
+    own = np.empty((steps, 4), dtype=np.float64)
+    executed = np.empty((steps, 4), dtype=np.float64)
+    labels = np.empty((steps, 4), dtype=np.float64) if supervisor is not None else None
+    snapshots: list[Any] | None = [] if keep_worlds else None
+    takeover_step = None
+
+    def act(t: int, obs: Observation) -> np.ndarray:
+        nonlocal takeover_step
+        frame, state, world = obs.frame, obs.state, obs.world
+        frames[t] = frame
+        states[t] = state
+        if snapshots is not None:
+            snapshots.append(world.snapshot())
+        own[t] = checked_control(
+            controller.control(Observation(state.copy(), frame, world=world)), "controller"
+        )
+        if supervisor is controller:  # asking twice would advance a noisy supervisor twice
+            labels[t] = own[t]
+        elif supervisor is not None:
+            control = supervisor.control(Observation(state.copy(), frame, world=world))
+            labels[t] = as_label(supervisor, checked_control(control, "supervisor"), own[t])
+        if takeover is not None and takeover_step is None:
+            gap = np.abs(normalise_control(labels[t]) - normalise_control(own[t]))
+            if gap.max() > takeover:
+                takeover_step = t
+                mixed[t:] = True
+        # Record what the world was given: the env's float32 action, in physical units.
+        action = env_action(labels[t] if mixed[t] else own[t], None if noise is None else noise[t])
+        executed[t] = denormalise_action(action.astype(np.float64))
+        return action
+
+    riding = supervisor is not None and supervisor is not controller
+    resets = [controller, supervisor] if riding else [controller]
     own_env = env is None
     env = make_env() if own_env else env
     try:
-        obs, info = env.reset(seed=int(seed), options={"config": config})
-        world = env.unwrapped.world
-        reset_for_episode(controller, seed)
-        if supervisor is not None and supervisor is not controller:
-            reset_for_episode(supervisor, seed)
-        rng = np.random.default_rng(seed)
-        mixed = rng.random(steps) < beta if beta > 0.0 else np.zeros(steps, dtype=bool)
-        noise = rng.normal(0.0, action_noise, (steps, 4)) * NOISY_JOINTS if action_noise else None
-        frames = np.empty((steps, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
-        states = np.empty((steps, 4), dtype=np.float64)
-        own = np.empty((steps, 4), dtype=np.float64)
-        executed = np.empty((steps, 4), dtype=np.float64)
-        labels = np.empty((steps, 4), dtype=np.float64) if supervisor is not None else None
-        snapshots: list[Any] | None = [] if keep_worlds else None
-        takeover_step = None
-
-        for t in range(steps):
-            frame = obs["image"]
-            state = world.state  # float64, a fresh copy (the observation's is float32)
-            frames[t] = frame
-            states[t] = state
-            if snapshots is not None:
-                snapshots.append(world.snapshot())
-            own[t] = checked_control(
-                controller.control(Observation(state.copy(), frame, world=world)), "controller"
-            )
-            if supervisor is controller:  # asking twice would advance a noisy supervisor twice
-                labels[t] = own[t]
-            elif supervisor is not None:
-                control = supervisor.control(Observation(state.copy(), frame, world=world))
-                labels[t] = as_label(supervisor, checked_control(control, "supervisor"), own[t])
-            if takeover is not None and takeover_step is None:
-                gap = np.abs(normalise_control(labels[t]) - normalise_control(own[t]))
-                if gap.max() > takeover:
-                    takeover_step = t
-                    mixed[t:] = True
-            # The env's action is the control scaled to [-1, 1] in float32; record what the
-            # world was given.
-            action = normalise_control(labels[t] if mixed[t] else own[t])
-            action = np.clip(action if noise is None else action + noise[t], -1, 1)
-            action = action.astype(np.float32)
-            executed[t] = denormalise_action(action.astype(np.float64))
-            obs, _, _, _, info = env.step(action)
-        outcome = int(info["outcome"])
+        outcome = drive(env, config, act, seed=int(seed), resets=resets, steps=steps)
     finally:
         if own_env:
             env.close()
