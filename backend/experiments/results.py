@@ -5,7 +5,8 @@ Intervals (95%):
   (backend.learning.evaluation.score_confidence_interval) over the test-set episodes of all
   the condition's seeds, as the other experiment tables report theirs;
 - the cost to reach expert-only's score: a percentile bootstrap over seeds (the condition's and
-  expert-only's resampled together), since that cost is a property of a whole curve.
+  expert-only's, each resampled by scipy.stats.bootstrap), since that cost is a property of a
+  whole curve.
 
 Every number is a simulation result with simulated supervisors (analytical, sim_crowd,
 sim_expert), on the test set (held-out shapes), which is used for reporting only.
@@ -14,6 +15,7 @@ sim_expert), on the test set (held-out shapes), which is used for reporting only
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -93,6 +95,44 @@ def _mean_curve(per_seed: list[list[tuple[float, float]]], pick: np.ndarray):
     return costs, scores
 
 
+def resampled_ratios(entry: dict[str, Any], expert: dict[str, Any], *, seed: int = 0) -> np.ndarray:
+    """Cost-to-reach ratios (`entry`'s cost at expert-only's final score over expert-only's cost)
+    of RESAMPLES bootstrap resamples of both conditions' seeds; inf where not reached."""
+    from scipy.stats import bootstrap  # scipy.stats takes a while to import: only when asked
+
+    curves = (entry["_per_seed"], expert["_per_seed"])
+
+    def ratio(mine: np.ndarray, theirs: np.ndarray) -> float:
+        e_costs, e_scores = _mean_curve(curves[1], theirs.astype(int))
+        c, s = _mean_curve(curves[0], mine.astype(int))
+        return first_cost_reaching(c, s, float(e_scores[-1])) / float(e_costs[-1])
+
+    # scipy resamples samples of two or more: a condition with one seed keeps it every time.
+    drawn = [k for k, c in enumerate(curves) if len(c) > 1]
+    if not drawn:
+        return np.full(RESAMPLES, ratio(np.zeros(1), np.zeros(1)))
+
+    def statistic(*picks: np.ndarray) -> float:
+        chosen = [np.zeros(1)] * 2
+        for k, pick in zip(drawn, picks, strict=True):
+            chosen[k] = pick
+        return ratio(*chosen)
+
+    with warnings.catch_warnings():
+        # scipy's own interval interpolates, and inf - inf is nan: it warns, and is not used.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = bootstrap(
+            tuple(np.arange(len(curves[k])) for k in drawn),
+            statistic,
+            n_resamples=RESAMPLES,
+            vectorized=False,
+            paired=False,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+    return np.asarray(result.bootstrap_distribution, dtype=np.float64)
+
+
 def cost_to_reach(
     entry: dict[str, Any], expert: dict[str, Any], *, seed: int = 0
 ) -> dict[str, Any]:
@@ -101,17 +141,9 @@ def cost_to_reach(
     target = expert["score_mean"]
     costs, scores = _mean_curve(entry["_per_seed"], np.arange(len(entry["_per_seed"])))
     cost = first_cost_reaching(costs, scores, target)
-    rng = np.random.default_rng(seed)
-    n, m = len(entry["_per_seed"]), len(expert["_per_seed"])
-    replicates = []
-    for _ in range(RESAMPLES):
-        mine = rng.integers(0, n, n)
-        theirs = rng.integers(0, m, m)
-        e_costs, e_scores = _mean_curve(expert["_per_seed"], theirs)
-        c, s = _mean_curve(entry["_per_seed"], mine)
-        replicates.append(first_cost_reaching(c, s, float(e_scores[-1])) / float(e_costs[-1]))
+    replicates = resampled_ratios(entry, expert, seed=seed)
     # No interpolation: a quantile among "not reached" (inf) replicates is inf, not nan.
-    lo, hi = np.quantile(np.asarray(replicates), [0.025, 0.975], method="inverted_cdf")
+    lo, hi = np.quantile(replicates, [0.025, 0.975], method="inverted_cdf")
     reference = expert["cost_mean"]
 
     def finite(x: float) -> float | None:  # JSON has no infinity: null means "not reached"
