@@ -1,7 +1,9 @@
 """The supervisor hierarchy on the test set (SIMULATION results): the three programmatic tiers.
 
 For each tier and each of the 20 test configurations, the tier drives one 100-step episode (its
-own roll-out) and the script records:
+own roll-out) in the gym env, through the episode loop `ladder sim evaluate` and the roll-outs use
+(backend.supervisors.evaluate.drive, so a tier scores here what it scores there), and the script
+records:
 - the outcome 0/1/2 (backend.sim.outcome, the project's score: 2 needs the goal between the
   fingers with no clutter caught there);
 - the wall-clock compute time of every label;
@@ -42,15 +44,14 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 from backend.learning.evaluation import mean_confidence_interval  # noqa: E402
 from backend.sim.limits import T  # noqa: E402
-from backend.sim.render import render  # noqa: E402
 from backend.sim.scenes import TEST_SET  # noqa: E402
-from backend.sim.world import World  # noqa: E402
 from backend.supervisors.agreement import (  # noqa: E402
     EPSILON_TILDE,
     HUMAN_COMPONENTS,
     disagreement,
 )
 from backend.supervisors.base import Observation, Supervisor, as_label  # noqa: E402
+from backend.supervisors.evaluate import drive, env_action, make_env  # noqa: E402
 from backend.supervisors.registry import make_supervisor  # noqa: E402
 from backend.supervisors.tiers import COST_PER_DEMO, SIMULATED_TIERS  # noqa: E402
 
@@ -78,30 +79,35 @@ class Job:
 def run_episode(job: Job) -> dict[str, Any]:
     """One tier's roll-out from one test configuration, with the next tier riding along."""
     config = TEST_SET[job.index]
-    world = World(config)
     driver = build(job.tier, job.seed)
     rider = build(job.rider, job.seed) if job.rider else None
     controls, rider_controls, ms, cpu_ms = [], [], [], []
-    for _ in range(job.steps):
-        state = world.state
-        frame = render(world)
+
+    def act(t: int, obs: Observation) -> np.ndarray:
         start, cpu_start = time.perf_counter(), time.process_time()
-        control = np.asarray(driver.control(Observation(state, frame, world)), dtype=np.float64)
+        control = np.asarray(driver.control(obs), dtype=np.float64)
         ms.append((time.perf_counter() - start) * 1e3)
         cpu_ms.append((time.process_time() - cpu_start) * 1e3)
         if rider is not None:
             # As in DAgger (backend.learning.rollouts): the rider's label keeps the roll-out's
             # own control on what the rider does not correct (a simulated person's gripper).
-            label = rider.control(Observation(state.copy(), frame, world))
+            label = rider.control(Observation(obs.state.copy(), obs.frame, obs.world))
             rider_controls.append(as_label(rider, label, control))
         controls.append(control)
-        world.step(control)
+        return env_action(control)
+
+    # The supervisors were built with the episode's seed: the loop resets none of them.
+    env = make_env()
+    try:
+        outcome = drive(env, config, act, seed=job.seed, steps=job.steps)
+    finally:
+        env.close()
     return {
         "tier": job.tier,
         "index": job.index,
         "worker": job.worker,
         "config": config.name,
-        "outcome": int(world.outcome()),
+        "outcome": outcome,
         "controls": np.asarray(controls).tolist(),
         "rider": job.rider,
         "rider_controls": np.asarray(rider_controls).tolist() if rider is not None else None,
