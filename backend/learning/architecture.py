@@ -91,6 +91,13 @@ class KeypointArchitecture:
     # The conv trunk's keypoints; without them (with lane_glimpse) the network reads the glimpse,
     # the goal's centre and the arm's state alone.
     image_keypoints: bool = True
+    # The table's turn chosen among candidate turns (policy.TURN_CANDIDATES, every 10 degrees):
+    # one small scorer, shared by all candidates, reads the clutter along the lane the arm would
+    # reach down after each turn (the frame turned about the table's centre), and the turntable
+    # control is the candidates' clipped turns weighted by the softmax of their scores; the head
+    # reads that turn too (needs use_state and one member). The by-eye choice of a lane is this
+    # shape of computation, so each frame teaches the scorer about 36 lanes, not one.
+    turn_candidates: bool = False
 
     network: ClassVar[Network] = Network.KEYPOINT
 
@@ -100,6 +107,8 @@ class KeypointArchitecture:
             raise ValueError(
                 "architecture image_keypoints false needs lane_glimpse (else no image)"
             )
+        if self.turn_candidates and (not self.use_state or self.members != 1):
+            raise ValueError("architecture turn_candidates needs use_state and members 1")
         if self.table_frame and not self.use_state:
             raise ValueError("architecture table_frame needs use_state (the table's angle)")
         if self.pool > 8:

@@ -279,6 +279,18 @@ def colour_masks(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([r * (1 - g) * (1 - b), r * g * (1 - b), (1 - r) * g, r * g * b], dim=1)
 
 
+def goal_centre(masks: torch.Tensor) -> torch.Tensor:
+    """(N, 2) centroid of the goal's pixels of colour_masks(x), in affine_grid's coordinates
+    (the image's centre where none is seen)."""
+    _, _, h, w = masks.shape
+    # Pooled blends of red and green neighbours read as a little goal: count only goal blocks.
+    goal = (masks[:, 1] - 0.5).clamp_min(0)
+    mass = goal.sum(dim=(1, 2)).clamp_min(1e-6)
+    xs = (2 * torch.arange(w, dtype=masks.dtype) + 1) / w - 1
+    ys = (2 * torch.arange(h, dtype=masks.dtype) + 1) / h - 1
+    return torch.stack([(goal.sum(1) @ xs) / mass, (goal.sum(2) @ ys) / mass], dim=1)
+
+
 def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The scene around the goal in polar coordinates, and the goal's centre.
 
@@ -290,13 +302,7 @@ def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     (colour_masks) sampled there, and the (N, 2) centre: what blocks a lane is clutter.
     """
     masks = colour_masks(x)
-    n, _, h, w = masks.shape
-    # Pooled blends of red and green neighbours read as a little goal: count only goal blocks.
-    goal = (masks[:, 1] - 0.5).clamp_min(0)
-    mass = goal.sum(dim=(1, 2)).clamp_min(1e-6)
-    xs = (2 * torch.arange(w, dtype=x.dtype) + 1) / w - 1
-    ys = (2 * torch.arange(h, dtype=x.dtype) + 1) / h - 1
-    centre = torch.stack([(goal.sum(1) @ xs) / mass, (goal.sum(2) @ ys) / mass], dim=1)
+    centre = goal_centre(masks)
     toward = _BASE.to(x.dtype) - centre
     e = toward / toward.norm(dim=1, keepdim=True).clamp_min(1e-6)
     side = torch.stack([-e[:, 1], e[:, 0]], dim=1)
@@ -309,6 +315,69 @@ def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         masks[:, :1], grid, mode="bilinear", padding_mode="zeros", align_corners=False
     )
     return polar, centre
+
+
+# Candidate turns of the table (relative to its angle now), every 10 degrees all round, and the
+# lane each is judged by: LANE_ALONG x LANE_ACROSS samples of the clutter from the retracted palm
+# to past the goal, the palm's half-width and a margin to each side.
+TURN_CANDIDATES = torch.deg2rad(torch.arange(-180.0, 180.0, 10.0))
+LANE_ALONG, LANE_ACROSS = 24, 7
+_LANE_HALF_WIDTH = camera.PALM_WIDTH / 2 + 0.01
+_LANE_START = float(limits.INITIAL_STATE[1]) - camera.PALM_DEPTH
+_LANE_PAST_GOAL = 0.04  # metres beyond the goal's centre (about where the finger tips end up)
+# World metres <-> affine_grid coordinates (an affine map: the camera looks straight down).
+_GRID_ORIGIN = torch.tensor(grid_coordinates(np.zeros(2)), dtype=torch.float32)
+_GRID_SCALE = torch.tensor(
+    grid_coordinates(np.eye(2)) - grid_coordinates(np.zeros(2)), dtype=torch.float32
+).T  # columns: the images of the world's unit x and y
+
+
+def candidate_lanes(x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The clutter along the lane to the goal after each candidate turn, and which turns exist.
+
+    x: (N, 3, s, s) binarised or pooled frame; state: (N, 5) preprocess.state_features. The goal
+    is where its pixels' centroid is (goal_centre); a turn θ of the table carries it, and the
+    clutter, by θ about the table's centre (the world's origin). Returns, per turn, (N, K,
+    LANE_ALONG * LANE_ACROSS + 1): the clutter samples (colour_masks' clutter mask, sampled
+    bilinearly at the points of the straight lane from the arm's base to the turned goal, in the
+    turned scene), last the reach (m, base to the turned goal); and the (N, K) mask of the turns
+    within the turntable's limits from its angle now.
+    """
+    masks = colour_masks(x)
+    dtype = x.dtype
+    origin, scale = _GRID_ORIGIN.to(dtype), _GRID_SCALE.to(dtype)
+    goal = torch.linalg.solve(scale, (goal_centre(masks) - origin).T).T  # (N, 2) world, m
+    turns = TURN_CANDIDATES.to(dtype)
+    cos, sin = turns.cos(), turns.sin()
+    rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
+    turned = torch.einsum("kij,nj->nki", rotation, goal)  # (N, K, 2)
+    base = torch.tensor(limits.ARM_BASE, dtype=dtype)
+    reach = (turned - base).norm(dim=-1).clamp_min(1e-6)  # (N, K)
+    ahead = (turned - base) / reach[..., None]
+    side = torch.stack([-ahead[..., 1], ahead[..., 0]], dim=-1)
+    t = torch.linspace(0.0, 1.0, LANE_ALONG, dtype=dtype)
+    s = _LANE_START + t[None, None, :] * (reach[..., None] + _LANE_PAST_GOAL - _LANE_START)
+    u = torch.linspace(-_LANE_HALF_WIDTH, _LANE_HALF_WIDTH, LANE_ACROSS, dtype=dtype)
+    points = (
+        base
+        + s[..., :, None, None] * ahead[:, :, None, None, :]
+        + u[None, None, None, :, None] * side[:, :, None, None, :]
+    )  # (N, K, along, across, 2): in the turned scene
+    # What is at p after the turn was at R(-θ) p before it.
+    source = torch.einsum("kji,nkabj->nkabi", rotation, points)
+    grid = source @ scale.T + origin
+    n, k = goal.shape[0], len(turns)
+    # Pooled blends of other colours (the wall's edge: grey) read as a little clutter: count
+    # mostly-clutter blocks only; then blurred by a pixel each way, so that an object between two
+    # samples still shows.
+    clutter = (2 * masks[:, :1] - 1).clamp_min(0)
+    clutter = F.avg_pool2d(clutter, 3, stride=1, padding=1, count_include_pad=False)
+    lanes = F.grid_sample(
+        clutter, grid.view(n, k, -1, 2), mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+    table = torch.atan2(state[:, 3], state[:, 4]).to(dtype)
+    possible = (table[:, None] + turns[None, :]).abs() <= math.pi + 1e-6
+    return torch.cat([lanes[:, 0], reach[..., None]], dim=-1), possible
 
 
 def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
@@ -372,6 +441,13 @@ class KeypointPolicy(Policy):
                 nn.ReLU(),
             )
             inputs += g * GLIMPSE_ANGLES + 2  # and where the goal is
+        if a.turn_candidates:
+            # per candidate: its lane, its reach, how far it turns, the arm's state
+            lane = LANE_ALONG * LANE_ACROSS + 2 + preprocess.STATE_FEATURES
+            self.turn_scorer = nn.Sequential(
+                nn.Linear(lane, 32), nn.ReLU(), nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 1)
+            )
+            inputs += 2  # the chosen turn, and how much the choice turns on average
         if m == 1:
             self.head = nn.Sequential(
                 nn.Linear(inputs, a.hidden),
@@ -430,12 +506,39 @@ class KeypointPolicy(Policy):
             polar, goal = lane_glimpse(x)
             seen = self.glimpse(polar.transpose(2, 3).flatten(1, 2)).view(n, m, -1)
             points = torch.cat([points, seen, goal[:, None, :].expand(n, m, 2)], dim=2)
+        turn = None
+        if a.turn_candidates:
+            turn, spread = self.chosen_turn(x, state)
+            points = torch.cat([points, turn[:, None, None], spread[:, None, None]], dim=2)
         if self.uses_state:
             state = state.to(points.dtype)[:, None, :].expand(n, m, state.shape[-1])
             points = torch.cat([points, state], dim=2)
         if m == 1:
-            return torch.tanh(self.head(points))
+            out = torch.tanh(self.head(points))
+            return out if turn is None else torch.cat([out[..., :3], turn[:, None, None]], dim=2)
         return torch.tanh(self.head(points.reshape(n, -1, 1)).view(n, m, N_CONTROLS))
+
+    def chosen_turn(
+        self, x: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,) normalised turntable control: the candidate turns' controls (each clipped to a
+        step) weighted by the softmax of their lanes' scores; and (N,) that weighting's mean
+        |control| (near 1 while a far turn is chosen)."""
+        lanes, possible = candidate_lanes(x, state)
+        turns = TURN_CANDIDATES.to(x.dtype)
+        n, k = possible.shape
+        features = torch.cat(
+            [
+                lanes,
+                (turns.abs() / math.pi).expand(n, k)[..., None],
+                state.to(x.dtype)[:, None, :].expand(n, k, state.shape[-1]),
+            ],
+            dim=-1,
+        )
+        score = self.turn_scorer(features).squeeze(-1).masked_fill(~possible, float("-inf"))
+        weights = F.softmax(score, dim=-1)
+        control = (turns / float(STEP_BOUNDS[3])).clamp(-1.0, 1.0)
+        return weights @ control, weights @ control.abs()
 
     def pooled_input(self, counts: np.ndarray | torch.Tensor) -> torch.Tensor:
         """preprocess.pool_binary counts (N, 3, s, s) uint8 -> forward_pooled's float input

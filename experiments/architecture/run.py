@@ -133,6 +133,12 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16, "lane_glimpse": True},
         {"hold_weight": 0.3, "shift": 4},
     ),
+    # Tenth pass: the table's turn chosen among 36 candidate turns by one scorer shared by all
+    # of them, reading the clutter along each turn's lane (architecture turn_candidates).
+    "keypoint, 16 channels, hold weight 0.3, shift 4, turn candidates": (
+        {"channels": 16, "turn_candidates": True},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
     # Weight decay (never searched before), on the default and on the glimpse that overfitted.
     "keypoint, 16 channels, hold weight 0.3, shift 4, weight decay 1e-3": (
         {"channels": 16},

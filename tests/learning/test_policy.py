@@ -16,6 +16,7 @@ from backend.learning.policy import (
     DEFAULT_NETWORK,
     FORMAT,
     GLIMPSE_ANGLES,
+    TURN_CANDIDATES,
     KeypointArchitecture,
     KeypointPolicy,
     Network,
@@ -26,6 +27,7 @@ from backend.learning.policy import (
     architecture_from_dict,
     architecture_to_dict,
     build_policy,
+    candidate_lanes,
     device,
     grid_coordinates,
     lane_glimpse,
@@ -536,3 +538,45 @@ def test_a_lane_glimpse_network_acts_and_round_trips(tmp_path) -> None:
     assert not hasattr(p, "trunk")  # without image keypoints there is no conv trunk
     with pytest.raises(ValueError, match="image_keypoints false needs lane_glimpse"):
         KeypointArchitecture(image_keypoints=False)
+
+
+def test_candidate_lanes_see_the_clutter_in_the_way_of_each_turn() -> None:
+    """The goal straight ahead of the arm with clutter halfway: turning 0 meets it; a quarter turn
+    either way or a half turn (the clutter then behind the goal) does not; reaches are exact."""
+    goal = np.array([0.0, 0.05])
+    square = np.array([[-0.02, -0.02], [0.02, -0.02], [0.02, 0.02], [-0.02, 0.02]]) + (0.0, -0.1)
+    frame = render_state(RETRACTED, goal, 0.03, square, [4])
+    x = F.avg_pool2d(preprocess.frames_to_tensor(frame[None]), 2)
+    lanes, possible = candidate_lanes(x, preprocess.state_features(RETRACTED[None]))
+    assert lanes.shape == (1, len(TURN_CANDIDATES), 24 * 7 + 1) and possible.all()
+    clutter = lanes[0, :, :-1].sum(dim=1)
+    at = {round(float(np.degrees(t))): i for i, t in enumerate(TURN_CANDIDATES.tolist())}
+    assert clutter[at[0]] > 2
+    for degrees in (-90, 90, -180):
+        assert clutter[at[degrees]] < 0.01 * clutter[at[0]], degrees
+    base = np.array([0.0, -0.42])
+    np.testing.assert_allclose(lanes[0, at[0], -1], np.linalg.norm(goal - base), atol=3e-3)
+    np.testing.assert_allclose(lanes[0, at[-180], -1], np.linalg.norm(-goal - base), atol=3e-3)
+    # at the table's limit, turning further that way is not a candidate
+    _, at_limit = candidate_lanes(x, preprocess.state_features((RETRACTED + [0, 0, 0, 3.0])[None]))
+    assert not at_limit[0, at[30]] and at_limit[0, at[-30]]
+
+
+def test_a_turn_candidates_network_turns_by_its_scored_candidates_and_learns_them(tmp_path) -> None:
+    torch.manual_seed(0)
+    p = build_policy("keypoint", turn_candidates=True, **SMALL_KEYPOINT).eval()
+    frames, states = _frames(3, seed=14), _states(3, seed=14)
+    x = F.avg_pool2d(preprocess.frames_to_tensor(frames), p.architecture.pool)
+    features = preprocess.state_features(states)
+    turn, spread = p.chosen_turn(x, features)
+    out = p.forward_pooled(x, features)
+    torch.testing.assert_close(out[:, 3], turn)
+    assert torch.all(turn.abs() <= spread + 1e-6) and torch.all(spread <= 1)
+    # the turn's loss reaches the scorer: the choice among lanes is learned
+    (out[:, 3] - 1).square().sum().backward()
+    assert p.turn_scorer[0].weight.grad.abs().sum() > 0
+    back = Policy.load(p.save(tmp_path / "turns.pt", version=1))
+    np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
+    for bad in ({"use_state": False}, {"members": 3}):
+        with pytest.raises(ValueError, match="turn_candidates needs use_state and members 1"):
+            KeypointArchitecture(turn_candidates=True, **bad)
