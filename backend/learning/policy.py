@@ -536,7 +536,9 @@ class KeypointPolicy(Policy):
             dim=-1,
         )
         score = self.turn_scorer(features).squeeze(-1).masked_fill(~possible, float("-inf"))
-        weights = F.softmax(score, dim=-1)
+        # kept for training's cross-entropy of the choice (TrainingConfig.turn_choice_weight)
+        self.turn_log_weights = F.log_softmax(score, dim=-1)
+        weights = self.turn_log_weights.exp()
         control = (turns / float(STEP_BOUNDS[3])).clamp(-1.0, 1.0)
         return weights @ control, weights @ control.abs()
 

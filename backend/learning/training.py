@@ -34,11 +34,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from backend.learning import fastpath, preprocess
 from backend.learning.dataset import LabelledDataset
-from backend.learning.policy import KeypointPolicy, Policy
+from backend.learning.policy import TURN_CANDIDATES, KeypointPolicy, Policy
+from backend.sim import limits
 from backend.sim.limits import normalise_control
 
 OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
@@ -71,6 +73,10 @@ class TrainingConfig:
     # (pooled) input, edges repeated (DrQ's augmentation; 0: none; the paper's network has
     # none). experiments/architecture: 4 ranked above 0, 2 and 8 on validation (3 seeds; 8: 2).
     shift: int = 4
+    # Networks with turn_candidates: the weight of the cross-entropy between their choice among
+    # the candidate turns and the turn the labels ask for from each frame on (hindsight_turns);
+    # 0: the turntable's label alone teaches the choice.
+    turn_choice_weight: float = 1.0
     seed: int = 0
     progress: bool = True
     path: str = "fast"  # "fast" or "portable" (see module doc)
@@ -99,7 +105,7 @@ class TrainingConfig:
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         if not (isinstance(self.momentum, int | float) and 0 <= self.momentum < 1):
             raise ValueError(f"momentum must be in [0, 1), got {self.momentum!r}")
-        for name in ("weight_decay", "rotation_weight", "hold_weight"):
+        for name in ("weight_decay", "rotation_weight", "hold_weight", "turn_choice_weight"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -260,6 +266,7 @@ def train(
         bar.close()
         policy.eval()
         policy.__dict__.pop("_fast_inference", None)  # its bf16 weights are stale now
+        policy.__dict__.pop("turn_log_weights", None)  # the last batch's, with its graph
     return losses
 
 
@@ -282,6 +289,25 @@ def _record(
         on_iteration(i, loss)
 
 
+def hindsight_turns(dataset: LabelledDataset) -> np.ndarray:
+    """(N,) for each frame, the index of TURN_CANDIDATES nearest the turn its roll-out's labels
+    ask for from that frame on (the sum of their turntable components from its time step on),
+    among the turns within the table's limits. In a demonstration that is the turn the supervisor
+    went on to make: the choice its first label only points toward. A frame of no roll-out (id
+    -1) counts its own label alone."""
+    step = float(limits.STEP_BOUNDS[3])
+    remaining = dataset.controls[:, 3].astype(np.float64) * step
+    for rollout in np.unique(dataset.rollout_ids[dataset.rollout_ids >= 0]):
+        rows = np.flatnonzero(dataset.rollout_ids == rollout)
+        rows = rows[np.argsort(dataset.ts[rows], kind="stable")]
+        remaining[rows] = np.cumsum(remaining[rows][::-1])[::-1]
+    candidates = TURN_CANDIDATES.double().numpy()
+    table = dataset.states[:, 3]
+    distance = np.abs(candidates[None, :] - remaining[:, None])
+    distance[np.abs(table[:, None] + candidates[None, :]) > math.pi + 1e-6] = np.inf
+    return distance.argmin(axis=1)
+
+
 def _train_portable(
     policy, dataset, labels, weights, sampler, config, iterations, step_done
 ) -> None:
@@ -291,6 +317,9 @@ def _train_portable(
     pooled = isinstance(policy, KeypointPolicy)
     frames = dataset.pooled(policy.architecture.pool) if pooled else dataset.packed
     shifts = torch.Generator().manual_seed(config.seed)
+    turns = None
+    if pooled and policy.architecture.turn_candidates and config.turn_choice_weight > 0:
+        turns = torch.from_numpy(hindsight_turns(dataset))
     for i in range(iterations):
         idx = sampler.next()
         s = states[idx].to(dev) if states is not None else None
@@ -300,6 +329,9 @@ def _train_portable(
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
         loss = weights.loss(out, labels[idx].to(dev), idx)
+        if turns is not None:
+            choice = F.nll_loss(policy.turn_log_weights, turns[idx].to(dev))
+            loss = loss + config.turn_choice_weight * choice
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -137,7 +137,13 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     # of them, reading the clutter along each turn's lane (architecture turn_candidates).
     "keypoint, 16 channels, hold weight 0.3, shift 4, turn candidates": (
         {"channels": 16, "turn_candidates": True},
-        {"hold_weight": 0.3, "shift": 4},
+        {"hold_weight": 0.3, "shift": 4, "turn_choice_weight": 0.0},
+    ),
+    # ... and the choice also taught by the turn each demonstration went on to make from each
+    # frame (training.hindsight_turns), not only by the turntable label's direction.
+    "keypoint, 16 channels, hold weight 0.3, shift 4, turn candidates, hindsight choice": (
+        {"channels": 16, "turn_candidates": True},
+        {"hold_weight": 0.3, "shift": 4, "turn_choice_weight": 1.0},
     ),
     # Weight decay (never searched before), on the default and on the glimpse that overfitted.
     "keypoint, 16 channels, hold weight 0.3, shift 4, weight decay 1e-3": (

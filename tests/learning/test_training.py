@@ -23,6 +23,7 @@ from backend.learning.training import (
     HOLD_TOLERANCE,
     LossWeights,
     TrainingConfig,
+    hindsight_turns,
     mean_loss,
     predict,
     random_shift,
@@ -542,3 +543,32 @@ def test_random_shift_moves_each_frame_by_its_own_bounded_offset() -> None:
         assert torch.equal(moved[k].float(), padded[k, :, i : i + 9, j : j + 11]), k
     with pytest.raises(ValueError, match="shift must be an integer in 0-16"):
         TrainingConfig(shift=-1)
+
+
+def test_the_hindsight_turn_is_what_the_roll_outs_labels_turn_from_each_frame_on() -> None:
+    """Three frames of one roll-out (given out of order) turning +1, +1, +0.5 steps, then one
+    frame of no roll-out: its own label; a turn past the table's limit is not a candidate."""
+    from backend.learning.policy import TURN_CANDIDATES
+
+    step = float(STEP_BOUNDS[3])
+    ds = LabelledDataset()
+    frames = np.zeros((4, 250, 250, 3), np.uint8)
+    controls = np.zeros((4, 4))
+    controls[:, 3] = np.array([0.5, 1.0, 1.0, -1.0]) * step
+    states = np.zeros((4, 4))
+    ds.add(frames[:3], controls[:3], states=states[:3], tier="sim_expert", rollout_id=7,
+           t=np.array([2, 0, 1]))  # fmt: skip
+    ds.add(frames[3:], controls[3:], states=states[3:] + [0, 0, 0, -3.1], tier="sim_expert")
+    turns = TURN_CANDIDATES.double().numpy()[hindsight_turns(ds)]
+    np.testing.assert_allclose(turns[:3], np.radians([10, 40, 20]))  # 7.5, 37.5, 22.5 degrees
+    assert turns[3] == pytest.approx(0.0)  # -15 degrees would pass the table's -pi limit
+
+
+def test_a_turn_candidates_network_trains_with_its_choice_taught_in_hindsight() -> None:
+    ds = dataset(32, seed=3)
+    policy = keypoint_policy(turn_candidates=True)
+    losses = train(policy, ds, TrainingConfig(iterations=3, batch_size=8, progress=False))
+    assert len(losses) == 3 and all(np.isfinite(losses))
+    assert "turn_log_weights" not in policy.__dict__  # the last batch's graph is not kept
+    with pytest.raises(ValueError, match="turn_choice_weight"):
+        TrainingConfig(turn_choice_weight=-1.0)
