@@ -145,12 +145,12 @@ def correction_keys(frame: dict, moves: list[tuple[str, int]]) -> list[str]:
     """The keys that move a frame's action away from the robot's own: each degree of freedom
     towards the other side of zero from the policy's (so there is room within the bounds), the
     rotation keys by which way they move the arm on screen (as the page maps them)."""
-    from backend.sim import camera
+    from backend.sim import camera, robot
 
     state = np.array([frame["state"][k] for k in ("rotation", "extension", "gripper", "turntable")])
     pc = frame["policy_control"]
-    a = camera.world_to_pixel(camera.arm_geometry(state)["palm_centre"])[0]
-    b = camera.world_to_pixel(camera.arm_geometry(state + [0.01, 0, 0, 0])["palm_centre"])[0]
+    a = camera.world_to_pixel(robot.arm_geometry(state)["palm_centre"])[0]
+    b = camera.world_to_pixel(robot.arm_geometry(state + [0.01, 0, 0, 0])["palm_centre"])[0]
     rightward = 1 if b > a else -1
     keys = []
     for dof, presses in moves:

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 from backend.sim.render import render
 from backend.sim.scenes import sample_scene
 from backend.sim.world import World
@@ -41,7 +41,7 @@ def px(xy) -> tuple[int, int]:
 
 
 def outline(img: np.ndarray, state: np.ndarray, colour, width: int = 2) -> None:
-    g = camera.arm_geometry(state)
+    g = robot.arm_geometry(state)
     for poly in [g["shaft"], g["palm"], *g["fingers"]]:
         pts = np.array([px(p) for p in poly], np.int32)
         cv2.polylines(img, [pts], True, colour, width, cv2.LINE_AA)
@@ -81,7 +81,7 @@ def main() -> None:
     outline(parts, state, BLUE)
     gu, gv = goal_pixel(frame)
     label(parts, "goal (yellow)", (gu + 14, gv - 10))
-    g = camera.arm_geometry(state)
+    g = robot.arm_geometry(state)
     pu, pv = px(g["gripper_centre"])
     label(parts, "gripper: palm + 2 fingers", (pu + 16, pv + 24), BLUE)
     label(parts, "red: clutter (push as little as you can)", (10, 24))

@@ -1,19 +1,11 @@
 """Alembic environment: Ladder's metadata, its URL, and batch mode for SQLite's ALTER limits."""
 
-import importlib
-import pkgutil
-
 from alembic import context
 from sqlalchemy import pool
 
-import backend.db
+import backend.db.models  # noqa: F401  (every table is declared there)
 from backend.db.base import Base
 from backend.db.session import make_engine
-
-# Every module of backend.db may declare tables (models.py, known_answers.py, ...): import them
-# all so autogenerate and `alembic check` see the whole schema.
-for _module in pkgutil.iter_modules(backend.db.__path__):
-    importlib.import_module(f"backend.db.{_module.name}")
 
 config = context.config
 target_metadata = Base.metadata

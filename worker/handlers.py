@@ -42,17 +42,18 @@ from backend.db.models import (
     Job,
     JobStatus,
     Label,
+    OnlineRollout,
     PolicyVersion,
     Rollout,
     RolloutStatus,
     Run,
+    RunLoop,
     RunStatus,
+    UnsureFrame,
 )
 from backend.db.online import (
     ACTIVE_RUN_STATUSES,
     TERMINAL_RUN_STATUSES,
-    OnlineRollout,
-    RunLoop,
     get_run_loop,
     lock_run,
     round_rollouts,
@@ -62,7 +63,6 @@ from backend.db.reviews import not_rejected, rejected_label_keys
 from backend.db.rollouts import create_rollout, frames_of, queue_for_labelling
 from backend.db.runs import get_run, run_spec
 from backend.db.schemas import FrameIn
-from backend.db.unsure import UnsureFrame
 from backend.learning.dagger import HierarchicalDAgger, RoundPlan
 from backend.learning.dataset import LabelledDataset
 from backend.learning.evaluation import evaluate

@@ -14,9 +14,9 @@ from pydantic.dataclasses import dataclass as pydantic_dataclass
 from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
-from backend.db.models import Assignment, AssignmentStatus, CostEntry, Run
+from backend.db.models import Assignment, AssignmentStatus, CostEntry, Run, UnsureFrame
 from backend.db.session import connection_of, run_sql
-from backend.db.unsure import UnsureFrame, unsure_counts
+from backend.db.unsure import unsure_counts
 
 
 @pydantic_dataclass(frozen=True)

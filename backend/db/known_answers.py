@@ -33,31 +33,30 @@ import math
 import random
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Any
 
 import numpy as np
 from sqlalchemy import (
-    JSON,
-    Boolean,
-    CheckConstraint,
     Connection,
-    Float,
-    ForeignKey,
-    Index,
-    String,
-    UniqueConstraint,
     case,
     func,
     select,
 )
-from sqlalchemy.orm import Mapped, Session, mapped_column
+from sqlalchemy.orm import Session
 
-from backend.db.base import Base, utcnow
+from backend.db.base import utcnow
 from backend.db.errors import InvalidInput, NotFound
 from backend.db.frames import FrameStore
 from backend.db.labelling import check_assignment_id
-from backend.db.models import Assignment, Frame, Person, Run, RunStatus, Seed
+from backend.db.models import (
+    Assignment,
+    Frame,
+    KnownAnswer,
+    KnownAnswerResponse,
+    Person,
+    Run,
+    RunStatus,
+)
 from backend.db.schemas import FrameIn, check_control
 from backend.db.session import connection_of, db_time, json_value, run_sql
 from backend.sim import limits
@@ -72,49 +71,6 @@ AGREEMENT_TOLERANCE: float = 0.25**2
 MIXED_PER_ASSIGNMENT: int = 2
 CONTEXTS: tuple[str, ...] = ("tutorial", "assignment")
 PURPOSES: tuple[str, ...] = ("practice", "quality")
-
-
-class KnownAnswer(Base):
-    """One frame with its simulated expert's answer: a practice frame or a quality frame."""
-
-    __tablename__ = "known_answers"
-    __table_args__ = (CheckConstraint("purpose IN ('practice', 'quality')", name="purpose"),)
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), unique=True)
-    expert_control: Mapped[list[float]] = mapped_column(JSON)
-    source: Mapped[str] = mapped_column(String(32))  # the tier that answered: "sim_expert"
-    scene_seed: Mapped[int] = mapped_column(Seed)  # a roll-out's: unsigned 32-bit
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
-    purpose: Mapped[str] = mapped_column(String(16), default="practice", server_default="practice")
-
-
-class KnownAnswerResponse(Base):
-    """One person's answer to a known-answer frame, in the tutorial or inside real work.
-
-    Rows for real work are created when the frame is mixed into an assignment (control still
-    None) and completed when the assignment is submitted, so only frames actually handed out
-    with an assignment are accepted in its submission.
-    """
-
-    __tablename__ = "known_answer_responses"
-    __table_args__ = (
-        UniqueConstraint("assignment_id", "known_answer_id"),
-        CheckConstraint("context IN ('tutorial', 'assignment')", name="context"),
-        Index("ix_known_answer_responses_person_id", "person_id"),
-    )
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    known_answer_id: Mapped[int] = mapped_column(ForeignKey("known_answers.id"))
-    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
-    assignment_id: Mapped[str | None] = mapped_column(ForeignKey("assignments.id"))
-    context: Mapped[str] = mapped_column(String(16))
-    position: Mapped[int | None] = mapped_column()  # where in the assignment's frames it sat
-    control: Mapped[list[float] | None] = mapped_column(JSON)
-    distance: Mapped[float | None] = mapped_column(Float)
-    agrees: Mapped[bool | None] = mapped_column(Boolean)
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
-    answered_at: Mapped[datetime | None] = mapped_column()
 
 
 # --- building the set -------------------------------------------------------------------------

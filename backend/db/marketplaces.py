@@ -20,19 +20,27 @@ import hashlib
 import hmac
 import re
 from dataclasses import dataclass
-from datetime import datetime
 from decimal import ROUND_HALF_UP, Decimal
 from urllib.parse import urlsplit
 
-from sqlalchemy import CheckConstraint, ForeignKey, Index, String, UniqueConstraint, func, select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Mapped, Session, mapped_column
+from sqlalchemy.orm import Session
 
-from backend.db.base import Base, utcnow
+from backend.db.base import utcnow
 from backend.db.errors import Conflict, NotFound
-from backend.db.models import Assignment, CostEntry, Label, Person, Run
+from backend.db.models import (
+    Assignment,
+    CostEntry,
+    Label,
+    LabelReview,
+    MarketplaceRunSettings,
+    MarketplaceSession,
+    MarketplaceWorker,
+    Person,
+    Run,
+)
 from backend.db.people import get_person_by_username
-from backend.db.reviews import LabelReview
 
 MARKETPLACES: tuple[str, ...] = ("mturk", "prolific")
 # MTurk's preview: the worker has not accepted the HIT yet.
@@ -63,55 +71,6 @@ MAX_FRAME_HEIGHT = 10_000
 # The crowd tier: marketplace workers label as crowd people.
 CROWD_ROLE = "crowd"
 UNUSABLE_PASSWORD = "!marketplace: no password"  # never a valid argon2 hash: no sign-in by it
-
-
-class MarketplaceWorker(Base):
-    """A crowd person who is a marketplace's worker: one account per (marketplace, id)."""
-
-    __tablename__ = "marketplace_workers"
-    __table_args__ = (
-        UniqueConstraint("marketplace", "worker_id"),
-        CheckConstraint("marketplace IN ('mturk', 'prolific')", name="marketplace"),
-    )
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    marketplace: Mapped[str] = mapped_column(String(16))
-    worker_id: Mapped[str] = mapped_column(String(64))  # MTurk's WorkerId, Prolific's PID
-    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"), unique=True)
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
-
-
-class MarketplaceSession(Base):
-    """One MTurk assignment (or Prolific session) of one worker for one run, and the Ladder
-    assignment it labels (None until the page leases one)."""
-
-    __tablename__ = "marketplace_sessions"
-    __table_args__ = (
-        UniqueConstraint("marketplace", "external_id", "person_id"),
-        CheckConstraint("marketplace IN ('mturk', 'prolific')", name="marketplace"),
-        Index("ix_marketplace_sessions_run_id", "run_id"),
-    )
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    marketplace: Mapped[str] = mapped_column(String(16))
-    external_id: Mapped[str] = mapped_column(String(64))  # assignmentId / SESSION_ID
-    study_id: Mapped[str] = mapped_column(String(64))  # hitId / STUDY_ID
-    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
-    assignment_id: Mapped[str | None] = mapped_column(ForeignKey("assignments.id"), unique=True)
-    submit_to: Mapped[str | None] = mapped_column(String(200))  # MTurk's turkSubmitTo origin
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
-    completed_at: Mapped[datetime | None] = mapped_column()
-
-
-class MarketplaceRunSettings(Base):
-    """A run's own marketplace settings (else the process's: Settings.prolific_completion_code)."""
-
-    __tablename__ = "marketplace_run_settings"
-
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
-    prolific_completion_code: Mapped[str | None] = mapped_column(String(64))
-    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
 # --- the page's parameters ----------------------------------------------------------------------

@@ -1,8 +1,6 @@
-"""The core tables as SQLAlchemy 2 models; a change goes through an Alembic revision (`ladder
-migrate`).
-
-Not every table is here: known answers (db/known_answers.py), run loops (db/online.py), label
-reviews (db/reviews.py) and login throttling (db/throttle.py) define theirs beside their code.
+"""Every table, as SQLAlchemy 2 models: the schema. A change goes through an Alembic revision
+(`ladder migrate`). The modules that read and write a table (db/known_answers.py, db/online.py,
+db/reviews.py, db/throttle.py, db/unsure.py, db/marketplaces.py, ...) import its model from here.
 
 people ─< assignments >─ label_tasks >─ rollouts >─ runs
                 │                           │
@@ -365,3 +363,168 @@ class Job(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
     finished_at: Mapped[datetime | None] = mapped_column()
+
+
+# --- known answers (db/known_answers.py) ----------------------------------------------------------
+
+
+class KnownAnswer(Base):
+    """One frame with its simulated expert's answer: a practice frame or a quality frame."""
+
+    __tablename__ = "known_answers"
+    __table_args__ = (CheckConstraint("purpose IN ('practice', 'quality')", name="purpose"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), unique=True)
+    expert_control: Mapped[list[float]] = mapped_column(JSON)
+    source: Mapped[str] = mapped_column(String(32))  # the tier that answered: "sim_expert"
+    scene_seed: Mapped[int] = mapped_column(Seed)  # a roll-out's: unsigned 32-bit
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    purpose: Mapped[str] = mapped_column(String(16), default="practice", server_default="practice")
+
+
+class KnownAnswerResponse(Base):
+    """One person's answer to a known-answer frame, in the tutorial or inside real work.
+
+    Rows for real work are created when the frame is mixed into an assignment (control still
+    None) and completed when the assignment is submitted, so only frames actually handed out
+    with an assignment are accepted in its submission.
+    """
+
+    __tablename__ = "known_answer_responses"
+    __table_args__ = (
+        UniqueConstraint("assignment_id", "known_answer_id"),
+        CheckConstraint("context IN ('tutorial', 'assignment')", name="context"),
+        Index("ix_known_answer_responses_person_id", "person_id"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    known_answer_id: Mapped[int] = mapped_column(ForeignKey("known_answers.id"))
+    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
+    assignment_id: Mapped[str | None] = mapped_column(ForeignKey("assignments.id"))
+    context: Mapped[str] = mapped_column(String(16))
+    position: Mapped[int | None] = mapped_column()  # where in the assignment's frames it sat
+    control: Mapped[list[float] | None] = mapped_column(JSON)
+    distance: Mapped[float | None] = mapped_column(Float)
+    agrees: Mapped[bool | None] = mapped_column(Boolean)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column()
+
+
+# --- online runs (db/online.py) -------------------------------------------------------------------
+
+
+class RunLoop(Base):
+    __tablename__ = "run_loops"
+
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    dagger_state: Mapped[dict[str, Any]] = mapped_column(JSON)
+    dataset_key: Mapped[str | None] = mapped_column(String(64))  # sha256 of the .npz file
+    plan: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # RoundPlan.to_dict() in flight
+    finished: Mapped[bool] = mapped_column(Boolean, default=False)  # no more rounds to plan
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+class OnlineRollout(Base):
+    __tablename__ = "online_rollouts"
+    __table_args__ = (UniqueConstraint("run_id", "plan_index"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    global_round: Mapped[int] = mapped_column(Integer)
+    plan_index: Mapped[int] = mapped_column(Integer)  # RolloutSpec.rollout_id
+    rollout_id: Mapped[int] = mapped_column(ForeignKey("rollouts.id"), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+# --- label reviews (db/reviews.py) ----------------------------------------------------------------
+
+
+class LabelReview(Base):
+    __tablename__ = "label_reviews"
+    __table_args__ = (CheckConstraint("decision IN ('approved', 'rejected')", name="decision"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    label_id: Mapped[int] = mapped_column(ForeignKey("labels.id"), unique=True)
+    decision: Mapped[str] = mapped_column(String(16))
+    reviewer_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+# --- login throttling (db/throttle.py) ------------------------------------------------------------
+
+
+class LoginFailures(Base):
+    __tablename__ = "login_failures"
+
+    throttle_key: Mapped[str] = mapped_column(String(200), primary_key=True)  # ip:… or name:…
+    failures: Mapped[int] = mapped_column(Integer)
+    window_started: Mapped[float] = mapped_column(Float)
+    locked_until: Mapped[float] = mapped_column(Float)
+
+
+# --- frames a person could not judge (db/unsure.py) -----------------------------------------------
+
+
+class UnsureFrame(Base):
+    __tablename__ = "unsure_frames"
+    __table_args__ = (Index("ix_unsure_frames_person_id", "person_id"),)
+
+    assignment_id: Mapped[str] = mapped_column(ForeignKey("assignments.id"), primary_key=True)
+    frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), primary_key=True)
+    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+# --- crowd marketplaces (db/marketplaces.py) ------------------------------------------------------
+
+
+class MarketplaceWorker(Base):
+    """A crowd person who is a marketplace's worker: one account per (marketplace, id)."""
+
+    __tablename__ = "marketplace_workers"
+    __table_args__ = (
+        UniqueConstraint("marketplace", "worker_id"),
+        CheckConstraint("marketplace IN ('mturk', 'prolific')", name="marketplace"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    marketplace: Mapped[str] = mapped_column(String(16))
+    worker_id: Mapped[str] = mapped_column(String(64))  # MTurk's WorkerId, Prolific's PID
+    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class MarketplaceSession(Base):
+    """One MTurk assignment (or Prolific session) of one worker for one run, and the Ladder
+    assignment it labels (None until the page leases one)."""
+
+    __tablename__ = "marketplace_sessions"
+    __table_args__ = (
+        UniqueConstraint("marketplace", "external_id", "person_id"),
+        CheckConstraint("marketplace IN ('mturk', 'prolific')", name="marketplace"),
+        Index("ix_marketplace_sessions_run_id", "run_id"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    marketplace: Mapped[str] = mapped_column(String(16))
+    external_id: Mapped[str] = mapped_column(String(64))  # assignmentId / SESSION_ID
+    study_id: Mapped[str] = mapped_column(String(64))  # hitId / STUDY_ID
+    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    assignment_id: Mapped[str | None] = mapped_column(ForeignKey("assignments.id"), unique=True)
+    submit_to: Mapped[str | None] = mapped_column(String(200))  # MTurk's turkSubmitTo origin
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    completed_at: Mapped[datetime | None] = mapped_column()
+
+
+class MarketplaceRunSettings(Base):
+    """A run's own marketplace settings (else the process's: Settings.prolific_completion_code)."""
+
+    __tablename__ = "marketplace_run_settings"
+
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    prolific_completion_code: Mapped[str | None] = mapped_column(String(64))
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)

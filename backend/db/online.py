@@ -13,15 +13,21 @@ and locks the run row on PostgreSQL, so a control and a worker's update never in
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Any
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
-from sqlalchemy import JSON, Boolean, ForeignKey, Integer, String, UniqueConstraint, func, select
-from sqlalchemy.orm import Mapped, Session, mapped_column
-
-from backend.db.base import Base, utcnow
 from backend.db.errors import Conflict, NotFound
-from backend.db.models import Evaluation, Job, LabelTask, PolicyVersion, Run, RunStatus, TaskStatus
+from backend.db.models import (
+    Evaluation,
+    Job,
+    LabelTask,
+    OnlineRollout,
+    PolicyVersion,
+    Run,
+    RunLoop,
+    RunStatus,
+    TaskStatus,
+)
 from backend.supervisors.tiers import HUMAN_TIERS
 
 # Runs in these states take no more work; the worker completes their jobs as no-ops.
@@ -35,30 +41,6 @@ ACTIVE_RUN_STATUSES: tuple[RunStatus, ...] = (
     RunStatus.running,
     RunStatus.waiting_for_labels,
 )
-
-
-class RunLoop(Base):
-    __tablename__ = "run_loops"
-
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
-    dagger_state: Mapped[dict[str, Any]] = mapped_column(JSON)
-    dataset_key: Mapped[str | None] = mapped_column(String(64))  # sha256 of the .npz file
-    plan: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # RoundPlan.to_dict() in flight
-    finished: Mapped[bool] = mapped_column(Boolean, default=False)  # no more rounds to plan
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
-    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
-
-
-class OnlineRollout(Base):
-    __tablename__ = "online_rollouts"
-    __table_args__ = (UniqueConstraint("run_id", "plan_index"),)
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
-    global_round: Mapped[int] = mapped_column(Integer)
-    plan_index: Mapped[int] = mapped_column(Integer)  # RolloutSpec.rollout_id
-    rollout_id: Mapped[int] = mapped_column(ForeignKey("rollouts.id"), unique=True)
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 def lock_run(session: Session, run_id: int) -> Run:

@@ -12,33 +12,17 @@ from dataclasses import dataclass
 from datetime import datetime
 
 from sqlalchemy import (
-    CheckConstraint,
-    ForeignKey,
     Select,
-    String,
     exists,
     func,
     select,
 )
-from sqlalchemy.orm import Mapped, Session, mapped_column
+from sqlalchemy.orm import Session
 
-from backend.db.base import Base, utcnow
 from backend.db.errors import NotFound
-from backend.db.models import Frame, Label, Person
+from backend.db.models import Frame, Label, LabelReview, Person
 
 DECISIONS: tuple[str, ...] = ("approved", "rejected")
-
-
-class LabelReview(Base):
-    __tablename__ = "label_reviews"
-    __table_args__ = (CheckConstraint("decision IN ('approved', 'rejected')", name="decision"),)
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    label_id: Mapped[int] = mapped_column(ForeignKey("labels.id"), unique=True)
-    decision: Mapped[str] = mapped_column(String(16))
-    reviewer_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
-    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
 def not_rejected(query: Select) -> Select:

@@ -11,20 +11,9 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from sqlalchemy import Connection, Float, Integer, String
-from sqlalchemy.orm import Mapped, mapped_column
+from sqlalchemy import Connection
 
-from backend.db.base import Base
 from backend.db.session import run_sql
-
-
-class LoginFailures(Base):
-    __tablename__ = "login_failures"
-
-    throttle_key: Mapped[str] = mapped_column(String(200), primary_key=True)  # ip:… or name:…
-    failures: Mapped[int] = mapped_column(Integer)
-    window_started: Mapped[float] = mapped_column(Float)
-    locked_until: Mapped[float] = mapped_column(Float)
 
 
 def locked_for(connection: Connection, keys: Sequence[str], now: float | None = None) -> float:

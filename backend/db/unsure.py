@@ -14,21 +14,11 @@ from __future__ import annotations
 from collections.abc import Collection, Sequence
 from datetime import datetime
 
-from sqlalchemy import Connection, ForeignKey, Index, func, select
-from sqlalchemy.orm import Mapped, Session, mapped_column
+from sqlalchemy import Connection, func, select
+from sqlalchemy.orm import Session
 
-from backend.db.base import Base, utcnow
+from backend.db.models import UnsureFrame
 from backend.db.session import connection_of, db_time, run_sql
-
-
-class UnsureFrame(Base):
-    __tablename__ = "unsure_frames"
-    __table_args__ = (Index("ix_unsure_frames_person_id", "person_id"),)
-
-    assignment_id: Mapped[str] = mapped_column(ForeignKey("assignments.id"), primary_key=True)
-    frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), primary_key=True)
-    person_id: Mapped[int] = mapped_column(ForeignKey("people.id"))
-    created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 def record_unsure(

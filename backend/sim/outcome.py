@@ -16,7 +16,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from backend.sim import camera
+from backend.sim import robot
 from backend.sim.geometry import convex_distance
 
 
@@ -45,9 +45,9 @@ def gripper_distance(goal_xy: np.ndarray, state: np.ndarray) -> float:
     """Distance from a point to the gripper's palm and fingers (0 when inside one of them)."""
     s, u, gap = _gripper_frame(goal_xy, state)
     half = gap / 2.0
-    w, length = camera.FINGER_WIDTH, camera.FINGER_LENGTH
+    w, length = robot.FINGER_WIDTH, robot.FINGER_LENGTH
     return min(
-        _box_distance(s, u, -camera.PALM_DEPTH, 0.0, -camera.PALM_WIDTH / 2, camera.PALM_WIDTH / 2),
+        _box_distance(s, u, -robot.PALM_DEPTH, 0.0, -robot.PALM_WIDTH / 2, robot.PALM_WIDTH / 2),
         _box_distance(s, u, 0.0, length, half, half + w),
         _box_distance(s, u, 0.0, length, -half - w, -half),
     )
@@ -55,7 +55,7 @@ def gripper_distance(goal_xy: np.ndarray, state: np.ndarray) -> float:
 
 def _gripper_frame(goal_xy: np.ndarray, state: np.ndarray) -> tuple[float, float, float]:
     """The point in the gripper's frame: (along the arm from the palm face, to the left), gap."""
-    p, d, n = camera.arm_frame(state)
+    p, d, n = robot.arm_frame(state)
     gx, gy = (float(v) for v in np.asarray(goal_xy, dtype=np.float64).reshape(2))
     rx, ry = gx - p[0], gy - p[1]
     return rx * d[0] + ry * d[1], rx * n[0] + ry * n[1], float(state[2])
@@ -65,7 +65,7 @@ def is_enclosed(goal_xy: np.ndarray, goal_radius: float, state: np.ndarray) -> b
     """The goal's centre is between the fingers and the disc fits the opening."""
     s, u, gap = _gripper_frame(goal_xy, state)
     return (
-        0.0 <= s <= camera.FINGER_LENGTH
+        0.0 <= s <= robot.FINGER_LENGTH
         and abs(u) <= gap / 2.0
         and 2.0 * goal_radius <= gap + GRIP_TOLERANCE
     )
@@ -74,8 +74,8 @@ def is_enclosed(goal_xy: np.ndarray, goal_radius: float, state: np.ndarray) -> b
 def grasp_region(state: np.ndarray, inset: float = TOUCH_TOLERANCE) -> np.ndarray:
     """The space between the fingers, palm face to tips, as a world polygon (4, 2), shrunk by
     `inset` on every side so that clutter merely resting against the fingers does not count."""
-    p, d, n = camera.arm_frame(state)
-    s0, s1 = inset, camera.FINGER_LENGTH - inset
+    p, d, n = robot.arm_frame(state)
+    s0, s1 = inset, robot.FINGER_LENGTH - inset
     u = max(float(state[2]) / 2.0 - inset, 0.0)
     corners = [(s0, -u), (s1, -u), (s1, u), (s0, u)]
     return np.array([p + s * d + v * n for s, v in corners])

@@ -7,7 +7,7 @@ policy and the analytical supervisor see), every kind of thing keeps its own bin
     arm shaft and base 010 (green), gripper (palm and fingers) 011 (cyan),
     turntable mark 101 (magenta)
 
-The turntable mark (camera.table_mark_polygon) is the only drawing that shows the table's angle;
+The turntable mark (robot.table_mark_polygon) is the only drawing that shows the table's angle;
 it is drawn under the objects, which the table carries along with it. Its code is the one left
 free, and its green channel is off, so the analytical tier's "is it yellow" mask never sees it.
 
@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 
 if TYPE_CHECKING:
     from backend.sim.world import World
@@ -71,7 +71,7 @@ def _make_background() -> np.ndarray:
     img[:] = BACKGROUND
     c = tuple(_fixed(camera.world_to_pixel(np.zeros(2))).tolist())
     table_r = int(round(limits.TABLE_RADIUS / camera.METRES_PER_PIXEL * _SCALE))
-    inner_r = int(round(camera.WALL_INNER_RADIUS / camera.METRES_PER_PIXEL * _SCALE))
+    inner_r = int(round(robot.WALL_INNER_RADIUS / camera.METRES_PER_PIXEL * _SCALE))
     cv2.circle(img, c, table_r, WALL, -1, cv2.LINE_AA, _SHIFT)
     cv2.circle(img, c, inner_r, TABLE, -1, cv2.LINE_AA, _SHIFT)
     cv2.circle(img, _BASE_PX, _BASE_R, SHAFT, -1, cv2.LINE_8, _SHIFT)
@@ -84,7 +84,7 @@ _VIEW_CENTRE = np.asarray(camera.VIEW_CENTRE, dtype=np.float64)
 _TO_PIXELS = np.array([1.0, -1.0]) * (_SCALE / camera.METRES_PER_PIXEL)
 _PIXEL_OFFSET = np.full(2, (limits.IMAGE_SIZE - 1) / 2.0 * _SCALE)
 _BASE_PX = tuple(_fixed(camera.world_to_pixel(np.asarray(limits.ARM_BASE))).tolist())
-_BASE_R = int(round(camera.BASE_RADIUS / camera.METRES_PER_PIXEL * _SCALE))
+_BASE_R = int(round(robot.BASE_RADIUS / camera.METRES_PER_PIXEL * _SCALE))
 _BACKGROUND_IMAGE = _make_background()
 
 
@@ -121,9 +121,9 @@ def render_state(
     # One transform to fixed-point pixels for everything: 16 arm corners, the goal, the table
     # mark's 4 corners, the clutter.
     pts = [
-        camera.arm_polygons(state).reshape(16, 2),
+        robot.arm_polygons(state).reshape(16, 2),
         np.asarray(goal_xy, dtype=np.float64).reshape(1, 2),
-        camera.table_mark_polygon(float(state[3])),
+        robot.table_mark_polygon(float(state[3])),
     ]
     if clutter_vertices is not None and len(clutter_vertices):
         pts.append(clutter_vertices)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.sim import camera, limits
+from backend.sim import limits, robot
 from backend.sim.config import PlacedObject, SceneConfig
 from backend.sim.geometry import (
     closer_than,
@@ -28,8 +28,8 @@ from backend.sim.geometry import (
 from backend.sim.shapes import get_shape, placed_parts, shape_set
 
 # Everything starts this far inside the table's rim: the wall is inscribed at the edge and has a
-# thickness (camera.WALL_THICKNESS), and an object touching it would be wedged from the first step.
-TABLE_MARGIN: float = camera.WALL_THICKNESS + 0.005
+# thickness (robot.WALL_THICKNESS), and an object touching it would be wedged from the first step.
+TABLE_MARGIN: float = robot.WALL_THICKNESS + 0.005
 GOAL_RADIUS_RANGE: tuple[float, float] = (0.025, 0.035)
 SCALE_RANGE: tuple[float, float] = (0.75, 1.25)  # 7.5-12.5 cm across
 MIN_GAP: float = 0.004  # clearance between any two objects at the start, metres
@@ -38,7 +38,7 @@ MIN_GAP: float = 0.004  # clearance between any two objects at the start, metres
 GOAL_REGION_RADIUS: float = 0.21
 GOAL_MIN_Y: float = -0.10
 # Half-width of the corridor the open fingers sweep from the arm's start to the goal.
-CORRIDOR_HALF_WIDTH: float = 0.5 * float(limits.INITIAL_STATE[2]) + camera.FINGER_WIDTH
+CORRIDOR_HALF_WIDTH: float = 0.5 * float(limits.INITIAL_STATE[2]) + robot.FINGER_WIDTH
 # Chance that a clutter object is placed in the corridor rather than anywhere on the table
 # (training scenes; the test set puts more in the way).
 P_IN_CORRIDOR: float = 0.45
@@ -53,7 +53,7 @@ TEST_SET_SIZE = 20
 
 def arm_start_position() -> np.ndarray:
     """Where the palm's front face is at limits.INITIAL_STATE."""
-    return camera.arm_geometry(limits.INITIAL_STATE)["palm_centre"]
+    return robot.arm_geometry(limits.INITIAL_STATE)["palm_centre"]
 
 
 def corridor(config: SceneConfig, half_width: float = CORRIDOR_HALF_WIDTH) -> np.ndarray:
@@ -117,7 +117,7 @@ def _start_keep_out() -> _Placed:
 
     The box bounding the palm and the fingers at limits.INITIAL_STATE, grown by 1 cm.
     """
-    g = camera.arm_geometry(limits.INITIAL_STATE)
+    g = robot.arm_geometry(limits.INITIAL_STATE)
     corners = np.concatenate([g["palm"], *g["fingers"]])
     lo, hi = corners.min(axis=0) - 0.01, corners.max(axis=0) + 0.01
     box = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])

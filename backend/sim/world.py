@@ -40,7 +40,7 @@ import numpy as np
 import pymunk
 import pymunk.batch
 
-from backend.sim import camera, limits
+from backend.sim import limits, robot
 from backend.sim.config import SceneConfig
 from backend.sim.outcome import TOUCH_TOLERANCE, Outcome, is_enclosed
 from backend.sim.outcome import outcome as judge_outcome
@@ -139,15 +139,15 @@ _CLIP_ROWS = tuple(
     )
 )
 _BASE_X, _BASE_Y = (float(v) for v in limits.ARM_BASE)
-_HALF_FINGER_OFFSET = camera.FINGER_WIDTH / 2.0
-_HALF_FINGER_LENGTH = camera.FINGER_LENGTH / 2.0
+_HALF_FINGER_OFFSET = robot.FINGER_WIDTH / 2.0
+_HALF_FINGER_LENGTH = robot.FINGER_LENGTH / 2.0
 _ZERO = (0.0, 0.0)
 # The gripper (palm and fingers) lies in the box [-PALM_DEPTH, FINGER_LENGTH] x +-PALM_WIDTH/2
 # of its own frame. A goal centre farther than the box's half diagonal plus the touch tolerance
 # from the box's centre neither touches nor is enclosed (1 mm spare for rounding).
-_GRIPPER_BOX_MIDDLE = (camera.FINGER_LENGTH - camera.PALM_DEPTH) / 2.0
+_GRIPPER_BOX_MIDDLE = (robot.FINGER_LENGTH - robot.PALM_DEPTH) / 2.0
 _GRIPPER_CLEARANCE = (
-    math.hypot((camera.FINGER_LENGTH + camera.PALM_DEPTH) / 2.0, camera.PALM_WIDTH / 2.0)
+    math.hypot((robot.FINGER_LENGTH + robot.PALM_DEPTH) / 2.0, robot.PALM_WIDTH / 2.0)
     + TOUCH_TOLERANCE
     + 0.001
 )
@@ -207,7 +207,7 @@ def _table_frame_arm_axis(state: np.ndarray) -> tuple[float, float, float, float
     r, ext, _, phi = state.tolist()
     rot = r - phi
     bx, by = _rotate(limits.ARM_BASE, -phi)
-    reach = ext + camera.FINGER_LENGTH
+    reach = ext + robot.FINGER_LENGTH
     return bx, by, bx - reach * math.sin(rot), by + reach * math.cos(rot)
 
 
@@ -335,7 +335,7 @@ class World:
     def _add_wall(self) -> None:
         # Capsules whose inner side, at the chords' midpoints, lies on WALL_INNER_RADIUS.
         half = WALL_DEPTH / 2.0
-        rc = (camera.WALL_INNER_RADIUS + half) / math.cos(math.pi / WALL_SEGMENTS)
+        rc = (robot.WALL_INNER_RADIUS + half) / math.cos(math.pi / WALL_SEGMENTS)
         angles = np.linspace(0.0, 2.0 * math.pi, WALL_SEGMENTS + 1)
         pts = [(rc * math.cos(a), rc * math.sin(a)) for a in angles]
         static = self._space.static_body
@@ -350,11 +350,11 @@ class World:
         self._arm = pymunk.Body(body_type=kin)
         self._fingers = (pymunk.Body(body_type=kin), pymunk.Body(body_type=kin))
         # Body frames: local +y runs along the arm, local -x is the arm's left.
-        pw, sw = camera.PALM_WIDTH / 2.0, camera.SHAFT_WIDTH / 2.0
-        fw, fl = camera.FINGER_WIDTH / 2.0, camera.FINGER_LENGTH / 2.0
+        pw, sw = robot.PALM_WIDTH / 2.0, robot.SHAFT_WIDTH / 2.0
+        fw, fl = robot.FINGER_WIDTH / 2.0, robot.FINGER_LENGTH / 2.0
         shapes = [
-            pymunk.Poly(self._arm, _box(-pw, pw, -camera.PALM_DEPTH, 0.0)),
-            pymunk.Poly(self._arm, _box(-sw, sw, -SHAFT_BACK_LENGTH, -camera.PALM_DEPTH)),
+            pymunk.Poly(self._arm, _box(-pw, pw, -robot.PALM_DEPTH, 0.0)),
+            pymunk.Poly(self._arm, _box(-sw, sw, -SHAFT_BACK_LENGTH, -robot.PALM_DEPTH)),
             pymunk.Poly(self._fingers[0], _box(-fw, fw, -fl, fl)),
             pymunk.Poly(self._fingers[1], _box(-fw, fw, -fl, fl)),
         ]
@@ -515,12 +515,12 @@ class World:
     def _travel(old: list[float], delta: list[float]) -> float:
         """A bound on how far any arm point moves over the table in one control step: rotation
         sweeps the finger tips at reach r + L, and the turntable carries the wall's edge."""
-        reach = max(old[1], old[1] + delta[1]) + camera.FINGER_LENGTH
+        reach = max(old[1], old[1] + delta[1]) + robot.FINGER_LENGTH
         return (
             abs(delta[0]) * reach
             + abs(delta[1])
             + abs(delta[2]) / 2.0
-            + abs(delta[3]) * camera.WALL_INNER_RADIUS
+            + abs(delta[3]) * robot.WALL_INNER_RADIUS
         )
 
     def _substeps_for(self, travel: float) -> int:
@@ -598,7 +598,7 @@ class World:
 
     def _contain(self) -> None:
         """Put any body that reached past the wall's inner face back inside (see module doc)."""
-        limit = camera.WALL_INNER_RADIUS + CONTAINMENT_TOLERANCE
+        limit = robot.WALL_INNER_RADIUS + CONTAINMENT_TOLERANCE
         dyn = self._dynamics()
         centre_r = np.hypot(dyn[:, 0], dyn[:, 1])
         # A body's farthest point is within its bounding circle: only those can be out.
@@ -629,12 +629,12 @@ class World:
         chipmunk bodies."""
         dyn = self._dynamics()
         near = np.hypot(dyn[:, 0], dyn[:, 1]) + self._bound_all > (
-            camera.WALL_INNER_RADIUS - WALL_GUARD_MARGIN
+            robot.WALL_INNER_RADIUS - WALL_GUARD_MARGIN
         )
         if not near.any():
             return []
         axes = (_table_frame_arm_axis(old), _table_frame_arm_axis(new))
-        slack = camera.PALM_WIDTH / 2.0 + WALL_GUARD_MARGIN + travel
+        slack = robot.PALM_WIDTH / 2.0 + WALL_GUARD_MARGIN + travel
         xy = dyn[:, :2].tolist()
         bounds = self._bound_all.tolist()
         guarded = []
@@ -660,7 +660,7 @@ class World:
         self._dyn = None
 
     def _push_inside(self, body: pymunk.Body, verts: np.ndarray) -> bool:
-        limit = camera.WALL_INNER_RADIUS
+        limit = robot.WALL_INNER_RADIUS
         if np.hypot(verts[:, 0], verts[:, 1]).max() - limit <= CONTAINMENT_TOLERANCE / 2.0:
             return False  # the common case, the loop's first test below, without its set-up
         shift = np.zeros(2)

@@ -20,7 +20,7 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 from backend.sim.scenes import GOAL_RADIUS_RANGE
 from backend.supervisors.base import Observation
 from backend.supervisors.tiers import COST_PER_DEMO
@@ -101,7 +101,7 @@ class AnalyticalSupervisor:
 
     depth: where the goal's centre should end up, measured from the palm's front face along the
       fingers. It must exceed the largest goal radius (else the palm pushes the goal) and stay
-      short of camera.FINGER_LENGTH (else the goal is not between the fingers).
+      short of robot.FINGER_LENGTH (else the goal is not between the fingers).
     align_tolerance: the arm extends only once it points within this angle (rad) of the goal,
       so it does not sweep the goal sideways with the fingers on the way in.
     """
@@ -112,9 +112,9 @@ class AnalyticalSupervisor:
     align_tolerance: float = math.radians(4.0)
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.depth < camera.FINGER_LENGTH:
+        if not 0.0 < self.depth < robot.FINGER_LENGTH:
             raise ValueError(
-                f"depth must be in (0, {camera.FINGER_LENGTH}) m (the fingers' length), "
+                f"depth must be in (0, {robot.FINGER_LENGTH}) m (the fingers' length), "
                 f"got {self.depth}"
             )
         if not self.align_tolerance > 0:

@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from backend.sim import camera, limits
+from backend.sim import limits, robot
 from backend.sim.config import SceneConfig
 from backend.sim.outcome import Outcome, is_enclosed
 from backend.sim.shapes import get_shape
@@ -60,7 +60,7 @@ _BASE = np.asarray(limits.ARM_BASE, dtype=np.float64)
 _BOUNDS = limits.STEP_BOUNDS
 _JL = limits.JOINT_LIMITS
 # Half-width of the lane the palm sweeps (the palm is the gripper's widest part), plus a margin.
-LANE_HALF_WIDTH: float = camera.PALM_WIDTH / 2.0 + 0.01
+LANE_HALF_WIDTH: float = robot.PALM_WIDTH / 2.0 + 0.01
 # Candidate table turns the worker considers, every 10 degrees all the way round.
 CANDIDATE_TURNS: np.ndarray = np.radians(np.arange(-180.0, 180.0, 10.0))
 # Clutter outlines are sampled this finely (metres) to judge what lies in a lane.
@@ -189,9 +189,9 @@ def lane_blocking(
     rel = pts - _BASE
     s = np.einsum("kpj,kj->kp", rel, d)
     u = np.einsum("kpj,kj->kp", rel, n)
-    s_start = float(limits.INITIAL_STATE[1]) - camera.PALM_DEPTH
+    s_start = float(limits.INITIAL_STATE[1]) - robot.PALM_DEPTH
     s_palm = dist - depth  # palm front face at the end
-    s_tips = s_palm + camera.FINGER_LENGTH
+    s_tips = s_palm + robot.FINGER_LENGTH
     in_lane = (s >= s_start) & (s <= s_tips[:, None]) & (np.abs(u) <= LANE_HALF_WIDTH)
     in_mouth = in_lane & (s >= s_palm[:, None]) & (np.abs(u) <= opening / 2.0 + 0.01)
     counts = np.bincount(owner, minlength=n_objects).astype(np.float64)
@@ -216,10 +216,10 @@ def clutter_between_fingers(world: World, state: np.ndarray | None = None) -> fl
     points, _, n_objects = scene_outline(world)
     if not n_objects:
         return 0.0
-    g = camera.arm_geometry(s)
+    g = robot.arm_geometry(s)
     rel = points - g["palm_centre"]
     along, across = rel @ g["direction"], rel @ g["lateral"]
-    inside = (along >= 0.0) & (along <= camera.FINGER_LENGTH) & (np.abs(across) <= s[2] / 2.0)
+    inside = (along >= 0.0) & (along <= robot.FINGER_LENGTH) & (np.abs(across) <= s[2] / 2.0)
     return float(inside.sum()) * OUTLINE_STEP
 
 
@@ -387,8 +387,8 @@ class SimCrowdSupervisor:
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {value}")
-        if not 0.0 < self.depth < camera.FINGER_LENGTH:
-            raise ValueError(f"depth must be in (0, {camera.FINGER_LENGTH}) m, got {self.depth}")
+        if not 0.0 < self.depth < robot.FINGER_LENGTH:
+            raise ValueError(f"depth must be in (0, {robot.FINGER_LENGTH}) m, got {self.depth}")
         if not self.cost_per_demo >= 0:
             raise ValueError(f"cost_per_demo must be non-negative, got {self.cost_per_demo}")
 

@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from backend.sim import camera, limits
+from backend.sim import limits, robot
 from backend.sim.outcome import Outcome, is_enclosed
 from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.base import Observation
@@ -97,7 +97,7 @@ def rollout_score(
     outcome = world.outcome()
     clean = outcome == Outcome.ENCLOSED
     clutter = 0.0 if clean else clutter_between_fingers(world, state)
-    centre = camera.arm_geometry(state)["gripper_centre"]
+    centre = robot.arm_geometry(state)["gripper_centre"]
     distance = float(np.linalg.norm(world.goal_position() - centre))
     score = 3.0 * outcome - 20.0 * clutter - 5.0 * distance
     if first_enclosed is not None:

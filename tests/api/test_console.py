@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 from api_support import PASSWORD, labels_body
 
-from backend.db.models import Label, Person, Run
-from backend.db.reviews import LabelReview
+from backend.db.models import Label, LabelReview, Person, Run
 from backend.learning.dataset import LabelledDataset
 
 
@@ -365,7 +364,7 @@ def test_a_rejected_label_leaves_the_datasets_and_keeps_its_cost_marked(world):
 def test_training_leaves_out_rejected_labels(world):
     """The worker's inputs: the round's roll-out without the rejected frame, and the aggregated
     dataset without rows of labels rejected after they were trained on."""
-    from backend.db.online import OnlineRollout
+    from backend.db.models import OnlineRollout
     from backend.db.reviews import review_label
     from worker.handlers import without_rejected
 

@@ -15,12 +15,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from backend.api.app import create_app
-from backend.db.marketplaces import (
-    MarketplaceSession,
-    MarketplaceWorker,
-    set_completion_code,
-)
-from backend.db.models import Assignment, Person
+from backend.db.marketplaces import set_completion_code
+from backend.db.models import Assignment, MarketplaceSession, MarketplaceWorker, Person
 
 WORKER = "A1B2C3D4E5F6G7"
 HIT = "3AQN9REUTFGXCRWFMO4I1FQYKVYYDT"

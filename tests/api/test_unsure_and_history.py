@@ -11,8 +11,7 @@ import pytest
 from api_support import labels_body, rendered_frames
 from sqlalchemy import func, select
 
-from backend.db.models import CostEntry, Label
-from backend.db.unsure import UnsureFrame
+from backend.db.models import CostEntry, Label, UnsureFrame
 
 
 def _take(world, headers) -> dict:

@@ -16,7 +16,7 @@ from sqlalchemy import update
 
 from backend.db.rollouts import analytical_frames as simulated_frames
 from backend.health import free_port, server_env, start_server
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO / "artifacts" / "screenshots"
@@ -279,8 +279,8 @@ def state_of(frame: dict) -> np.ndarray:
 
 def rightward_sign(state: np.ndarray) -> int:
     """+1 if a larger rotation moves the palm right on screen (computed with the Python camera)."""
-    a = camera.world_to_pixel(camera.arm_geometry(state)["palm_centre"])
+    a = camera.world_to_pixel(robot.arm_geometry(state)["palm_centre"])
     s2 = state.copy()
     s2[0] += 0.01
-    b = camera.world_to_pixel(camera.arm_geometry(s2)["palm_centre"])
+    b = camera.world_to_pixel(robot.arm_geometry(s2)["palm_centre"])
     return 1 if b[0] > a[0] else -1

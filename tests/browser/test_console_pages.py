@@ -19,8 +19,7 @@ from browser_helpers import (
 )
 
 from backend.db.labelling import record_programmatic_labels
-from backend.db.models import Label
-from backend.db.online import RunLoop
+from backend.db.models import Label, RunLoop
 from backend.db.policies import add_evaluation, add_policy_version, policy_store
 from backend.db.rollouts import create_rollout
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from browser_helpers import clamp, open_label_page, screenshot, state_of
 
-from backend.sim import camera
+from backend.sim import camera, robot
 
 pytestmark = pytest.mark.browser
 
@@ -19,7 +19,7 @@ def palm_x(state: np.ndarray, label: list[float]) -> float:
     """Where the corrected arm's palm is on screen (u, pixels), by the Python camera."""
     r, e, t = label
     moved = state + np.array([r, e, 0.0, t])
-    return float(camera.world_to_pixel(camera.arm_geometry(moved)["palm_centre"])[0])
+    return float(camera.world_to_pixel(robot.arm_geometry(moved)["palm_centre"])[0])
 
 
 def test_the_rotation_slider_moves_the_way_the_arm_turns(page, server, data):

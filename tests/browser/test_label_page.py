@@ -20,7 +20,7 @@ from browser_helpers import (
     state_of,
 )
 
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 
 pytestmark = pytest.mark.browser
 
@@ -132,7 +132,7 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
     # extends): the palm moves GAIN x the pointer's travel along the arm.
     r0, e0, t0 = expected.start(0)
     s0 = state_of(frames[0])
-    geometry = camera.arm_geometry(s0 + np.array([r0, e0, 0, 0]))
+    geometry = robot.arm_geometry(s0 + np.array([r0, e0, 0, 0]))
     sign = 1.0 if e0 <= 0 else -1.0
     palm = client_of_world(page, geometry["palm_centre"])
     ahead = client_of_world(page, geometry["palm_centre"] + sign * 0.05 * geometry["direction"])
@@ -150,7 +150,7 @@ def test_crowd_worker_labels_a_whole_rollout_with_mouse_and_keyboard(page, serve
 
     # Mouse: drag sideways from the palm: the ghost turns by the sideways travel over the palm's
     # distance from the base (its palm follows the pointer; nearer the base is no coarser).
-    ghost = camera.arm_geometry(s0 + np.array([*expected.labels[0][:2], 0, 0]))
+    ghost = robot.arm_geometry(s0 + np.array([*expected.labels[0][:2], 0, 0]))
     p0 = client_of_world(page, ghost["palm_centre"])
     side = client_of_world(page, ghost["palm_centre"] + 0.03 * ghost["lateral"])
     drag(page, p0, side)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from browser_helpers import client_of_world, drag, open_label_page, screenshot, state_of
 
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 
 pytestmark = pytest.mark.browser
 
@@ -28,7 +28,7 @@ def extension_drag(page, frame: dict, pixels: float, shift: bool = False) -> flo
     extension it gave."""
     reset(page)
     state = state_of(frame)
-    g = camera.arm_geometry(state)
+    g = robot.arm_geometry(state)
     way = -1.0 if state[1] > np.mean(limits.JOINT_LIMITS[1]) else 1.0
     palm = client_of_world(page, g["palm_centre"])
     along = client_of_world(page, g["palm_centre"] + way * 0.02 * g["direction"]) - palm
@@ -49,7 +49,7 @@ def test_zoom_shows_the_arm_and_goal_larger_and_makes_drags_finer(page, server, 
     view = page.evaluate("window.ladder.overlay.view")
     assert view["size"] <= limits.IMAGE_SIZE / 2.5  # at least 2.5x as large
     # The arm's palm is in the view, and the goal too when near it (else the inset shows it).
-    palm = camera.world_to_pixel(camera.arm_geometry(state)["palm_centre"])
+    palm = camera.world_to_pixel(robot.arm_geometry(state)["palm_centre"])
     goal = page.evaluate("window.ladder.overlay.goalPixel()")
     assert goal is not None
     near = max(abs(palm[0] - goal[0]), abs(palm[1] - goal[1])) < 50
@@ -82,7 +82,7 @@ def test_fine_drags_shift_and_near_the_base(page, server, data):
     assert abs(fine) == pytest.approx(abs(plain) / 5, rel=0.1)
 
     # Sideways 20 px at the palm, and 20 px near the base: no more rotation near the base.
-    g = camera.arm_geometry(state)
+    g = robot.arm_geometry(state)
     base = np.asarray(limits.ARM_BASE)
     turns = []
     for where in (g["palm_centre"], base + 0.3 * (g["palm_centre"] - base)):

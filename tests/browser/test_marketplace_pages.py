@@ -172,8 +172,7 @@ def test_an_mturk_hit_round_trip_through_a_stand_in_of_mturk(page, market_server
     assert form["assignmentId"] == assignment
     assert form["labels"] == str(FRAMES) and len(form["receipt"]) == 20
     with market_server.db.session(write=False) as s:
-        from backend.db.marketplaces import MarketplaceSession
-        from backend.db.models import Assignment
+        from backend.db.models import Assignment, MarketplaceSession
 
         session = s.query(MarketplaceSession).filter_by(external_id=assignment).one()
         assert session.assignment_id == form["ladderAssignment"]

@@ -17,7 +17,7 @@ from browser_helpers import (
     state_of,
 )
 
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 
 pytestmark = pytest.mark.browser
 
@@ -36,7 +36,7 @@ def test_the_page_draws_the_arm_where_the_simulator_puts_it(page, server, data):
         named,
     )
     for state, arm in zip(states, js, strict=True):
-        py = camera.arm_geometry(state)
+        py = robot.arm_geometry(state)
         assert arm["palmCentre"] == pytest.approx(py["palm_centre"].tolist(), abs=1e-12)
         assert arm["gripperCentre"] == pytest.approx(py["gripper_centre"].tolist(), abs=1e-12)
         assert np.allclose(arm["shaft"], py["shaft"], atol=1e-12)
@@ -56,7 +56,7 @@ def test_the_page_draws_the_arm_where_the_simulator_puts_it(page, server, data):
     state = np.array([frame["state"][n] for n in limits.CONTROL_NAMES])
     ghost = np.clip(state + np.array(label), lo, hi)
     canvas_px = page.evaluate("document.getElementById('overlay').width") / limits.IMAGE_SIZE
-    for finger in camera.arm_geometry(ghost)["fingers"]:
+    for finger in robot.arm_geometry(ghost)["fingers"]:
         u, v = camera.world_to_pixel(finger.mean(axis=0))
         r, g, b, _ = page.evaluate(
             "([x, y]) => Array.from(document.getElementById('overlay').getContext('2d')"

@@ -10,8 +10,7 @@ import pytest
 from browser_helpers import clamp, drag, ghost_palm, screenshot, sign_in
 from sqlalchemy import select
 
-from backend.db.known_answers import KnownAnswerResponse
-from backend.db.models import Person
+from backend.db.models import KnownAnswerResponse, Person
 from backend.sim import limits
 
 pytestmark = pytest.mark.browser

@@ -10,12 +10,12 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from backend.sim import camera, limits
+from backend.sim import limits, robot
 from backend.sim.config import PlacedObject, SceneConfig
 from backend.sim.scenes import sample_scene
 from backend.sim.world import CONTAINMENT_TOLERANCE, MAX_BODY_SPEED, World
 
-INSIDE = camera.WALL_INNER_RADIUS + CONTAINMENT_TOLERANCE + 1e-9
+INSIDE = robot.WALL_INNER_RADIUS + CONTAINMENT_TOLERANCE + 1e-9
 
 
 def _max_radius(world: World) -> float:
@@ -80,7 +80,7 @@ def test_without_the_containment_step_these_controls_do_push_objects_off(monkeyp
 
 def test_an_object_squeezed_against_the_wall_stays_inside():
     # A bar lying by the far wall, the arm driven straight through it and on past the wall.
-    bar = PlacedObject("bar", 1.0, 0.0, camera.WALL_INNER_RADIUS - 0.02, 0.0)
+    bar = PlacedObject("bar", 1.0, 0.0, robot.WALL_INNER_RADIUS - 0.02, 0.0)
     world = World(SceneConfig(goal_x=-0.15, goal_y=0.0, goal_radius=0.03, clutter=(bar,)))
     for _ in range(limits.T):
         world.step(np.array([0.0, limits.STEP_BOUNDS[1], 0.0, 0.0]))

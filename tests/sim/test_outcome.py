@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from backend.sim import camera
+from backend.sim import robot
 from backend.sim.outcome import TOUCH_TOLERANCE, Outcome, outcome
 
 R = 0.03  # goal radius
@@ -13,7 +13,7 @@ R = 0.03  # goal radius
 
 def _gripper_point(state: np.ndarray, along: float, left: float) -> np.ndarray:
     """A world point given in the gripper's frame (from the palm's front face, to the left)."""
-    g = camera.arm_geometry(state)
+    g = robot.arm_geometry(state)
     return g["palm_centre"] + along * g["direction"] + left * g["lateral"]
 
 
@@ -26,22 +26,22 @@ STATES = [
 
 @pytest.mark.parametrize("state", STATES)
 def test_goal_between_the_fingers_is_enclosed(state):
-    mid = _gripper_point(state, camera.FINGER_LENGTH / 2, 0.0)
+    mid = _gripper_point(state, robot.FINGER_LENGTH / 2, 0.0)
     assert outcome(mid, R, state) == Outcome.ENCLOSED
-    near_tip = _gripper_point(state, camera.FINGER_LENGTH - 0.001, 0.0)
+    near_tip = _gripper_point(state, robot.FINGER_LENGTH - 0.001, 0.0)
     assert outcome(near_tip, R, state) == Outcome.ENCLOSED
 
 
 @pytest.mark.parametrize("state", STATES)
 def test_goal_far_from_the_gripper_is_not_touched(state):
-    far = _gripper_point(state, camera.FINGER_LENGTH + R + 0.05, 0.0)
+    far = _gripper_point(state, robot.FINGER_LENGTH + R + 0.05, 0.0)
     assert outcome(far, R, state) == Outcome.NO_TOUCH
 
 
 @pytest.mark.parametrize("state", STATES)
 def test_goal_against_a_fingers_outer_face_touches(state):
-    outer = state[2] / 2 + camera.FINGER_WIDTH
-    along = camera.FINGER_LENGTH  # level with the tips, clear of the palm's rail
+    outer = state[2] / 2 + robot.FINGER_WIDTH
+    along = robot.FINGER_LENGTH  # level with the tips, clear of the palm's rail
     touching = _gripper_point(state, along, outer + R)
     assert outcome(touching, R, state) == Outcome.TOUCH
     mirrored = _gripper_point(state, along, -(outer + R))
@@ -52,26 +52,26 @@ def test_goal_against_a_fingers_outer_face_touches(state):
 
 def test_goal_at_the_finger_tips_or_behind_the_palm_touches():
     state = STATES[0]
-    half = state[2] / 2 + camera.FINGER_WIDTH / 2  # on a finger's centre line
-    tip = _gripper_point(state, camera.FINGER_LENGTH + R, half)
+    half = state[2] / 2 + robot.FINGER_WIDTH / 2  # on a finger's centre line
+    tip = _gripper_point(state, robot.FINGER_LENGTH + R, half)
     assert outcome(tip, R, state) == Outcome.TOUCH
-    behind = _gripper_point(state, -camera.PALM_DEPTH - R, 0.05)
+    behind = _gripper_point(state, -robot.PALM_DEPTH - R, 0.05)
     assert outcome(behind, R, state) == Outcome.TOUCH
 
 
 def test_goal_past_the_tips_is_not_enclosed():
     state = STATES[0]
     # centre past the tips, disc against the left finger's tip: in contact, not held
-    p = _gripper_point(state, camera.FINGER_LENGTH + 0.01, state[2] / 2 - 0.01)
+    p = _gripper_point(state, robot.FINGER_LENGTH + 0.01, state[2] / 2 - 0.01)
     assert outcome(p, R, state) == Outcome.TOUCH
     # centred in front of the opening, narrower than it: touches neither finger
-    p = _gripper_point(state, camera.FINGER_LENGTH + 0.005, 0.0)
+    p = _gripper_point(state, robot.FINGER_LENGTH + 0.005, 0.0)
     assert outcome(p, R, state) == Outcome.NO_TOUCH
 
 
 def test_disc_larger_than_the_opening_is_not_enclosed():
     state = np.array([0.0, 0.40, 0.03, 0.0])  # opening 3 cm, disc 6 cm across
-    mid = _gripper_point(state, camera.FINGER_LENGTH / 2, 0.0)
+    mid = _gripper_point(state, robot.FINGER_LENGTH / 2, 0.0)
     assert outcome(mid, R, state) == Outcome.TOUCH
 
 
@@ -102,14 +102,14 @@ def _square(centre: np.ndarray, half: float) -> np.ndarray:
 
 @pytest.mark.parametrize("state", STATES)
 def test_clutter_caught_between_the_fingers_spoils_the_grasp(state):
-    goal = _gripper_point(state, camera.FINGER_LENGTH * 0.7, 0.0)
-    caught = _square(_gripper_point(state, camera.FINGER_LENGTH * 0.15, 0.0), 0.01)
+    goal = _gripper_point(state, robot.FINGER_LENGTH * 0.7, 0.0)
+    caught = _square(_gripper_point(state, robot.FINGER_LENGTH * 0.15, 0.0), 0.01)
     assert outcome(goal, R, state, [caught]) == Outcome.TOUCH
 
 
 @pytest.mark.parametrize("state", STATES)
 def test_clutter_outside_the_fingers_leaves_the_grasp_clean(state):
-    goal = _gripper_point(state, camera.FINGER_LENGTH / 2, 0.0)
-    beside = _square(_gripper_point(state, camera.FINGER_LENGTH / 2, state[2] / 2 + 0.05), 0.01)
-    ahead = _square(_gripper_point(state, camera.FINGER_LENGTH + 0.03, 0.0), 0.01)
+    goal = _gripper_point(state, robot.FINGER_LENGTH / 2, 0.0)
+    beside = _square(_gripper_point(state, robot.FINGER_LENGTH / 2, state[2] / 2 + 0.05), 0.01)
+    ahead = _square(_gripper_point(state, robot.FINGER_LENGTH + 0.03, 0.0), 0.01)
     assert outcome(goal, R, state, [beside, ahead]) == Outcome.ENCLOSED

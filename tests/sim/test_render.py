@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from backend.sim import camera, limits, render
+from backend.sim import camera, limits, render, robot
 from backend.sim.config import PlacedObject, SceneConfig
 from backend.sim.scenes import load_test_set
 from backend.sim.world import World
@@ -79,11 +79,11 @@ def test_things_are_drawn_where_the_camera_puts_them():
     assert code_at(w.goal_position()) == _code(render.GOAL)
     _, square_xy, _ = w.clutter_poses()[0]
     assert code_at(square_xy) == _code(render.CLUTTER)
-    g = camera.arm_geometry(w.state)
+    g = robot.arm_geometry(w.state)
     assert code_at(g["fingers"][0].mean(axis=0)) == _code(render.GRIPPER)
     assert code_at(g["fingers"][1].mean(axis=0)) == _code(render.GRIPPER)
     assert code_at(g["base"]) == _code(render.SHAFT)
-    assert code_at([0.0, camera.WALL_INNER_RADIUS + 0.007]) == _code(render.WALL)
+    assert code_at([0.0, robot.WALL_INNER_RADIUS + 0.007]) == _code(render.WALL)
     assert code_at([-0.15, -0.15]) == _code(render.TABLE)
     assert code_at([0.36, 0.28]) == _code(render.BACKGROUND)
 
@@ -152,7 +152,7 @@ def test_the_geometry_description_is_json_and_matches_the_camera():
     )
     # and the fingers from the documented frame
     state = np.array([0.3, 0.5, 0.1, 0.0])
-    g = camera.arm_geometry(state)
+    g = robot.arm_geometry(state)
     d_axis = np.array([-np.sin(0.3), np.cos(0.3)])
     assert np.allclose(g["palm_centre"], np.array(d["arm_base"]) + 0.5 * d_axis)
     lateral = np.array([-np.cos(0.3), -np.sin(0.3)])  # to the arm's left
@@ -161,7 +161,7 @@ def test_the_geometry_description_is_json_and_matches_the_camera():
     assert np.isclose(left.max() - left.min(), d["finger_width"])
     # and the turntable's mark
     phi, mark = 0.4, d["table_mark"]
-    poly = camera.table_mark_polygon(phi)
+    poly = robot.table_mark_polygon(phi)
     along = poly @ np.array([np.cos(phi), np.sin(phi)])
     across = poly @ np.array([-np.sin(phi), np.cos(phi)])
     assert np.allclose(sorted(set(np.round(along, 9))), [mark["inner"], mark["outer"]])

@@ -6,7 +6,7 @@ import numpy as np
 import pymunk
 import pytest
 
-from backend.sim import camera, limits
+from backend.sim import limits, robot
 from backend.sim.config import PlacedObject, SceneConfig
 from backend.sim.scenes import (
     GOAL_RADIUS_RANGE,
@@ -52,10 +52,10 @@ def _pymunk_overlaps(config: SceneConfig) -> list[tuple[str, str]]:
 def _assert_valid_start(config: SceneConfig) -> None:
     lo, hi = GOAL_RADIUS_RANGE
     assert lo <= config.goal_radius <= hi
-    assert math.hypot(config.goal_x, config.goal_y) + config.goal_radius < camera.WALL_INNER_RADIUS
+    assert math.hypot(config.goal_x, config.goal_y) + config.goal_radius < robot.WALL_INNER_RADIUS
     for o in config.clutter:
         for part in placed_parts(o.shape, o.scale, o.x, o.y, o.angle):
-            assert np.linalg.norm(part, axis=1).max() < camera.WALL_INNER_RADIUS
+            assert np.linalg.norm(part, axis=1).max() < robot.WALL_INNER_RADIUS
     assert _pymunk_overlaps(config) == []
 
 
@@ -153,7 +153,7 @@ def test_corridor_check_on_constructed_scenes():
     # the corridor runs from the retracted palm along the base->goal ray and ends at the goal
     lane = corridor(SceneConfig(**base))
     ends = [0.5 * (lane[0] + lane[3]), 0.5 * (lane[1] + lane[2])]
-    start = camera.arm_geometry(limits.INITIAL_STATE)["palm_centre"]
+    start = robot.arm_geometry(limits.INITIAL_STATE)["palm_centre"]
     np.testing.assert_allclose(ends[0], start, atol=1e-12)
     np.testing.assert_allclose(ends[1], (0.0, 0.15), atol=1e-12)
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from backend.sim import camera, limits
+from backend.sim import limits, robot
 from backend.sim.config import PlacedObject, SceneConfig
 from backend.sim.outcome import Outcome
 from backend.sim.scenes import load_test_set, sample_scene
@@ -32,12 +32,12 @@ def test_a_new_world_starts_at_the_initial_state():
 @pytest.mark.parametrize("phi", [0.0, 1.3, -2.5])
 def test_the_physical_arm_is_where_the_drawn_arm_is(phi):
     # The kinematic bodies live in the turntable's frame; turned back by the table's angle they
-    # must sit exactly on camera.arm_geometry, which the renderer and the outcome use.
+    # must sit exactly on robot.arm_geometry, which the renderer and the outcome use.
     w = World(_scene())
     w.step(np.array([0.2, 0.01, -0.004, 0.0]))
     w._state = np.array([0.3, 0.45, 0.09, phi])
     w._set_arm_pose(w._state)
-    g = camera.arm_geometry(w.state)
+    g = robot.arm_geometry(w.state)
     c, s = math.cos(phi), math.sin(phi)
     rot = np.array([[c, -s], [s, c]])
     palm_body, *finger_bodies = w._arm_bodies
@@ -91,7 +91,7 @@ def test_the_palm_pushes_an_object_in_its_way():
     for _ in range(30):
         w.step(EXTEND)
     ((_, xy, _),) = w.clutter_poses()
-    palm_y = camera.arm_geometry(w.state)["palm_centre"][1]
+    palm_y = robot.arm_geometry(w.state)["palm_centre"][1]
     assert xy[1] > start[1] + 0.05
     assert xy[1] > palm_y  # pushed ahead of the palm, not passed through
     assert abs(xy[0]) < 0.05

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from backend.sim import camera
+from backend.sim import robot
 from backend.sim.config import PlacedObject, SceneConfig
 from backend.sim.outcome import outcome as judge_outcome
 from backend.sim.world import World
@@ -30,7 +30,7 @@ def test_the_outcome_is_the_judges_for_goals_all_around_the_gripper(controls):
     for c in controls:
         world.step(np.array(c))
     snapshot = world.snapshot()
-    centre, direction, lateral = camera.arm_frame(world.state)
+    centre, direction, lateral = robot.arm_frame(world.state)
     seen = set()
     for along in np.linspace(-0.12, 0.18, 31):
         for side in np.linspace(-0.16, 0.16, 33):

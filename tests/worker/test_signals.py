@@ -13,8 +13,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from backend.db.models import Job, PolicyVersion
-from backend.db.online import RunLoop
+from backend.db.models import Job, PolicyVersion, RunLoop
 
 # Signal handling is the same code on every database; SQLite keeps these process tests quick.
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]

@@ -28,14 +28,9 @@ from backend.api.deps import DatabaseDep, FrameStoreDep, SettingsDep
 from backend.api.pages.rendering import forbidden, page_user, render, secure_headers, to_login
 from backend.api.security import CSRF_FORM_FIELD, Principal, check_csrf
 from backend.db.errors import Conflict, NotFound
-from backend.db.known_answers import (
-    KnownAnswer,
-    KnownAnswerResponse,
-    is_known_answer_run,
-    quality_scores,
-)
+from backend.db.known_answers import is_known_answer_run, quality_scores
 from backend.db.ledger import costs_by_person, costs_for_run
-from backend.db.models import Frame, Person, Role, Rollout
+from backend.db.models import Frame, KnownAnswer, KnownAnswerResponse, Person, Role, Rollout
 from backend.db.online import (
     TERMINAL_RUN_STATUSES,
     cancel_run,
@@ -65,8 +60,9 @@ from backend.db.rollouts import frames_of
 from backend.db.runs import create_run, get_run, list_runs
 from backend.learning.spec import RunSpec
 from backend.settings import Settings
-from backend.sim.camera import arm_geometry, world_to_pixel
+from backend.sim.camera import world_to_pixel
 from backend.sim.limits import CONTROL_NAMES
+from backend.sim.robot import arm_geometry
 from backend.supervisors.tiers import COST_PER_DEMO, SIMULATED_TIERS, TIERS, Tier
 
 router = APIRouter(include_in_schema=False)

@@ -31,7 +31,7 @@ from backend.api.deps import AdminUser, DatabaseDep, SettingsDep
 from backend.api.schemas import ErrorOut
 from backend.db import known_answers as ka
 from backend.db.base import utcnow
-from backend.db.models import CostEntry, Evaluation, Person, Run
+from backend.db.models import CostEntry, Evaluation, KnownAnswerResponse, Person, Run
 from backend.db.runs import get_run
 from backend.supervisors.tiers import SIMULATED_TIERS, TIERS
 
@@ -228,9 +228,7 @@ def build_overview(session: Session) -> Overview:
         )
     # Quality answers change the people table but not the ledger: include them in the stamp.
     answered = session.scalar(
-        select(func.count(ka.KnownAnswerResponse.id)).where(
-            ka.KnownAnswerResponse.control.is_not(None)
-        )
+        select(func.count(KnownAnswerResponse.id)).where(KnownAnswerResponse.control.is_not(None))
     )
     version = f"{_version(session)}.{answered}.{len(runs)}"
     totals = Totals(

@@ -24,7 +24,7 @@ class WorldOut(BaseModel):
     joint_limits: list[list[float]] = Field(description="[lo, hi] of each state component")
     steps_per_rollout: int = Field(description="T, frames in one roll-out")
     image_size: int = Field(description="frames are image_size x image_size RGB")
-    geometry: dict[str, Any] = Field(description="camera and arm constants (camera.py)")
+    geometry: dict[str, Any] = Field(description="camera and arm constants (camera.py, robot.py)")
 
 
 def world_description() -> WorldOut:

@@ -1,5 +1,6 @@
-// The camera and the arm's drawn geometry, re-implemented from backend/sim/camera.py using the
-// constants the server sends (GET /api/v1/world): no number here is retyped from the simulator.
+// The camera and the arm's drawn geometry, re-implemented from backend/sim/camera.py and robot.py
+// using the constants the server sends (GET /api/v1/world): no number here is retyped from the
+// simulator.
 
 export class Geometry {
   constructor(world) {
@@ -29,7 +30,7 @@ export class Geometry {
   }
 
   // The arm's parts in world coordinates for a state {rotation, extension, gripper}, as
-  // camera.arm_geometry / camera.arm_polygons: rectangles given in the gripper's frame (along the
+  // robot.arm_geometry / robot.arm_polygons: rectangles given in the gripper's frame (along the
   // arm from the palm's front face, and to the arm's left), corners in the same order.
   arm(state) {
     const g = this.g;
@@ -63,7 +64,7 @@ export class Geometry {
     };
   }
 
-  // The turntable's mark (camera.table_mark_polygon) at a table angle: a radial bar, CCW corners.
+  // The turntable's mark (robot.table_mark_polygon) at a table angle: a radial bar, CCW corners.
   tableMark(turntable) {
     const m = this.g.table_mark;
     const d = [Math.cos(turntable), Math.sin(turntable)];
