@@ -353,7 +353,11 @@ def paper_full(args: argparse.Namespace) -> None:
         print(f"paper 400x200, fast path: {fastpath.unavailable_reason()}")
     for path in paths:
         cfg = TrainingConfig(
-            iterations=PAPER_ITERATIONS, batch_size=PAPER_BATCH, optimizer="sgd", path=path
+            iterations=PAPER_ITERATIONS,
+            batch_size=PAPER_BATCH,
+            optimizer="sgd",
+            path=path,
+            progress=False,
         )
         t0 = time.perf_counter()
         train(paper_policy(init), big, cfg)

@@ -191,12 +191,14 @@ def _load_results(path: Path) -> dict[str, Any]:
 
 
 def _all_runs() -> tuple[list[dict[str, Any]], str]:
-    runs, machine = [], "?"
+    """Every run of every results file, and the machines they ran on (a run's own, else its
+    file's last)."""
+    runs, machines = [], set()
     for path in sorted(HERE.glob("results-*.json")):
         data = json.loads(path.read_text())
         runs += data["runs"]
-        machine = data.get("machine", machine)
-    return runs, machine
+        machines |= {r.get("machine", data.get("machine", "?")) for r in data["runs"]}
+    return runs, "; ".join(sorted(machines))
 
 
 def _save_results(results: dict[str, Any], path: Path) -> None:
@@ -267,6 +269,7 @@ def cmd_search(args: argparse.Namespace) -> None:
                 "train_seconds": seconds,
                 "outcomes": result.outcomes,
                 "score": result.score,
+                "machine": _machine(),
             }
             results["runs"].append(run)
             results["machine"] = _machine()
@@ -310,17 +313,15 @@ def cmd_report(args: argparse.Namespace) -> None:
 
     runs, machine = _all_runs()
     rows = summarise(runs)
-    data = (
-        json.loads((DATA / f"{TIER}.json").read_text()) if (DATA / f"{TIER}.json").is_file() else {}
-    )
     lines = [
         "# Architecture search — SIMULATION results",
         "",
-        f"Dataset: the first {SEARCH_DEMOS} of {data.get('demos', '?')} sim_expert "
-        "demonstrations on cluttered scenes of training "
+        f"Dataset: the first {SEARCH_DEMOS} sim_expert demonstrations of `run.py data` (the "
+        "same for any --demos of at least that many) on cluttered scenes of training "
         f"shapes (scene seeds {DATA_SEED}+). Score: mean outcome (0–2) on the 20 validation "
         "configurations (training shapes), never the test set. 95% CI: bootstrap over the "
-        "episodes of all seeds. Machine: " + machine + ".",
+        "episodes of all seeds. Machines: " + machine + " (training is not bit-identical "
+        "across CPUs: the same seed can score differently on another machine).",
         "",
         "| rank | candidate | scores per seed | mean | 95% CI | iterations | train s (median) |",
         "|---|---|---|---|---|---|---|",
