@@ -30,6 +30,11 @@ class WorkerSettings(BaseSettings):
     # cores: 541 samples/s on one thread, 112 on two; benchmarks/train.py). Scale out with
     # processes (`ladder worker --concurrency N`) instead.
     torch_threads: int = Field(default=1, ge=1, description="torch's intra-op threads per process")
+    # A worker started while the database restarts (or before it is up) waits for it, as a
+    # running worker rides out an outage, instead of exiting (benchmarks/faults.py, drill 3).
+    database_wait_seconds: float = Field(
+        default=120.0, ge=0, description="at start, how long to wait for an unreachable database"
+    )
     # Fault injection for tests and drills: "kind=seconds,..." holds each job of that kind for so
     # long after its work is computed and before its result is committed (where a crash hurts most).
     hold: str = Field(default="", description="kind=seconds,... (fault-injection drills)")

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import logging
 import os
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from backend.db.session import Database
     from backend.settings import Settings
+
+log = logging.getLogger("ladder.database")
 
 
 def missing_sqlite_file(url: str) -> Path | None:
@@ -23,9 +27,15 @@ def missing_sqlite_file(url: str) -> Path | None:
     return None if path.exists() else path
 
 
-def open_database() -> tuple[Settings, Database]:
-    """Settings and an open Database; a ValueError naming `ladder migrate` on an old schema."""
+def open_database(wait_seconds: float = 0.0) -> tuple[Settings, Database]:
+    """Settings and an open Database; a ValueError naming `ladder migrate` on an old schema.
+
+    wait_seconds > 0: while the database refuses connections (a server restarting, or not up
+    yet), try again with a growing pause for up to that long before giving up.
+    """
     # Imported here so that `ladder --help` and the simulator's commands stay quick to start.
+    from sqlalchemy.exc import OperationalError
+
     from backend.db.migrate import SchemaOutOfDate, check_schema_current
     from backend.db.session import Database
     from backend.settings import get_settings
@@ -49,9 +59,24 @@ def open_database() -> tuple[Settings, Database]:
         )
     check_data_dir_writable(settings)  # one line naming a read-only folder, not a traceback
     db = Database(settings.sqlalchemy_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
-    try:
-        check_schema_current(db.engine)
-    except SchemaOutOfDate as exc:
-        db.dispose()
-        raise ValueError(str(exc)) from None
-    return settings, db
+    deadline, pause = time.monotonic() + wait_seconds, 0.5
+    while True:
+        try:
+            check_schema_current(db.engine)
+            return settings, db
+        except SchemaOutOfDate as exc:
+            db.dispose()
+            raise ValueError(str(exc)) from None
+        except OperationalError as exc:
+            if time.monotonic() + pause > deadline:
+                db.dispose()
+                raise
+            log.warning(
+                "database unreachable (%s); trying again in %.1f s", _first_line(exc), pause
+            )
+            time.sleep(pause)
+            pause = min(pause * 2, 5.0)
+
+
+def _first_line(exc: Exception) -> str:
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -66,7 +66,7 @@ def _run_one(args: argparse.Namespace) -> int:
 
     worker_settings = WorkerSettings()
     torch.set_num_threads(worker_settings.torch_threads)
-    settings, db = open_database()
+    settings, db = open_database(wait_seconds=worker_settings.database_wait_seconds)
     # The server's /metrics reads this folder: jobs, durations, programmatic labels.
     metrics.enable(settings.metrics_folder)
     worker = Worker(db, settings, worker_settings, handlers=HANDLERS, sweep=Sweep())
