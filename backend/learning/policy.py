@@ -40,7 +40,7 @@ from backend.learning.architecture import (
     architecture_to_dict,
     saved_architecture,
 )
-from backend.sim import camera, limits
+from backend.sim import camera, limits, robot
 from backend.sim.limits import STEP_BOUNDS, denormalise_action
 from backend.supervisors.base import Observation
 
@@ -322,8 +322,8 @@ def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 # to past the goal, the palm's half-width and a margin to each side.
 TURN_CANDIDATES = torch.deg2rad(torch.arange(-180.0, 180.0, 10.0))
 LANE_ALONG, LANE_ACROSS = 24, 7
-_LANE_HALF_WIDTH = camera.PALM_WIDTH / 2 + 0.01
-_LANE_START = float(limits.INITIAL_STATE[1]) - camera.PALM_DEPTH
+_LANE_HALF_WIDTH = robot.PALM_WIDTH / 2 + 0.01
+_LANE_START = float(limits.INITIAL_STATE[1]) - robot.PALM_DEPTH
 _LANE_PAST_GOAL = 0.04  # metres beyond the goal's centre (about where the finger tips end up)
 # World metres <-> affine_grid coordinates (an affine map: the camera looks straight down).
 _GRID_ORIGIN = torch.tensor(grid_coordinates(np.zeros(2)), dtype=torch.float32)
