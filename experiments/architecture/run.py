@@ -145,6 +145,12 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16, "turn_candidates": True},
         {"hold_weight": 0.3, "shift": 4, "turn_choice_weight": 1.0},
     ),
+    # The winner's seed-to-seed spread (0.95-1.65) is the widest thing in the table: a median of
+    # three independently initialised copies, with today's shifts.
+    "keypoint, 16 channels, hold weight 0.3, shift 4, median of 3": (
+        {"channels": 16, "members": 3},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
     # Weight decay (never searched before), on the default and on the glimpse that overfitted.
     "keypoint, 16 channels, hold weight 0.3, shift 4, weight decay 1e-3": (
         {"channels": 16},
