@@ -75,8 +75,9 @@ class TrainingConfig:
     shift: int = 4
     # Networks with turn_candidates: the weight of the cross-entropy between their choice among
     # the candidate turns and the turn the labels ask for from each frame on (hindsight_turns);
-    # 0: the turntable's label alone teaches the choice.
-    turn_choice_weight: float = 1.0
+    # 0: the turntable's label alone teaches the choice (experiments/architecture: 1 scored 0.85
+    # against 0's 1.20 on validation, 3 seeds).
+    turn_choice_weight: float = 0.0
     seed: int = 0
     progress: bool = True
     path: str = "fast"  # "fast" or "portable" (see module doc)

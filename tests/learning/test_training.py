@@ -11,6 +11,8 @@ are marked slow.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -567,8 +569,16 @@ def test_the_hindsight_turn_is_what_the_roll_outs_labels_turn_from_each_frame_on
 def test_a_turn_candidates_network_trains_with_its_choice_taught_in_hindsight() -> None:
     ds = dataset(32, seed=3)
     policy = keypoint_policy(turn_candidates=True)
-    losses = train(policy, ds, TrainingConfig(iterations=3, batch_size=8, progress=False))
+    config = TrainingConfig(iterations=3, batch_size=8, progress=False, turn_choice_weight=1.0)
+    losses = train(policy, ds, config)
     assert len(losses) == 3 and all(np.isfinite(losses))
+    # the choice's cross-entropy is in the loss: near log(36) for a new, near-uniform scorer
+    alone = train(
+        keypoint_policy(turn_candidates=True),
+        ds,
+        dataclasses.replace(config, turn_choice_weight=0.0),
+    )
+    assert losses[0] - alone[0] == pytest.approx(np.log(36), abs=0.5)
     assert "turn_log_weights" not in policy.__dict__  # the last batch's graph is not kept
     with pytest.raises(ValueError, match="turn_choice_weight"):
         TrainingConfig(turn_choice_weight=-1.0)
