@@ -34,6 +34,7 @@ import hashlib
 import json
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -76,23 +77,31 @@ def _labelled_rollout(
     return packed, r.states, r.supervisor_controls, r.outcome, r.takeover_step
 
 
-# Each variant: its build_policy settings, its TrainingConfig settings, its files' prefix.
-VARIANTS: dict[str, tuple[dict, dict, str]] = {
-    "shift 0": ({}, {"shift": 0}, "onpolicy"),
-    "default": ({}, {}, "onpolicy-default"),
-    "table frame": ({"table_frame": True}, {}, "onpolicy-table-frame"),
-    "default, still frames once": ({}, {}, "onpolicy-default-still-once"),
-    "default, expert takes over at 0.5": ({}, {}, "onpolicy-takeover-0.5"),
-    "default, expert takes over at 1.0": ({}, {}, "onpolicy-takeover-1.0"),
-    "default, retrained on the demonstrations alone": ({}, {}, "onpolicy-no-rollouts"),
+@dataclass(frozen=True)
+class Variant:
+    prefix: str  # its files' prefix
+    network: dict = field(default_factory=dict)  # build_policy settings
+    training: dict = field(default_factory=dict)  # TrainingConfig settings
+    still_once: bool = False  # of each run of still on-policy frames, only the first
+    # The roll-out's takeover threshold (rollouts.rollout): the expert drives from the first step
+    # where its label and the policy's control differ by more than this on a joint.
+    takeover: float | None = None
+    # False: the control, retrained as the others are but with no roll-outs added (what
+    # retraining alone does to the score).
+    rollouts: bool = True
+
+
+VARIANTS: dict[str, Variant] = {
+    "shift 0": Variant("onpolicy", training={"shift": 0}),
+    "default": Variant("onpolicy-default"),
+    "table frame": Variant("onpolicy-table-frame", network={"table_frame": True}),
+    "default, still frames once": Variant("onpolicy-default-still-once", still_once=True),
+    "default, expert takes over at 0.5": Variant("onpolicy-takeover-0.5", takeover=0.5),
+    "default, expert takes over at 1.0": Variant("onpolicy-takeover-1.0", takeover=1.0),
+    "default, retrained on the demonstrations alone": Variant(
+        "onpolicy-no-rollouts", rollouts=False
+    ),
 }
-# The control: retrained as the others are, but with no roll-outs added (what retraining alone
-# does to the score).
-NO_ROLLOUTS = {"default, retrained on the demonstrations alone"}
-STILL_ONCE = {"default, still frames once"}
-# The roll-out's takeover threshold (rollouts.rollout): the expert drives from the first step
-# where its label and the policy's control differ by more than this on a joint.
-TAKEOVER = {"default, expert takes over at 0.5": 0.5, "default, expert takes over at 1.0": 1.0}
 # A frame is "still" when no joint moved by more than this since the last kept frame.
 STILL_TOLERANCE = np.array([1e-3, 1e-4, 1e-4, 1e-3])  # rad, m, m, rad
 BC_POLICIES = DEMOS.parent / "policies"  # the BC policy of a seed, shared by same-network variants
@@ -116,7 +125,8 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
     full = LabelledDataset.load(DEMOS)
     demos = full.subset(full.rollout_ids < 20)
     torch.manual_seed(seed)
-    settings, training, _ = VARIANTS[variant]
+    v = VARIANTS[variant]
+    settings, training = v.network, v.training
     t0 = time.perf_counter()
     key = hashlib.sha1(json.dumps([settings, training], sort_keys=True).encode()).hexdigest()
     cached = BC_POLICIES / f"onpolicy-bc-{key[:10]}-{seed}.pt"
@@ -130,9 +140,8 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
     print(f"seed {seed}: BC {np.mean(scores['bc']):.2f}", flush=True)
 
     payload = pickle.dumps(policy)
-    takeover = TAKEOVER.get(variant)
-    rollouts = 0 if variant in NO_ROLLOUTS else rollouts
-    work = [(payload, i, SCENE_SEED + 100 * seed, takeover) for i in range(rollouts)]
+    rollouts = rollouts if v.rollouts else 0
+    work = [(payload, i, SCENE_SEED + 100 * seed, v.takeover) for i in range(rollouts)]
     with multiprocessing.get_context("spawn").Pool(jobs) as pool:
         done = pool.map(_labelled_rollout, work)
     aggregate = LabelledDataset(capacity=len(demos) + sum(len(d[0]) for d in done))
@@ -141,7 +150,7 @@ def run_seed(seed: int, rollouts: int, jobs: int, variant: str, retrains: tuple[
         rollout_id=demos.rollout_ids,
     )  # fmt: skip
     for i, (packed, states, labels, *_) in enumerate(done):
-        keep = moving_frames(states) if variant in STILL_ONCE else slice(None)
+        keep = moving_frames(states) if v.still_once else slice(None)
         aggregate.add_packed(
             packed[keep],
             LabelledDataset.normalised(labels[keep], len(states[keep])),
@@ -229,7 +238,7 @@ def main() -> None:
     if not args.report:
         if not DEMOS.is_file():
             parser.error(f"{DEMOS} is missing: run experiments/architecture/run.py data first")
-        prefix = VARIANTS[args.variant][2]
+        prefix = VARIANTS[args.variant].prefix
         for seed in range(args.first_seed, args.seeds):
             path = HERE / f"{prefix}-{seed}.json"
             if not path.is_file():

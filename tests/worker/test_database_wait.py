@@ -3,6 +3,7 @@ it, up to LADDER_WORKER_DATABASE_WAIT_SECONDS, then works; past that it exits wi
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import socketserver
 import threading
@@ -31,13 +32,11 @@ class _Forward(socketserver.BaseRequestHandler):
         upstream = socket.create_connection(self.target)
 
         def pipe(a: socket.socket, b: socket.socket) -> None:
-            try:
+            # Either side closing ends the pipe (an empty read, or an error): close the other.
+            with contextlib.suppress(OSError):
                 while data := a.recv(65536):
                     b.sendall(data)
-            except OSError:
-                pass
-            finally:
-                b.close()
+            b.close()
 
         back = threading.Thread(target=pipe, args=(upstream, self.request), daemon=True)
         back.start()
