@@ -347,10 +347,11 @@ def paper_full(args: argparse.Namespace) -> None:
     torch.manual_seed(0)
     init = PaperPolicy().state_dict()
     big = make_dataset(4 * PAPER_BATCH, seed=2)
-    fast = fastpath.unavailable_reason() is None
+    unavailable = fastpath.unavailable_reason()
+    fast = unavailable is None
     paths = [p for p in args.paper_full if p == "portable" or (p == "fast" and fast)]
     if "fast" in args.paper_full and not fast:
-        print(f"paper 400x200, fast path: {fastpath.unavailable_reason()}")
+        print(f"paper 400x200, fast path: {unavailable}")
     for path in paths:
         cfg = TrainingConfig(
             iterations=PAPER_ITERATIONS,
@@ -364,7 +365,7 @@ def paper_full(args: argparse.Namespace) -> None:
         full = time.perf_counter() - t0
         target = (
             f"target <= {TARGET_MINUTES} min: {'met' if full / 60 <= TARGET_MINUTES else 'NOT met'}"
-            if fastpath.unavailable_reason() is None
+            if fast
             else f"the <= {TARGET_MINUTES} min target applies where the fast path exists"
         )
         print(
