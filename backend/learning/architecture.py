@@ -98,6 +98,11 @@ class KeypointArchitecture:
     # reads that turn too (needs use_state and one member). The by-eye choice of a lane is this
     # shape of computation, so each frame teaches the scorer about 36 lanes, not one.
     turn_candidates: bool = False
+    # Where the goal's pixels are from the gripper's, along the arm and across it (the arm's
+    # rotation gives the axes; policy.goal_in_gripper), and how much of the goal is seen: the
+    # reach's decision (go on, or hold: the goal is between the fingers) as two numbers instead
+    # of a relation between keypoints (needs use_state).
+    gripper_goal: bool = False
 
     network: ClassVar[Network] = Network.KEYPOINT
 
@@ -109,6 +114,8 @@ class KeypointArchitecture:
             )
         if self.turn_candidates and (not self.use_state or self.members != 1):
             raise ValueError("architecture turn_candidates needs use_state and members 1")
+        if self.gripper_goal and not self.use_state:
+            raise ValueError("architecture gripper_goal needs use_state (the arm's rotation)")
         if self.table_frame and not self.use_state:
             raise ValueError("architecture table_frame needs use_state (the table's angle)")
         if self.pool > 8:

@@ -279,16 +279,22 @@ def colour_masks(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([r * (1 - g) * (1 - b), r * g * (1 - b), (1 - r) * g, r * g * b], dim=1)
 
 
+def _centroid(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, s, s) soft mask -> its (N, 2) centroid in affine_grid's coordinates (the image's
+    centre where it is empty), and its mass."""
+    _, h, w = mask.shape
+    mass = mask.sum(dim=(1, 2))
+    xs = (2 * torch.arange(w, dtype=mask.dtype) + 1) / w - 1
+    ys = (2 * torch.arange(h, dtype=mask.dtype) + 1) / h - 1
+    m = mass.clamp_min(1e-6)
+    return torch.stack([(mask.sum(1) @ xs) / m, (mask.sum(2) @ ys) / m], dim=1), mass
+
+
 def goal_centre(masks: torch.Tensor) -> torch.Tensor:
     """(N, 2) centroid of the goal's pixels of colour_masks(x), in affine_grid's coordinates
     (the image's centre where none is seen)."""
-    _, _, h, w = masks.shape
     # Pooled blends of red and green neighbours read as a little goal: count only goal blocks.
-    goal = (masks[:, 1] - 0.5).clamp_min(0)
-    mass = goal.sum(dim=(1, 2)).clamp_min(1e-6)
-    xs = (2 * torch.arange(w, dtype=masks.dtype) + 1) / w - 1
-    ys = (2 * torch.arange(h, dtype=masks.dtype) + 1) / h - 1
-    return torch.stack([(goal.sum(1) @ xs) / mass, (goal.sum(2) @ ys) / mass], dim=1)
+    return _centroid((masks[:, 1] - 0.5).clamp_min(0))[0]
 
 
 def lane_glimpse(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -332,6 +338,51 @@ _GRID_SCALE = torch.tensor(
 ).T  # columns: the images of the world's unit x and y
 
 
+def grid_to_world(points: torch.Tensor) -> torch.Tensor:
+    """(N, 2) affine_grid coordinates -> world metres (the inverse of grid_coordinates)."""
+    origin, scale = _GRID_ORIGIN.to(points.dtype), _GRID_SCALE.to(points.dtype)
+    return torch.linalg.solve(scale, (points - origin).T).T
+
+
+_ROTATION_MID = float(limits.JOINT_LIMITS[0].mean())
+_ROTATION_HALF = float(np.diff(limits.JOINT_LIMITS[0])[0] / 2)
+# The goal's offset from the gripper is given in these units (about the reach's range).
+_GRIPPER_GOAL_SCALE = 0.2  # metres
+# The share of the image a goal of radius 0.03 m covers (0.5%): its seen pixels' share over
+# this is about 1 when all of it is seen.
+_GOAL_SHARE = math.pi * 0.03**2 / camera.VIEW_SIZE**2
+
+
+def goal_in_gripper(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """(N, 3): the goal's centre relative to the gripper's (palm and fingers), along the arm and
+    to its left (robot.arm_frame's axes), in units of 0.2 m, and the share of the goal that is
+    seen (about 1 for a whole goal; near 0 where it is hidden, when the offsets mean nothing).
+
+    x: (N, 3, s, s) binarised or pooled frame; state: (N, 5) preprocess.state_features (the
+    arm's rotation gives the axes). Both centres are their pixels' centroids, so a shift of the
+    whole frame (training's augmentation) leaves the offsets as they are; at a given opening
+    the gripper's centroid is a fixed point of the gripper, which the head learns. A gripper
+    drawn over part of the goal moves the goal's centroid a little toward its uncovered side.
+    """
+    r, g, b = x[:, 0], x[:, 1], x[:, 2]
+    # As in goal_centre: pooled blends count only where mostly goal, or gripper (colour 011).
+    goal, seen = _centroid((r * g * (1 - b) - 0.5).clamp_min(0))
+    gripper, _ = _centroid(((1 - r) * g * b - 0.5).clamp_min(0))
+    offset = grid_to_world(goal) - grid_to_world(gripper)
+    rotation = state[:, 0].to(x.dtype) * _ROTATION_HALF + _ROTATION_MID
+    ahead = torch.stack([-rotation.sin(), rotation.cos()], dim=1)
+    left = torch.stack([-rotation.cos(), -rotation.sin()], dim=1)
+    _, h, w = r.shape
+    return torch.stack(
+        [
+            (offset * ahead).sum(1) / _GRIPPER_GOAL_SCALE,
+            (offset * left).sum(1) / _GRIPPER_GOAL_SCALE,
+            seen * (2.0 / (h * w * _GOAL_SHARE)),
+        ],
+        dim=1,
+    )
+
+
 def candidate_lanes(x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The clutter along the lane to the goal after each candidate turn, and which turns exist.
 
@@ -346,7 +397,7 @@ def candidate_lanes(x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor,
     masks = colour_masks(x)
     dtype = x.dtype
     origin, scale = _GRID_ORIGIN.to(dtype), _GRID_SCALE.to(dtype)
-    goal = torch.linalg.solve(scale, (goal_centre(masks) - origin).T).T  # (N, 2) world, m
+    goal = grid_to_world(goal_centre(masks))  # (N, 2) world, m
     turns = TURN_CANDIDATES.to(dtype)
     cos, sin = turns.cos(), turns.sin()
     rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
@@ -448,6 +499,8 @@ class KeypointPolicy(Policy):
                 nn.Linear(lane, 32), nn.ReLU(), nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 1)
             )
             inputs += 2  # the chosen turn, and how much the choice turns on average
+        if a.gripper_goal:
+            inputs += 3
         if m == 1:
             self.head = nn.Sequential(
                 nn.Linear(inputs, a.hidden),
@@ -510,6 +563,8 @@ class KeypointPolicy(Policy):
         if a.turn_candidates:
             turn, spread = self.chosen_turn(x, state)
             points = torch.cat([points, turn[:, None, None], spread[:, None, None]], dim=2)
+        if a.gripper_goal:
+            points = torch.cat([points, goal_in_gripper(x, state)[:, None, :].expand(n, m, 3)], 2)
         if self.uses_state:
             state = state.to(points.dtype)[:, None, :].expand(n, m, state.shape[-1])
             points = torch.cat([points, state], dim=2)

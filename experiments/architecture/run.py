@@ -172,6 +172,28 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"channels": 16},
         {"hold_weight": 0.1, "shift": 4},
     ),
+    # Eleventh pass (batch 18dec-amd: the base run again beside them, same machine and data): 9
+    # of the turn candidates' 14 failures (seed 0) had turned the table right and failed in the
+    # reach: the goal's offset from the gripper as two numbers (architecture gripper_goal), so
+    # "reach on or hold" need not be read off keypoints. Its first version measured the goal's
+    # pixels from the gripper's place by the arm's joints ("gripper goal from the arm's joints"
+    # in the results; not in the code): the training shifts of the frame, up to 2.4 cm, then
+    # move the goal against the gripper by more than the reach's margin. Today's measures from
+    # the gripper's pixels, which shift with it.
+    "keypoint, 16 channels, hold weight 0.3, shift 4, gripper goal": (
+        {"channels": 16, "gripper_goal": True},
+        {"hold_weight": 0.3, "shift": 4},
+    ),
+    # ... and with the turn chosen among candidates, whose failures were mostly in the reach.
+    "keypoint, 16 channels, hold weight 0.3, shift 4, turn candidates, gripper goal": (
+        {"channels": 16, "turn_candidates": True, "gripper_goal": True},
+        {"hold_weight": 0.3, "shift": 4, "turn_choice_weight": 0.0},
+    ),
+    "keypoint, 16 channels, hold weight 0.3, shift 4, turn candidates, hindsight choice, "
+    "gripper goal": (
+        {"channels": 16, "turn_candidates": True, "gripper_goal": True},
+        {"hold_weight": 0.3, "shift": 4, "turn_choice_weight": 1.0},
+    ),
 }
 # The demonstrations a candidate trains on, where not the first SEARCH_DEMOS unperturbed ones:
 # (the perturbation of `run.py data --noise`, how many demonstrations).
@@ -186,8 +208,10 @@ def _data_name(noise: float) -> str:
     return TIER if not noise else f"{TIER}-noise{noise:g}"
 
 
-def _results_path(part: int, parts: int) -> Path:
-    return HERE / f"results-{part}of{parts}.json"
+def _results_path(part: int, parts: int, batch: str | None) -> Path:
+    return HERE / (
+        f"results-{part}of{parts}.json" if not batch else f"results-{batch}-{part}of{parts}.json"
+    )
 
 
 def _load_results(path: Path) -> dict[str, Any]:
@@ -247,9 +271,10 @@ def cmd_search(args: argparse.Namespace) -> None:
         return datasets[key]
 
     part, parts = (int(x) for x in args.part.split("/"))
-    path = _results_path(part, parts)
+    path = _results_path(part, parts, args.batch)
     results = _load_results(path)
-    done = {(r["name"], r["seed"]) for r in _all_runs()[0]}  # by any part, in any file
+    # by any part, in any file, of the same batch
+    done = {(r["name"], r["seed"]) for r in _all_runs()[0] if r.get("batch") == args.batch}
     names = (args.only or list(CANDIDATES))[part::parts]
     torch.set_num_threads(args.threads)
     for seed in range(args.first_seed, args.seeds):
@@ -277,6 +302,8 @@ def cmd_search(args: argparse.Namespace) -> None:
                 "score": result.score,
                 "machine": _machine(),
             }
+            if args.batch:
+                run["batch"] = args.batch
             results["runs"].append(run)
             results["machine"] = _machine()
             _save_results(results, path)
@@ -290,11 +317,15 @@ def _machine() -> str:
     )
 
 
+def _row_name(run: dict[str, Any]) -> str:
+    return run["name"] + (f" [batch {run['batch']}]" if run.get("batch") else "")
+
+
 def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per candidate: per-seed scores, mean, and a bootstrap 95% CI over all episodes."""
     rows = []
-    for name in dict.fromkeys(r["name"] for r in runs):
-        mine = sorted((r for r in runs if r["name"] == name), key=lambda r: r["seed"])
+    for name in dict.fromkeys(_row_name(r) for r in runs):
+        mine = sorted((r for r in runs if _row_name(r) == name), key=lambda r: r["seed"])
         outcomes = [o for r in mine for o in r["outcomes"]]
         lo, hi = score_confidence_interval(outcomes)
         rows.append(
@@ -378,6 +409,12 @@ def main() -> None:
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--part", default="0/1", help="I/N: every N-th candidate from the I-th")
     p.add_argument("--threads", type=int, default=1)  # 2 oversubscribe a shared 2-core box
+    p.add_argument(
+        "--batch",
+        help="a label for runs to compare with each other only (same machine, same data): "
+        "candidates already run elsewhere are run again, into results-BATCH-IofN.json, and "
+        "the report gives the batch its own rows",
+    )
     sub.add_parser("report")
     args = parser.parse_args()
     {"data": cmd_data, "search": cmd_search, "report": cmd_report}[args.cmd](args)

@@ -29,11 +29,13 @@ from backend.learning.policy import (
     build_policy,
     candidate_lanes,
     device,
+    goal_in_gripper,
     grid_coordinates,
     lane_glimpse,
     spatial_softmax,
     table_frame_view,
 )
+from backend.sim import robot
 from backend.sim.camera import world_to_pixel
 from backend.sim.limits import JOINT_LIMITS, STEP_BOUNDS
 from backend.sim.render import render_state
@@ -130,6 +132,7 @@ def test_architectures_round_trip_through_their_saved_form() -> None:
         ("keypoint", {"keypoints": True}, "keypoints"),
         ("keypoint", {"pool": 9}, "pool must be at most 8"),
         ("keypoint", {"use_state": 1}, "use_state must be true or false"),
+        ("keypoint", {"gripper_goal": True, "use_state": False}, "gripper_goal needs use_state"),
     ],
 )
 def test_bad_architecture_is_refused(network: str, kwargs: dict, message: str) -> None:
@@ -580,3 +583,37 @@ def test_a_turn_candidates_network_turns_by_its_scored_candidates_and_learns_the
     for bad in ({"use_state": False}, {"members": 3}):
         with pytest.raises(ValueError, match="turn_candidates needs use_state and members 1"):
             KeypointArchitecture(turn_candidates=True, **bad)
+
+
+@pytest.mark.parametrize(
+    "state",
+    [RETRACTED, np.array([0.5, 0.3, 0.1, 1.0]), np.array([-0.8, 0.25, 0.08, -2.0])],
+)
+def test_goal_in_gripper_measures_the_goal_from_the_gripper_along_its_axes(state) -> None:
+    """From the pooled frame and the arm's rotation: moving the goal moves the offsets by its
+    move along and across the gripper (within 3 mm), a lone goal is all seen, and shifting the
+    whole frame (training's augmentation) changes nothing."""
+    p, ahead, left = robot.arm_frame(state)
+    features = preprocess.state_features(state[None])
+
+    def seen_from_gripper(goal: np.ndarray, shift: int = 0) -> np.ndarray:
+        x = F.avg_pool2d(preprocess.frames_to_tensor(render_state(state, goal, 0.03)[None]), 2)
+        return goal_in_gripper(torch.roll(x, (shift, -shift), (2, 3)), features)[0].numpy()
+
+    first, second = p + 0.15 * ahead + 0.04 * left, p + 0.12 * ahead - 0.05 * left
+    a, b = seen_from_gripper(first), seen_from_gripper(second)
+    move = first - second
+    np.testing.assert_allclose((a - b)[:2] * 0.2, [move @ ahead, move @ left], atol=0.003)
+    assert 0.9 < a[2] < 1.15 and 0.9 < b[2] < 1.15
+    np.testing.assert_allclose(seen_from_gripper(first, shift=3), a, atol=1e-5)
+    assert a[0] > 0  # the goal ahead of the gripper reads ahead
+
+
+def test_a_gripper_goal_network_reads_three_more_inputs_and_round_trips(tmp_path) -> None:
+    torch.manual_seed(0)
+    p = build_policy("keypoint", gripper_goal=True, **SMALL_KEYPOINT).eval()
+    plain = build_policy("keypoint", **SMALL_KEYPOINT)
+    assert p.head[0].in_features == plain.head[0].in_features + 3
+    frames, states = _frames(3, seed=15), _states(3, seed=15)
+    back = Policy.load(p.save(tmp_path / "gripper_goal.pt", version=1))
+    np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
