@@ -235,6 +235,7 @@ DEFAULT_DEPTH: float = AnalyticalSupervisor.depth
 TURN_TOLERANCE: float = math.radians(2.0)
 ALIGN_TOLERANCE: float = math.radians(3.0)
 RETRACT_CLEARANCE: float = 0.02  # the arm counts as retracted within this of its shortest reach
+DEPTH_TOLERANCE: float = 0.002  # an enclosed goal this near its planned depth is where it should be
 
 
 @dataclass(frozen=True)
@@ -262,10 +263,11 @@ def approach_control(world: World, state: np.ndarray, plan: Approach) -> np.ndar
     rotation, extension, _, turntable = (float(v) for v in state)
     # control[2] stays 0: the gripper is not a simulated person's to correct (module doc).
     control = np.zeros(4)
-    # A clean grasp is held whatever table angle the plan meant to turn to: on a policy's
-    # roll-out the policy may have reached it another way, and undoing it would teach letting go.
+    # A clean grasp is made (reached to the plan's depth, then held) whatever table angle the
+    # plan meant to turn to: on a policy's roll-out the policy may have reached it another way,
+    # and undoing it would teach letting go.
     if is_enclosed(goal, world.goal_radius, state) and world.outcome() == Outcome.ENCLOSED:
-        return control
+        return complete_grasp(goal, world.goal_radius, state, plan.depth)
     d_turn = plan.turntable - turntable
     if abs(d_turn) > TURN_TOLERANCE:
         # Turn the table with the arm pulled back, so the turn does not drag clutter into the goal.
@@ -274,7 +276,7 @@ def approach_control(world: World, state: np.ndarray, plan: Approach) -> np.ndar
             control[1] = -extension
         return limits.clip_control(control)
     if is_enclosed(goal, world.goal_radius, state):
-        return limits.clip_control(control)  # hold: the grasp is made
+        return complete_grasp(goal, world.goal_radius, state, plan.depth)
     rel = goal - _BASE
     dist = float(np.hypot(*rel))
     d = rel / dist
@@ -290,6 +292,25 @@ def approach_control(world: World, state: np.ndarray, plan: Approach) -> np.ndar
     control[1] = target_ext - extension
     if abs(control[0]) > ALIGN_TOLERANCE and control[1] > 0:
         control[1] = 0.0  # line up before reaching in
+    return limits.clip_control(control)
+
+
+def complete_grasp(
+    goal_xy: np.ndarray, goal_radius: float, state: np.ndarray, depth: float
+) -> np.ndarray:
+    """The control once the goal is between the fingers: reach on along the arm until its centre
+    is `depth` ahead of the palm's face (not so far that the palm meets it), then hold (zeros).
+
+    A person puts the goal well between the fingers, not just past their tips: stopping where
+    the goal first counts as enclosed leaves demonstrations ending within a step (1 cm) of the
+    tips, an edge no learner's reach can hold to.
+    """
+    palm, ahead, _ = robot.arm_frame(state)
+    along = float((np.asarray(goal_xy, dtype=np.float64) - palm) @ ahead)
+    control = np.zeros(4)
+    depth = max(depth, goal_radius + DEPTH_TOLERANCE)
+    if along > depth + DEPTH_TOLERANCE:
+        control[1] = along - depth
     return limits.clip_control(control)
 
 

@@ -25,8 +25,8 @@ simulating it forward on a private copy of the pymunk world, with a receding hor
   with no clutter caught between the fingers), a penalty for clutter between the fingers, the
   goal's distance from the gripper's centre, and a bonus for enclosing the goal early (robust to
   what happens after); a small tie-breaker prefers plans close to the conventional (by-eye)
-  one. A rollout stops early once it holds a clean grasp (outcome 2), since the feedback law
-  then holds still.
+  one. A rollout stops early once it holds a clean grasp (outcome 2) at the plan's depth, since
+  the feedback law then holds still.
 
 Copies: the world is serialised once per label (the same deep copy as World.copy(), done by
 pickle) and each candidate restores a fresh copy from those bytes, about 3x cheaper than a
@@ -181,9 +181,11 @@ class SimExpertSupervisor:
             model.step(approach_control(model, model.state, plan))
             if is_enclosed(model.goal_position(), model.goal_radius, model.state):
                 first_enclosed = k if first_enclosed is None else first_enclosed
-                # The feedback law holds still once the goal is enclosed, so a clean grasp
-                # stays as it is: no need to simulate the rest of the horizon.
-                if model.outcome() == Outcome.ENCLOSED:
+                # The feedback law holds still once a clean grasp is made (the goal at the plan's
+                # depth), so it stays as it is: no need to simulate the rest of the horizon.
+                if model.outcome() == Outcome.ENCLOSED and not np.any(
+                    approach_control(model, model.state, plan)
+                ):
                     break
         score, outcome, clean = rollout_score(model, first_enclosed, steps)
         # Tie-break toward the conventional approach (the crowd's by-eye choice): among plans

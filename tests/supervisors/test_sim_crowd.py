@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from backend.sim import robot
 from backend.sim.config import SceneConfig
 from backend.sim.limits import INITIAL_STATE, STEP_BOUNDS
 from backend.sim.outcome import Outcome
@@ -13,7 +14,14 @@ from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
 from backend.supervisors.base import Observation, Supervisor
 from backend.supervisors.registry import make_supervisor
-from backend.supervisors.sim_crowd import SimCrowdSupervisor, clutter_between_fingers
+from backend.supervisors.sim_crowd import (
+    DEFAULT_DEPTH,
+    DEPTH_TOLERANCE,
+    Approach,
+    SimCrowdSupervisor,
+    approach_control,
+    clutter_between_fingers,
+)
 from backend.supervisors.tiers import COST_PER_DEMO
 
 
@@ -102,3 +110,22 @@ def test_grasps_on_an_empty_table(drive):
     world, controls = drive(SimCrowdSupervisor(seed=0, p_lapse=0.0), empty, 100)
     assert world.outcome() == Outcome.ENCLOSED
     assert not np.any(controls[:, 3])  # nothing in the way: no reason to turn the table
+
+
+def test_a_grasp_is_made_with_the_goal_well_between_the_fingers(drive):
+    """Not stopped where the goal first counts as enclosed (just inside the finger tips): the
+    feedback law reaches on, straight, to the plan's depth, then holds still."""
+    empty = SceneConfig(goal_x=0.1, goal_y=0.1, goal_radius=0.03, name="constructed-empty")
+    plan = Approach(turntable=0.0, opening=float(INITIAL_STATE[2]))
+
+    class FeedbackLaw:
+        def control(self, obs: Observation) -> np.ndarray:
+            return approach_control(obs.world, obs.state, plan)
+
+    world, controls = drive(FeedbackLaw(), empty, 100)
+    assert world.outcome() == Outcome.ENCLOSED
+    palm, ahead, _ = robot.arm_frame(world.state)
+    along = float((world.goal_position() - palm) @ ahead)
+    assert abs(along - DEFAULT_DEPTH) <= 2 * DEPTH_TOLERANCE
+    assert robot.FINGER_LENGTH - along > 0.01  # a centimetre and more inside the tips
+    assert not np.any(controls[-20:])  # then it holds
