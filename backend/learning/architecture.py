@@ -101,8 +101,9 @@ class KeypointArchitecture:
     # Where the goal's pixels are from the gripper's, along the arm and across it (the arm's
     # rotation gives the axes; policy.goal_in_gripper), and how much of the goal is seen: the
     # reach's decision (go on, or hold: the goal is between the fingers) as two numbers instead
-    # of a relation between keypoints (needs use_state).
-    gripper_goal: bool = False
+    # of a relation between keypoints (needs use_state). experiments/architecture, eleventh
+    # pass: 1.74 against 1.54 without (5 seeds each, validation, the same demonstrations).
+    gripper_goal: bool = True
 
     network: ClassVar[Network] = Network.KEYPOINT
 
@@ -146,11 +147,16 @@ def architecture_from_dict(data: dict[str, Any]) -> Architecture:
     return cls(**data)
 
 
+# What a keypoint file written before a setting existed was built with, where today's default
+# differs.
+_KEYPOINT_BEFORE = {"members": 1, "gripper_goal": False}
+
+
 def saved_architecture(data: dict[str, Any]) -> Architecture:
     """A policy file's architecture: as architecture_from_dict, but a keypoint network saved
-    before ensembles (no "members") is the one network it was."""
+    before a setting existed (before ensembles: no "members") is the network it was."""
     if data.get("network") == Network.KEYPOINT.value:
-        data = {"members": 1, **data}
+        data = {**_KEYPOINT_BEFORE, **data}
     return architecture_from_dict(data)
 
 

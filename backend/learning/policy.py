@@ -377,7 +377,7 @@ def goal_in_gripper(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         [
             (offset * ahead).sum(1) / _GRIPPER_GOAL_SCALE,
             (offset * left).sum(1) / _GRIPPER_GOAL_SCALE,
-            seen * (2.0 / (h * w * _GOAL_SHARE)),
+            (seen * (2.0 / (h * w * _GOAL_SHARE))).clamp_max(2.0),  # bounded in any frame
         ],
         dim=1,
     )

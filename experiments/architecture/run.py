@@ -44,11 +44,16 @@ DATA_SEED = 1000  # the demonstrations' scenes: training shapes, seed 1000, 1001
 TIER = "sim_expert"
 
 # One change from the base at a time (the paper's grid search varied one axis at a time too).
-BASE_NET: dict[str, Any] = {"network": "keypoint", "channels": 32, "members": 1}  # first base
+BASE_NET: dict[str, Any] = {  # the first base; settings added since off, as they were run
+    "network": "keypoint",
+    "channels": 32,
+    "members": 1,
+    "gripper_goal": False,
+}
 BASE_TRAIN: dict[str, Any] = {"hold_weight": 1.0}
 CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "keypoint": ({}, {}),
-    "keypoint, image only": ({"use_state": False}, {}),
+    "keypoint, image only": ({"use_state": False, "gripper_goal": False}, {}),
     "keypoint, pool 2": ({"pool": 2}, {}),
     "keypoint, 16 channels": ({"channels": 16}, {}),
     "keypoint, lr 3e-4": ({}, {"lr": 3e-4}),
@@ -60,7 +65,7 @@ CANDIDATES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     # The best single changes of the first pass (seed 0), together.
     "keypoint, 16 channels, hold weight 0.3": ({"channels": 16}, {"hold_weight": 0.3}),
     "keypoint, image only, 16 channels, hold weight 0.3": (
-        {"use_state": False, "channels": 16},
+        {"use_state": False, "channels": 16, "gripper_goal": False},
         {"hold_weight": 0.3},
     ),
     # Third pass, from the winner of the first two: the loss (the simulated expert's moving

@@ -40,6 +40,7 @@ import torch
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
+from backend.learning.architecture import architecture_to_dict  # noqa: E402
 from backend.learning.dagger import run_offline  # noqa: E402
 from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
 from backend.learning.policy import PolicyController  # noqa: E402
@@ -88,6 +89,14 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "epsilon": 0.0,
         "members": 1,
     },
+    # BC with the defaults since 18 Dec (the keypoint network also reads the goal's offset from
+    # the gripper; the simulated expert makes its grasp to the plan's depth) and shifts 4.
+    "bc_sim_expert_20_gripper_goal": {
+        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        "rollouts_per_round": 20,
+        "members": 1,
+        "shift": 4,
+    },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
@@ -111,6 +120,20 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
     "5 a round, β 0.5, warm start": {**_DAGGER_20, "rollouts_per_round": 5, "beta": 0.5},
     "5 a round, β 0.9, warm start": {**_DAGGER_20, "rollouts_per_round": 5, "beta": 0.9},
     "5 a round, β 0, retrain": {**_DAGGER_20, "rollouts_per_round": 5, "warm_start": False},
+    # Today's defaults (18 Dec: the gripper-goal network, shifts 4, the expert that makes its
+    # grasp to depth).
+    "5 a round, β 0.5, warm start, gripper goal": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.5,
+        "shift": 4,
+    },
+    "5 a round, β 0.9, warm start, gripper goal": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.9,
+        "shift": 4,
+    },
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
     "targets": (CONDITIONS, TEST_SET, "results"),
@@ -158,6 +181,8 @@ def run(study: str, names: list[str], seeds: list[int], jobs: int, tag: str) -> 
                     "name": name,
                     "seed": seed,
                     "spec": spec.model_dump(mode="json"),
+                    # the run specification names the network; its shape is the code's default
+                    "architecture": architecture_to_dict(policy.architecture),
                     "outcomes": result.outcomes,
                     "score": result.score,
                     "labels": sum(r.labels for r in history),

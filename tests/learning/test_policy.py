@@ -102,8 +102,10 @@ def test_the_default_network_is_the_keypoint_network_and_reads_the_state() -> No
     assert isinstance(p, KeypointPolicy) and p.network == "keypoint"
     assert p.architecture == KeypointArchitecture()
     assert p.uses_state
-    small = build_policy("keypoint", **SMALL_KEYPOINT, use_state=False)
-    assert small.architecture == KeypointArchitecture(**SMALL_KEYPOINT, use_state=False)
+    small = build_policy("keypoint", **SMALL_KEYPOINT, use_state=False, gripper_goal=False)
+    assert small.architecture == KeypointArchitecture(
+        **SMALL_KEYPOINT, use_state=False, gripper_goal=False
+    )
     assert not small.uses_state
     # an architecture object builds its own network
     assert isinstance(build_policy(PaperArchitecture(stride=4, hidden=16)), PaperPolicy)
@@ -369,7 +371,7 @@ def test_keypoint_policy_acts_on_the_frame_and_the_robots_state() -> None:
     with pytest.raises(ValueError, match="3 frames need 3 states, got 2"):
         p.act_batch(frames, states[:2])
     # a keypoint network that does not read the state acts on the frame alone
-    blind = keypoint_policy(use_state=False)
+    blind = keypoint_policy(use_state=False, gripper_goal=False)
     np.testing.assert_array_equal(blind.act(frames[0]), blind.act(frames[0], states[0]))
 
 
@@ -483,6 +485,18 @@ def test_a_one_member_file_from_before_ensembles_still_loads(tmp_path) -> None:
     np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
 
 
+def test_a_keypoint_file_from_before_the_gripper_goal_loads_as_the_network_it_was(tmp_path):
+    p = keypoint_policy(seed=6, gripper_goal=False)
+    path = p.save(tmp_path / "old.pt", version=1)
+    payload = torch.load(path, weights_only=False)
+    del payload["architecture"]["gripper_goal"]  # as files were written before the setting
+    torch.save(payload, path)
+    back = Policy.load(path)
+    assert not back.architecture.gripper_goal and KeypointArchitecture().gripper_goal
+    frames, states = _frames(2, seed=16), _states(2, seed=16)
+    np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
+
+
 def test_the_table_frame_view_turns_the_scene_back_to_where_it_stands_at_angle_zero() -> None:
     """A goal on the table seen after the table turned by φ sits, in the view, where it was."""
     goal, phi = np.array([0.12, 0.1]), 1.1
@@ -507,7 +521,7 @@ def test_a_table_frame_network_reads_six_channels_and_needs_the_state() -> None:
     frames, states = _frames(2, seed=12), _states(2, seed=12)
     assert p.act_batch(frames, states).shape == (2, 4)
     with pytest.raises(ValueError, match="table_frame needs use_state"):
-        KeypointArchitecture(table_frame=True, use_state=False)
+        KeypointArchitecture(table_frame=True, use_state=False, gripper_goal=False)
 
 
 @pytest.mark.parametrize(
@@ -580,7 +594,7 @@ def test_a_turn_candidates_network_turns_by_its_scored_candidates_and_learns_the
     assert p.turn_scorer[0].weight.grad.abs().sum() > 0
     back = Policy.load(p.save(tmp_path / "turns.pt", version=1))
     np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
-    for bad in ({"use_state": False}, {"members": 3}):
+    for bad in ({"use_state": False, "gripper_goal": False}, {"members": 3}):
         with pytest.raises(ValueError, match="turn_candidates needs use_state and members 1"):
             KeypointArchitecture(turn_candidates=True, **bad)
 
@@ -612,7 +626,7 @@ def test_goal_in_gripper_measures_the_goal_from_the_gripper_along_its_axes(state
 def test_a_gripper_goal_network_reads_three_more_inputs_and_round_trips(tmp_path) -> None:
     torch.manual_seed(0)
     p = build_policy("keypoint", gripper_goal=True, **SMALL_KEYPOINT).eval()
-    plain = build_policy("keypoint", **SMALL_KEYPOINT)
+    plain = build_policy("keypoint", gripper_goal=False, **SMALL_KEYPOINT)
     assert p.head[0].in_features == plain.head[0].in_features + 3
     frames, states = _frames(3, seed=15), _states(3, seed=15)
     back = Policy.load(p.save(tmp_path / "gripper_goal.pt", version=1))

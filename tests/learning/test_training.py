@@ -512,7 +512,8 @@ def test_papers_network_fast_gradients_equal_autograd() -> None:
 
 def test_each_member_of_an_ensemble_learns_from_its_own_error() -> None:
     ds = dataset(64, state_term=True)
-    policy = keypoint_policy(members=3)
+    # without the goal's offset from the gripper, which this dataset's random frames scramble
+    policy = keypoint_policy(members=3, gripper_goal=False)
     before = mean_loss(policy, ds)
     cfg = TrainingConfig(iterations=60, batch_size=16, lr=0.01, progress=False)
     train(policy, ds, cfg)
