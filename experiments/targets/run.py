@@ -97,6 +97,16 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "members": 1,
         "shift": 4,
     },
+    # DAgger with the same defaults; β 0.9, the better of 0.5 (0.00) and 0.9 (1.30) on the
+    # validation set with them (dagger-defaults, seed 3000).
+    "dagger_sim_expert_20_gripper_goal": {
+        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        "rollouts_per_round": 5,
+        "beta": 0.9,
+        "epsilon": 0.0,
+        "members": 1,
+        "shift": 4,
+    },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
