@@ -156,6 +156,14 @@ def training_figures(args: argparse.Namespace) -> None:
             keypoint_batch,
         )
     )
+    rows.append(
+        (
+            "keypoint, no gripper goal",  # the default before 18 Dec: what the input costs
+            lambda: build_policy(gripper_goal=False),
+            TrainingConfig(iterations=args.keypoint_iterations + 1, progress=False),
+            keypoint_batch,
+        )
+    )
     if args.threads != 1:
         # A small network on a shared machine is often faster on one thread than on two.
         rows.append(
@@ -173,7 +181,7 @@ def training_figures(args: argparse.Namespace) -> None:
             r = time_training(make(), ds, cfg)
             runs[name].append(r)
             print(
-                f"  rep {rep + 1} {name:20s}: {r['wall'] * 1000:7.0f} ms/iteration "
+                f"  rep {rep + 1} {name:25s}: {r['wall'] * 1000:7.0f} ms/iteration "
                 f"({batch / r['wall']:6.0f} samples/s), {r['cpu']:.2f} CPU-s/iteration",
                 file=sys.stderr,
             )
@@ -186,7 +194,7 @@ def training_figures(args: argparse.Namespace) -> None:
         f"keypoint: build_policy() defaults):"
     )
     print(
-        f"{'network, path':22s} {'batch':>5s} {'samples/s':>10s} {'ms/iter':>8s} "
+        f"{'network, path':27s} {'batch':>5s} {'samples/s':>10s} {'ms/iter':>8s} "
         f"{'CPU-s/iter':>10s} {'400x200 projected':>18s} {'idle estimate':>14s}"
     )
     medians = {}
@@ -201,7 +209,7 @@ def training_figures(args: argparse.Namespace) -> None:
             # On an idle machine a step takes about its CPU time spread over the threads.
             idle = f"{PAPER_ITERATIONS * cpu / threads / 60:10.2f} min"
         print(
-            f"{name:22s} {batch:5d} {batch / wall:10.1f} {wall * 1000:8.0f} {cpu:10.2f} "
+            f"{name:27s} {batch:5d} {batch / wall:10.1f} {wall * 1000:8.0f} {cpu:10.2f} "
             f"{projected:>18s} {idle:>14s}"
         )
     status = fastpath.unavailable_reason()
