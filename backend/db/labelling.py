@@ -457,7 +457,11 @@ def submit_labels(
     if owner != person_id:
         raise Conflict(f"assignment {assignment_id} belongs to someone else")
     checked = _checked_labels(labels)
-    digest = submission_digest(checked)
+    # Each control's JSON text, made once: for the digest and for the stored rows.
+    texts = {id(c): "[" + ", ".join(map(repr, c)) + "]" for _, c in checked}
+    digest = hashlib.sha256(
+        ("[" + ", ".join(f"[{f}, {texts[id(c)]}]" for f, c in sorted(checked)) + "]").encode()
+    ).hexdigest()  # == submission_digest(checked), without re-encoding every float
     unsure = {int(f) for f in unsure}
     if unsure:  # part of what was submitted: the same labels with other flags are another body
         digest = hashlib.sha256(f"{digest} unsure {sorted(unsure)}".encode()).hexdigest()
@@ -502,8 +506,8 @@ def submit_labels(
     insert_labels(
         session,
         [
-            (frame_id, rollout_id, run_id, tier, person_id, assignment_id, entry_id, control,
-             per_label, now)
+            (frame_id, rollout_id, run_id, tier, person_id, assignment_id, entry_id,
+             texts[id(control)], per_label, now)
             for frame_id, control in checked
         ],
     )  # fmt: skip

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from typing import Any
 
-from pydantic_core import from_json
 from sqlalchemy import Connection, func, insert, select
 from sqlalchemy.orm import Session
 
@@ -148,7 +148,8 @@ def frame_text_rows(
     session: Session | Connection, rollout_id: int
 ) -> list[tuple[int, int, str, str]]:
     """(id, t, state JSON, policy_control JSON) of a roll-out's frames in time order, the JSON
-    columns as the stored text: one driver-level query (frame_rows decodes them)."""
+    columns as the stored text: one driver-level query, for the hot path of handing out work
+    (the response is made from the text without decoding it)."""
     return run_sql(
         connection_of(session),
         f"SELECT {_FRAME_COLUMNS} FROM frames WHERE rollout_id = ? ORDER BY t",
@@ -156,11 +157,11 @@ def frame_text_rows(
     ).fetchall()
 
 
-def frame_rows_by_id(
+def frame_text_rows_by_id(
     session: Session | Connection, frame_ids: Sequence[int]
-) -> dict[int, tuple[int, int, list, list]]:
-    """frame id -> (id, t, state, policy_control) of any frames (known-answer frames mixed into
-    an assignment)."""
+) -> dict[int, tuple]:
+    """frame id -> (id, t, state JSON, policy_control JSON) of any frames (known-answer frames
+    mixed into an assignment)."""
     if not frame_ids:
         return {}
     ids = tuple(int(f) for f in frame_ids)
@@ -169,12 +170,12 @@ def frame_rows_by_id(
         f"SELECT {_FRAME_COLUMNS} FROM frames WHERE id IN ({', '.join('?' for _ in ids)})",
         ids,
     ).fetchall()
-    return {row[0]: row for row in decode_frame_rows(rows)}
+    return {row[0]: row for row in rows}
 
 
-def frame_rows(session: Session | Connection, rollout_id: int) -> list[tuple[int, int, list, list]]:
+def frame_rows(session: Session, rollout_id: int) -> list[tuple[int, int, list, list]]:
     """(id, t, state, policy_control) of a roll-out's frames in time order (frame_text_rows
-    decoded in one call for the whole roll-out instead of one per value)."""
+    decoded in one json.loads call for the whole roll-out instead of one per value)."""
     return decode_frame_rows(frame_text_rows(session, rollout_id))
 
 
@@ -182,7 +183,7 @@ def decode_frame_rows(rows: Sequence[Any]) -> list[tuple[int, int, list, list]]:
     """Text rows (frame_text_rows) with their JSON decoded."""
     if not rows:
         return []
-    vectors = from_json("[" + ",".join(f"{r[2]},{r[3]}" for r in rows) + "]")
+    vectors = json.loads("[" + ",".join(f"{r[2]},{r[3]}" for r in rows) + "]")
     return [(r[0], r[1], vectors[2 * i], vectors[2 * i + 1]) for i, r in enumerate(rows)]
 
 

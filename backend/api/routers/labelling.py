@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import functools
+import json
 import threading
 from collections.abc import Sequence
 from typing import Annotated
 
 from cachetools import LRUCache
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
-from pydantic_core import to_json
 from sqlalchemy import Connection
 
 from backend import metrics
@@ -42,8 +42,8 @@ from backend.db.labelling import (
     submit_labels,
     take_assignment,
 )
-from backend.db.models import Assignment, Role
-from backend.db.rollouts import frame_rows, frame_rows_by_id
+from backend.db.models import Assignment, Frame, Role
+from backend.db.rollouts import frame_rows, frame_text_rows, frame_text_rows_by_id
 from backend.db.session import run_sql
 from backend.sim.limits import CONTROL_NAMES
 
@@ -60,59 +60,104 @@ def frame_url(frame_id: int) -> str:
     return f"{API_PREFIX}/frames/{frame_id}.png"
 
 
-Row = tuple[int, int, list, list]  # rollouts.frame_rows: id, t, state, policy_control
-
-
-def assignment_body(
+def _assignment_payload(
     assignment: Assignment,
-    frames: list[Row],
-    mixed: Sequence[tuple[int, Row]] = (),
+    frames: list[tuple[int, int, list, list]],
+    mixed: Sequence[tuple[int, tuple[int, int, list, list]]],
     resumed: bool | None = None,
-) -> bytes:
-    """AssignmentOut's JSON: the one serialiser of an assignment, for every route that answers
-    with one (POST and GET alike, so they cannot write the same assignment two ways).
-
-    `mixed`: (position, row) pairs of known-answer frames to insert among the roll-out's
-    (known_answers.mixed_frame_positions), which the person labels like the others.
-    """
+) -> dict:
     if mixed:
         frames = known_answers.insert_mixed(frames, mixed)
-    # pydantic's serialiser, as FastAPI's for a response_model, in AssignmentOut's field order;
-    # not validated first (rows of our own, checked when stored): 0.25 ms less a response.
-    return to_json(
+    return {
+        "resumed": resumed,
+        "assignment_id": assignment.id,
+        "run_id": assignment.run_id,
+        "rollout_id": assignment.rollout_id,
+        "tier": assignment.tier,
+        "status": assignment.status,
+        "expires_at": assignment.expires_at.isoformat().replace("+00:00", "Z"),
+        "frames": [
+            {
+                "frame_id": frame_id,
+                "t": t,
+                "image_url": frame_url(frame_id),
+                "state": dict(zip(CONTROL_NAMES, state, strict=True)),
+                "policy_control": control,
+            }
+            for frame_id, t, state, control in frames
+        ],
+    }
+
+
+def _frame_row(frame: Frame) -> tuple[int, int, list, list]:
+    return (frame.id, frame.t, frame.state, frame.policy_control)
+
+
+def assignment_out(
+    assignment: Assignment,
+    frames: list[tuple[int, int, list, list]],
+    mixed: Sequence[tuple[int, Frame]] = (),
+    resumed: bool | None = None,
+) -> AssignmentOut:
+    """The assignment with its frames (rows of rollouts.frame_rows).
+
+    `mixed`: (position, frame) pairs of known-answer frames to insert among them
+    (known_answers.mixed_frames), which the person labels like the others.
+    """
+    rows = [(pos, _frame_row(f)) for pos, f in mixed]
+    return AssignmentOut.model_validate(_assignment_payload(assignment, frames, rows, resumed))
+
+
+_FRAME_TEMPLATE = (
+    '{"frame_id": %d, "t": %d, "image_url": "'
+    + API_PREFIX
+    + '/frames/%d.png", "state": {'
+    + ", ".join(f'"{name}": %s' for name in CONTROL_NAMES)
+    + '}, "policy_control": %s}'
+)
+
+
+def _state_parts(frame_id: int, state: str) -> list[str]:
+    """The 4 numbers of a stored state as JSON text, however the list was spaced."""
+    decoded = json.loads(state)
+    if not isinstance(decoded, list) or len(decoded) != len(CONTROL_NAMES):
+        raise ValueError(f"frame {frame_id}'s state is not 4 numbers: {state[:80]!r}")
+    return [json.dumps(float(v)) for v in decoded]
+
+
+def _frame_json(frame_id: int, t: int, state: str, control: str) -> str:
+    """One frame of an assignment as JSON, made from the stored JSON text of its vectors (a
+    flat list of 4 numbers: the state becomes an object by splitting it, nothing is decoded)."""
+    parts = state[1:-1].split(", ")  # as json.dumps wrote it
+    if len(parts) != len(CONTROL_NAMES) or state[0] != "[":
+        parts = _state_parts(frame_id, state)
+    return _FRAME_TEMPLATE % (frame_id, t, frame_id, *parts, control)
+
+
+def assignment_json(
+    assignment: Assignment,
+    frames: Sequence[tuple[int, int, str, str]],
+    mixed: Sequence[tuple[int, tuple[int, int, str, str]]] = (),
+    resumed: bool | None = None,
+) -> bytes:
+    """The assignment as AssignmentOut's JSON, made from frame text rows (frame_text_rows;
+    `mixed`: (position, text row) pairs) without decoding and re-encoding their vectors or
+    re-validating them: the hot path of handing out work."""
+    if mixed:
+        frames = known_answers.insert_mixed(list(frames), mixed)
+    head = json.dumps(
         {
             "assignment_id": assignment.id,
             "run_id": assignment.run_id,
             "rollout_id": assignment.rollout_id,
             "tier": assignment.tier,
             "status": assignment.status,
-            "expires_at": assignment.expires_at,
-            "frames": [
-                {
-                    "frame_id": frame_id,
-                    "t": t,
-                    "image_url": frame_url(frame_id),
-                    "state": dict(zip(CONTROL_NAMES, state, strict=True)),
-                    "policy_control": control,
-                }
-                for frame_id, t, state, control in frames
-            ],
+            "expires_at": assignment.expires_at.isoformat().replace("+00:00", "Z"),
             "resumed": resumed,
         }
     )
-
-
-def assignment_frames(
-    connection: Connection, assignment: Assignment
-) -> tuple[list[Row], list[tuple[int, Row]]]:
-    """(frames, mixed) of an assignment handed out before, for assignment_body: shown as it was
-    first handed out (frames mixed in before ka02 included)."""
-    frames = frame_rows(connection, assignment.rollout_id)
-    planned = known_answers.mixed_frame_positions(connection, assignment.id)
-    if not planned:
-        return frames, []
-    by_id = frame_rows_by_id(connection, [frame_id for _, frame_id in planned])
-    return frames, [(pos, by_id[frame_id]) for pos, frame_id in planned]
+    body = ", ".join(_frame_json(*row) for row in frames)
+    return f'{head[:-1]}, "frames": [{body}]}}'.encode()
 
 
 def lease_work(
@@ -122,21 +167,25 @@ def lease_work(
     lease_seconds: float,
     run_id: int | None = None,
 ) -> tuple | None:
-    """(assignment, frames, mixed, resumed) for assignment_body: a new lease, or the person's
+    """(assignment, frames, mixed, resumed) for assignment_json: a new lease, or the person's
     own open assignment (take_assignment), with its known-answer frames; None: no work.
 
-    One short write transaction: the lease, the known-answer frames, and the frames read back
-    (a second, read transaction would cost more than the read)."""
+    One short write transaction of driver-level SQL: the lease, the known-answer frames, and
+    the frames read back (a second, read transaction would cost more than the read)."""
     taken = take_assignment(connection, person_id, tier, lease_seconds, run_id=run_id)
     if taken is None:
         return None
     assignment, resumed = taken
-    if resumed:
-        frames, mixed = assignment_frames(connection, assignment)
-        return assignment, frames, mixed, resumed
-    # A new assignment's known-answer frames are its roll-out's own: nothing is mixed in.
-    known_answers.mix_into_new_assignment(connection, assignment)
-    return assignment, frame_rows(connection, assignment.rollout_id), [], resumed
+    frames = frame_text_rows(connection, assignment.rollout_id)
+    if resumed:  # shown as first handed out (frames mixed in before ka02 included)
+        planned = known_answers.mixed_frame_positions(connection, assignment.id)
+    else:
+        planned = known_answers.mix_into_new_assignment(connection, assignment, len(frames))
+    mixed = []
+    if planned:
+        by_id = frame_text_rows_by_id(connection, [frame_id for _, frame_id in planned])
+        mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
+    return assignment, frames, mixed, resumed
 
 
 def _labelling_tier(user: Principal, tier: str | None) -> str:
@@ -209,7 +258,7 @@ async def post_assignment(
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     # 201 either way: v1 clients take any 201 as their assignment to label.
-    return Response(assignment_body(*leased), status_code=201, media_type="application/json")
+    return Response(assignment_json(*leased), status_code=201, media_type="application/json")
 
 
 @router.get(
@@ -233,13 +282,16 @@ def get_current_assignment(
 ) -> AssignmentOut | Response:
     if user.role != Role.admin:
         tier = _labelling_tier(user, tier)
-    with db.connection(write=False) as connection:
-        assignment = open_assignment(connection, user.id, tier)
+    with db.session(write=False) as session:
+        assignment = open_assignment(session, user.id, tier)
         if assignment is None:
             return Response(status_code=status.HTTP_204_NO_CONTENT)
-        frames, mixed = assignment_frames(connection, assignment)
-        body = assignment_body(assignment, frames, mixed, resumed=True)
-    return Response(body, media_type="application/json")
+        return assignment_out(
+            assignment,
+            frame_rows(session, assignment.rollout_id),
+            known_answers.mixed_frames(session, assignment.id),
+            resumed=True,
+        )
 
 
 @router.post(
@@ -270,12 +322,16 @@ async def post_release(
     summary="One of the caller's assignments again (admins: anyone's)",
     responses=responses(401, 403, 404, 422, 503),
 )
-def get_one_assignment(assignment_id: AssignmentId, user: CurrentUser, db: DatabaseDep) -> Response:
+def get_one_assignment(
+    assignment_id: AssignmentId, user: CurrentUser, db: DatabaseDep
+) -> AssignmentOut:
     with db.session(write=False) as session:
         assignment = readable_assignment(session, assignment_id, user)
-        frames, mixed = assignment_frames(session.connection(), assignment)
-        body = assignment_body(assignment, frames, mixed)
-    return Response(body, media_type="application/json")
+        return assignment_out(
+            assignment,
+            frame_rows(session, assignment.rollout_id),
+            known_answers.mixed_frames(session, assignment.id),
+        )
 
 
 @router.post(
@@ -318,11 +374,15 @@ async def post_labels(
 
     submission, tier = await write_transaction(db, submit)
     metrics.submission(tier, submission.created, submission.labels)
-    out = SubmissionOut(
-        assignment_id=submission.assignment_id, labels=submission.labels, cost=submission.cost
-    )
+    # A Response, not the model: validating the return value costs more than building it
+    # (SubmissionOut documents it).
+    out = {
+        "assignment_id": submission.assignment_id,
+        "labels": submission.labels,
+        "cost": submission.cost,
+    }
     return Response(
-        out.__pydantic_serializer__.to_json(out),
+        json.dumps(out).encode(),
         status_code=status.HTTP_201_CREATED if submission.created else status.HTTP_200_OK,
         media_type="application/json",
     )

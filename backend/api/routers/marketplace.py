@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field
 
 from backend.api.deps import DatabaseDep, SettingsDep, require_role
 from backend.api.errors import responses
-from backend.api.routers.labelling import assignment_body, lease_work
+from backend.api.routers.labelling import assignment_json, lease_work
 from backend.api.schemas import MAX_ID, AssignmentOut
 from backend.api.security import Principal
 from backend.db.errors import Conflict
@@ -94,7 +94,7 @@ def lease_for_session(
         if leased is None:
             return Response(status_code=status.HTTP_204_NO_CONTENT)
         bind_assignment(session, found, leased[0].id)
-        body = assignment_body(*leased)
+        body = assignment_json(*leased)
     return Response(body, status_code=201, media_type="application/json")
 
 
