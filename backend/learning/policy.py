@@ -6,7 +6,8 @@ Two networks, each a named preset (the run setting `network`):
   small conv trunk on the binarised frame, average-pooled to half size, ending in spatial-softmax
   keypoints (the expected image position of each learned feature map, Levine et al. 2016), the
   arm's state beside them ([rotation, extension, gripper] scaled, sin and cos of the table),
-  an MLP head and tanh. It learns where the goal lies relative to the gripper.
+  the goal's offset from the gripper measured from both's pixels (`gripper_goal`, the default
+  since the eleventh pass), an MLP head and tanh.
 - `paper` (Laskey et al. 2016): one conv layer of 5 channels, 11x11, stride 1, on the three
   binarised colour channels of the 250x250 frame (-> 5x240x240), ReLU, fully connected to 128,
   ReLU, linear to the 4 controls, tanh. Kept for the faithful reproduction; it sees only the
