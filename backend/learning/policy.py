@@ -345,8 +345,6 @@ def grid_to_world(points: torch.Tensor) -> torch.Tensor:
     return torch.linalg.solve(scale, (points - origin).T).T
 
 
-_ROTATION_MID = float(limits.JOINT_LIMITS[0].mean())
-_ROTATION_HALF = float(np.diff(limits.JOINT_LIMITS[0])[0] / 2)
 # The goal's offset from the gripper is given in these units (about the reach's range).
 _GRIPPER_GOAL_SCALE = 0.2  # metres
 # The share of the image a goal of radius 0.03 m covers (0.5%): its seen pixels' share over
@@ -370,7 +368,7 @@ def goal_in_gripper(x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
     goal, seen = _centroid((r * g * (1 - b) - 0.5).clamp_min(0))
     gripper, _ = _centroid(((1 - r) * g * b - 0.5).clamp_min(0))
     offset = grid_to_world(goal) - grid_to_world(gripper)
-    rotation = state[:, 0].to(x.dtype) * _ROTATION_HALF + _ROTATION_MID
+    rotation = preprocess.joints_from_features(state.to(x.dtype))[:, 0]
     ahead = torch.stack([-rotation.sin(), rotation.cos()], dim=1)
     left = torch.stack([-rotation.cos(), -rotation.sin()], dim=1)
     _, h, w = r.shape

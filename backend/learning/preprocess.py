@@ -121,6 +121,13 @@ _JOINT_LO = torch.tensor(JOINT_LIMITS[:3, 0], dtype=torch.float32)
 _JOINT_HI = torch.tensor(JOINT_LIMITS[:3, 1], dtype=torch.float32)
 
 
+def joints_from_features(features: torch.Tensor) -> torch.Tensor:
+    """(N, 5) state_features -> (N, 3) rotation, extension and gripper in physical units (the
+    inverse of their scaling there), in the features' dtype."""
+    lo, hi = _JOINT_LO.to(features.dtype), _JOINT_HI.to(features.dtype)
+    return features[:, :3] * ((hi - lo) / 2) + (lo + hi) / 2
+
+
 def pool_binary(binary: np.ndarray, k: int) -> np.ndarray:
     """(N, 250, 250, 3) 0/1 frames -> (N, 3, s, s) uint8 counts of 1s in each k x k block.
 

@@ -49,27 +49,20 @@ from backend.sim.scenes import TEST_SET, VALIDATION_SET  # noqa: E402
 
 SEED_BASE = 3000  # run seeds 3000, 3001, ... (scenes, tiers' noise, initial weights, training)
 
+# The 20 sim_expert roll-outs of the BC and DAgger conditions, one keypoint network.
+_BC_20 = {"tiers": [{"tier": "sim_expert", "demos": 20}], "rollouts_per_round": 20, "members": 1}
+_DAGGER_20 = {
+    "tiers": [{"tier": "sim_expert", "demos": 20}],
+    "epsilon": 0.0,  # run every round: the comparison is at the same number of labels
+    "members": 1,
+    "shift": 0,  # as run before the shift augmentation was the default
+}
 CONDITIONS: dict[str, dict[str, Any]] = {
-    "bc_sim_expert_20": {
-        "tiers": [{"tier": "sim_expert", "demos": 20}],
-        "rollouts_per_round": 20,
-        "members": 1,
-        "shift": 0,  # as run before the shift augmentation was the default
-    },
-    "bc_sim_expert_20_median3": {  # the same, with the median of 3 keypoint networks
-        "tiers": [{"tier": "sim_expert", "demos": 20}],
-        "rollouts_per_round": 20,
-        "members": 3,
-        "shift": 0,
-    },
-    "dagger_sim_expert_20": {
-        "tiers": [{"tier": "sim_expert", "demos": 20}],
-        "rollouts_per_round": 5,
-        "beta": 0.5,  # the best of the DAgger-defaults study on the validation set
-        "epsilon": 0.0,  # run every round: the comparison is at the same number of labels
-        "members": 1,
-        "shift": 0,  # as run before the shift augmentation was the default
-    },
+    "bc_sim_expert_20": {**_BC_20, "shift": 0},  # as run before the shifts were the default
+    # the same, with the median of 3 keypoint networks
+    "bc_sim_expert_20_median3": {**_BC_20, "members": 3, "shift": 0},
+    # β 0.5: the best of the DAgger-defaults study on the validation set
+    "dagger_sim_expert_20": {**_DAGGER_20, "rollouts_per_round": 5, "beta": 0.5},
     "analytical_only": {
         "tiers": [{"tier": "analytical", "demos": 30}],
         "rollouts_per_round": 10,
@@ -77,12 +70,7 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "members": 1,
         "shift": 0,  # as run before the shift augmentation was the default
     },
-    "bc_sim_expert_20_shift4": {  # BC with the default since (frames shifted up to 4 px)
-        "tiers": [{"tier": "sim_expert", "demos": 20}],
-        "rollouts_per_round": 20,
-        "members": 1,
-        "shift": 4,
-    },
+    "bc_sim_expert_20_shift4": {**_BC_20, "shift": 4},  # BC with the shifts, the default since
     "analytical_only_100": {  # the same with 100 roll-outs (10 rounds) and today's defaults
         "tiers": [{"tier": "analytical", "demos": 100}],
         "rollouts_per_round": 10,
@@ -90,21 +78,15 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "members": 1,
     },
     # BC with the defaults since 18 Dec (the keypoint network also reads the goal's offset from
-    # the gripper; the simulated expert makes its grasp to the plan's depth) and shifts 4.
-    "bc_sim_expert_20_gripper_goal": {
-        "tiers": [{"tier": "sim_expert", "demos": 20}],
-        "rollouts_per_round": 20,
-        "members": 1,
-        "shift": 4,
-    },
+    # the gripper; the simulated expert makes its grasp to the plan's depth): the same
+    # specification as bc_sim_expert_20_shift4, run with today's code.
+    "bc_sim_expert_20_gripper_goal": {**_BC_20, "shift": 4},
     # DAgger with the same defaults; β 0.9, the better of 0.5 (0.00) and 0.9 (1.30) on the
     # validation set with them (dagger-defaults, seed 3000).
     "dagger_sim_expert_20_gripper_goal": {
-        "tiers": [{"tier": "sim_expert", "demos": 20}],
+        **_DAGGER_20,
         "rollouts_per_round": 5,
         "beta": 0.9,
-        "epsilon": 0.0,
-        "members": 1,
         "shift": 4,
     },
     "bc_sim_expert_20_paper": {
@@ -118,12 +100,6 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 }
 
 
-_DAGGER_20 = {
-    "tiers": [{"tier": "sim_expert", "demos": 20}],
-    "epsilon": 0.0,
-    "members": 1,
-    "shift": 0,
-}
 DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
     "5 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 5},
     "10 a round, β 0, warm start": {**_DAGGER_20, "rollouts_per_round": 10},

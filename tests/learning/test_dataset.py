@@ -240,6 +240,8 @@ def test_state_features_scale_the_joints_and_give_the_tables_sine_and_cosine() -
         ]
     )
     torch.testing.assert_close(f, expected, atol=1e-6, rtol=0)
+    # and back to the joints (the gripper-goal input reads the rotation so)
+    np.testing.assert_allclose(preprocess.joints_from_features(f).numpy(), states[:, :3], atol=1e-6)
     assert preprocess.state_features(torch.from_numpy(states)).shape == (4, 5)
     with pytest.raises(ValueError, match=r"states must be \(N, 4\) robot states"):
         preprocess.state_features(np.zeros(4))
