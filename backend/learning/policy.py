@@ -537,8 +537,17 @@ class KeypointPolicy(Policy):
         out = self.forward_members(x, state)
         return out[:, 0] if out.shape[1] == 1 else out.median(dim=1).values
 
-    def forward_members(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
-        """Each member's normalised control (N, M, 4) for the average-pooled input."""
+    def forward_members(
+        self,
+        x: torch.Tensor,
+        state: torch.Tensor | None = None,
+        gripper_goal: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Each member's normalised control (N, M, 4) for the average-pooled input.
+
+        gripper_goal: goal_in_gripper's (N, 3) for these frames where it is known already
+        (training computes it once per frame: a shift of the frame leaves it unchanged).
+        """
         a = self.architecture
         m, n = a.members, x.shape[0]
         if self.uses_state and state is None:
@@ -552,7 +561,7 @@ class KeypointPolicy(Policy):
             if a.table_frame:
                 image = torch.cat([x, table_frame_view(x, state)], dim=1)
             image = image.contiguous(memory_format=torch.channels_last)
-            points = spatial_softmax(self.trunk(image), temperature)  # (N, 2MK): xs, then ys
+            points = spatial_softmax(self._keypoint_maps(image), temperature)  # (N, 2MK): xs, ys
             points = points.view(n, 2, m, a.keypoints).transpose(1, 2).reshape(n, m, -1)
         if a.lane_glimpse:
             polar, goal = lane_glimpse(x)
@@ -563,7 +572,9 @@ class KeypointPolicy(Policy):
             turn, spread = self.chosen_turn(x, state)
             points = torch.cat([points, turn[:, None, None], spread[:, None, None]], dim=2)
         if a.gripper_goal:
-            points = torch.cat([points, goal_in_gripper(x, state)[:, None, :].expand(n, m, 3)], 2)
+            if gripper_goal is None:
+                gripper_goal = goal_in_gripper(x, state)
+            points = torch.cat([points, gripper_goal[:, None, :].expand(n, m, 3)], 2)
         if self.uses_state:
             state = state.to(points.dtype)[:, None, :].expand(n, m, state.shape[-1])
             points = torch.cat([points, state], dim=2)
@@ -571,6 +582,17 @@ class KeypointPolicy(Policy):
             out = torch.tanh(self.head(points))
             return out if turn is None else torch.cat([out[..., :3], turn[:, None, None]], dim=2)
         return torch.tanh(self.head(points.reshape(n, -1, 1)).view(n, m, N_CONTROLS))
+
+    def _keypoint_maps(self, image: torch.Tensor) -> torch.Tensor:
+        """The trunk's (N, M * K, H, W) maps, channels-last. One network's last 1x1 convolution
+        runs as a matrix product over the pixels: the same function, about half the CPU time of
+        oneDNN's 1x1 convolution with its gradient at these sizes."""
+        if self.architecture.members > 1:
+            return self.trunk(image)
+        last = self.trunk[-1]
+        features = self.trunk[:-1](image).permute(0, 2, 3, 1)  # (N, H, W, C), no copy
+        weight = last.weight.view(last.out_channels, last.in_channels)
+        return F.linear(features, weight, last.bias).permute(0, 3, 1, 2)
 
     def chosen_turn(
         self, x: torch.Tensor, state: torch.Tensor

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from backend.learning import fastpath, preprocess
 from backend.learning.dataset import LabelledDataset
-from backend.learning.policy import TURN_CANDIDATES, KeypointPolicy, Policy
+from backend.learning.policy import TURN_CANDIDATES, KeypointPolicy, Policy, goal_in_gripper
 from backend.sim import limits
 from backend.sim.limits import normalise_control
 
@@ -309,6 +309,17 @@ def hindsight_turns(dataset: LabelledDataset) -> np.ndarray:
     return distance.argmin(axis=1)
 
 
+@torch.no_grad()
+def gripper_goals(policy: KeypointPolicy, pooled: np.ndarray, states: torch.Tensor) -> torch.Tensor:
+    """policy.goal_in_gripper of every frame, once: the frame's random shifts leave it as it is
+    (both centroids move alike), so the training steps need not measure it again."""
+    chunks = [
+        goal_in_gripper(policy.pooled_input(pooled[s : s + EVAL_BATCH]), states[s : s + EVAL_BATCH])
+        for s in range(0, len(pooled), EVAL_BATCH)
+    ]
+    return torch.cat(chunks) if chunks else torch.empty(0, 3)
+
+
 def _train_portable(
     policy, dataset, labels, weights, sampler, config, iterations, step_done
 ) -> None:
@@ -318,15 +329,18 @@ def _train_portable(
     pooled = isinstance(policy, KeypointPolicy)
     frames = dataset.pooled(policy.architecture.pool) if pooled else dataset.packed
     shifts = torch.Generator().manual_seed(config.seed)
-    turns = None
+    turns = goals = None
     if pooled and policy.architecture.turn_candidates and config.turn_choice_weight > 0:
         turns = torch.from_numpy(hindsight_turns(dataset))
+    if pooled and policy.architecture.gripper_goal:
+        goals = gripper_goals(policy, frames, states)
     for i in range(iterations):
         idx = sampler.next()
         s = states[idx].to(dev) if states is not None else None
         if pooled:
             counts = random_shift(torch.from_numpy(frames[idx]), config.shift, shifts)
-            out = policy.forward_members(policy.pooled_input(counts), s)
+            goal = goals[idx].to(dev) if goals is not None else None
+            out = policy.forward_members(policy.pooled_input(counts), s, goal)
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
         loss = weights.loss(out, labels[idx].to(dev), idx)

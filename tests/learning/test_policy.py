@@ -35,6 +35,7 @@ from backend.learning.policy import (
     spatial_softmax,
     table_frame_view,
 )
+from backend.learning.training import gripper_goals
 from backend.sim import robot
 from backend.sim.camera import world_to_pixel
 from backend.sim.limits import JOINT_LIMITS, STEP_BOUNDS
@@ -631,3 +632,18 @@ def test_a_gripper_goal_network_reads_three_more_inputs_and_round_trips(tmp_path
     frames, states = _frames(3, seed=15), _states(3, seed=15)
     back = Policy.load(p.save(tmp_path / "gripper_goal.pt", version=1))
     np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
+
+
+def test_the_gripper_goal_measured_once_per_frame_is_what_the_network_would_measure() -> None:
+    """Training measures goal_in_gripper once per frame (training.gripper_goals) and hands it to
+    forward_members: the same inputs, so the same controls."""
+    torch.manual_seed(0)
+    p = build_policy("keypoint", gripper_goal=True, **SMALL_KEYPOINT)
+    frames, states = _frames(5, seed=16), _states(5, seed=16)
+    pooled = preprocess.pool_binary(preprocess.binarise(frames), p.architecture.pool)
+    features = preprocess.state_features(states)
+    goals = gripper_goals(p, pooled, features)
+    x = p.pooled_input(pooled)
+    torch.testing.assert_close(goals, goal_in_gripper(x, features))
+    given, measured = p.forward_members(x, features, goals), p.forward_members(x, features)
+    torch.testing.assert_close(given, measured)
