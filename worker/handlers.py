@@ -34,13 +34,12 @@ from sqlalchemy.orm import Session
 
 from backend.db import known_answers
 from backend.db.frames import FrameStore
-from backend.db.jobs import JobKind, enqueue_job
+from backend.db.jobs import JobKind, enqueue_job, failed_jobs, job_with_key
 from backend.db.labelling import expire_leases, record_programmatic_labels
 from backend.db.ledger import total_cost
 from backend.db.models import (
     Evaluation,
     Job,
-    JobStatus,
     Label,
     OnlineRollout,
     PolicyVersion,
@@ -660,10 +659,7 @@ def sweep_runs(worker: Worker) -> None:
         pending = [
             run_id
             for run_id in session.scalars(select(Run.id).where(Run.status == RunStatus.pending))
-            if session.scalars(
-                select(Job.id).where(Job.idempotency_key == start_key(run_id))
-            ).first()
-            is None
+            if job_with_key(session, start_key(run_id)) is None
         ]
         waiting = list(
             session.scalars(
@@ -673,16 +669,7 @@ def sweep_runs(worker: Worker) -> None:
                 .where(RunLoop.plan.is_not(None))
             )
         )
-        broken = list(
-            session.execute(
-                select(Job.run_id, Job.id, Job.kind, Job.status, Job.last_error)
-                .join(Run, Run.id == Job.run_id)
-                .where(
-                    Job.status.in_((JobStatus.dead, JobStatus.failed)),
-                    Run.status.in_(ACTIVE_RUN_STATUSES),
-                )
-            )
-        )
+        broken = failed_jobs(session, ACTIVE_RUN_STATUSES)
         # Rounds fully labelled (by people, typically) whose training is not queued yet.
         closable = []
         for run_id in waiting:
@@ -690,12 +677,7 @@ def sweep_runs(worker: Worker) -> None:
             if loop_row is None or loop_row.plan is None:
                 continue
             g = int(loop_row.plan["global_round"])
-            if (
-                session.scalars(
-                    select(Job.id).where(Job.idempotency_key == train_key(run_id, g))
-                ).first()
-                is not None
-            ):
+            if job_with_key(session, train_key(run_id, g)) is not None:
                 continue
             if _labelled_in_round(session, run_id, g) >= len(loop_row.plan["rollouts"]):
                 closable.append(run_id)

@@ -1,5 +1,6 @@
 """The job queue's SQL, all of it: enqueue idempotently, claim with a lease, renew or release the
-lease, finish or retry. The worker (worker/loop.py) calls these; nothing else writes jobs.
+lease, finish or retry, and find jobs (by key, failed ones, the admin's list). The worker
+(worker/loop.py, worker/handlers.py) and the admin's job list call these; nothing else writes jobs.
 
 Claiming: PostgreSQL selects the next due job `FOR UPDATE SKIP LOCKED` (any number of workers on
 any number of machines); SQLite claims inside a `BEGIN IMMEDIATE` transaction. A job whose lease
@@ -15,13 +16,13 @@ from datetime import datetime, timedelta
 from enum import StrEnum
 from typing import Any
 
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import Row, and_, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.db.base import utcnow
 from backend.db.errors import Conflict
-from backend.db.models import Job, JobStatus
+from backend.db.models import Job, JobStatus, Run, RunStatus
 
 
 class JobKind(StrEnum):
@@ -54,9 +55,7 @@ def enqueue_job(
     if max_attempts < 1:
         raise ValueError("max_attempts must be >= 1")
     if idempotency_key is not None:
-        existing = session.scalars(
-            select(Job).where(Job.idempotency_key == idempotency_key)
-        ).first()
+        existing = job_with_key(session, idempotency_key)
         if existing is not None:
             return existing
     job = Job(
@@ -72,13 +71,47 @@ def enqueue_job(
         with session.begin_nested():
             session.add(job)
     except IntegrityError:
-        existing = session.scalars(
-            select(Job).where(Job.idempotency_key == idempotency_key)
-        ).first()
+        existing = job_with_key(session, idempotency_key) if idempotency_key else None
         if existing is None:
             raise
         return existing
     return job
+
+
+def job_with_key(session: Session, idempotency_key: str) -> Job | None:
+    """The job enqueued with this idempotency key, if any."""
+    return session.scalars(select(Job).where(Job.idempotency_key == idempotency_key)).first()
+
+
+def list_jobs(
+    session: Session,
+    *,
+    run_id: int | None = None,
+    status: str | None = None,
+    limit: int = 200,
+) -> list[Job]:
+    """The worker's jobs, newest first: all, one run's, or those in one status (dead, ...)."""
+    query = select(Job).order_by(Job.id.desc()).limit(limit)
+    if run_id is not None:
+        query = query.where(Job.run_id == run_id)
+    if status is not None:
+        query = query.where(Job.status == status)
+    return list(session.scalars(query))
+
+
+def failed_jobs(session: Session, run_statuses: Sequence[RunStatus]) -> list[Row]:
+    """(run_id, id, kind, status, last_error) of the dead or failed jobs whose run is in one of
+    `run_statuses`."""
+    return list(
+        session.execute(
+            select(Job.run_id, Job.id, Job.kind, Job.status, Job.last_error)
+            .join(Run, Run.id == Job.run_id)
+            .where(
+                Job.status.in_((JobStatus.dead, JobStatus.failed)),
+                Run.status.in_(run_statuses),
+            )
+        )
+    )
 
 
 def claim_job(

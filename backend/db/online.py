@@ -19,7 +19,6 @@ from sqlalchemy.orm import Session
 from backend.db.errors import Conflict, NotFound
 from backend.db.models import (
     Evaluation,
-    Job,
     LabelTask,
     OnlineRollout,
     PolicyVersion,
@@ -158,19 +157,3 @@ def set_budget(session: Session, run_id: int, budget: float | None) -> Run:
     run.budget = budget
     session.flush()
     return run
-
-
-def list_jobs(
-    session: Session,
-    *,
-    run_id: int | None = None,
-    status: str | None = None,
-    limit: int = 200,
-) -> list[Job]:
-    """The worker's jobs, newest first: all, one run's, or those in one status (dead, ...)."""
-    query = select(Job).order_by(Job.id.desc()).limit(limit)
-    if run_id is not None:
-        query = query.where(Job.run_id == run_id)
-    if status is not None:
-        query = query.where(Job.status == status)
-    return list(session.scalars(query))

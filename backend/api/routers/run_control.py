@@ -13,11 +13,11 @@ from backend.api.deps import AdminUser, DatabaseDep
 from backend.api.errors import responses
 from backend.api.routers.runs import run_out
 from backend.api.schemas import MAX_ID, RunOut, values_of
+from backend.db.jobs import list_jobs
 from backend.db.models import JobStatus
 from backend.db.online import (
     cancel_run,
     get_run_loop,
-    list_jobs,
     pause_run,
     resume_run,
     set_budget,
