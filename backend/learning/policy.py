@@ -542,11 +542,13 @@ class KeypointPolicy(Policy):
         x: torch.Tensor,
         state: torch.Tensor | None = None,
         gripper_goal: torch.Tensor | None = None,
+        lanes: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Each member's normalised control (N, M, 4) for the average-pooled input.
 
-        gripper_goal: goal_in_gripper's (N, 3) for these frames where it is known already
-        (training computes it once per frame: a shift of the frame leaves it unchanged).
+        gripper_goal, lanes: goal_in_gripper's and candidate_lanes' measures of these frames
+        where they are known already (training measures each frame once, unshifted, as acting
+        sees it: training.frame_measures); None: measured here from x.
         """
         a = self.architecture
         m, n = a.members, x.shape[0]
@@ -569,7 +571,7 @@ class KeypointPolicy(Policy):
             points = torch.cat([points, seen, goal[:, None, :].expand(n, m, 2)], dim=2)
         turn = None
         if a.turn_candidates:
-            turn, spread = self.chosen_turn(x, state)
+            turn, spread = self.chosen_turn(x, state, lanes)
             points = torch.cat([points, turn[:, None, None], spread[:, None, None]], dim=2)
         if a.gripper_goal:
             if gripper_goal is None:
@@ -595,12 +597,15 @@ class KeypointPolicy(Policy):
         return F.linear(features, weight, last.bias).permute(0, 3, 1, 2)
 
     def chosen_turn(
-        self, x: torch.Tensor, state: torch.Tensor
+        self,
+        x: torch.Tensor,
+        state: torch.Tensor,
+        lanes: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(N,) normalised turntable control: the candidate turns' controls (each clipped to a
         step) weighted by the softmax of their lanes' scores; and (N,) that weighting's mean
-        |control| (near 1 while a far turn is chosen)."""
-        lanes, possible = candidate_lanes(x, state)
+        |control| (near 1 while a far turn is chosen). lanes: candidate_lanes(x, state)."""
+        lanes, possible = candidate_lanes(x, state) if lanes is None else lanes
         turns = TURN_CANDIDATES.to(x.dtype)
         n, k = possible.shape
         features = torch.cat(

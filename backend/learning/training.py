@@ -31,6 +31,7 @@ import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,7 +40,13 @@ from tqdm import tqdm
 
 from backend.learning import fastpath, preprocess
 from backend.learning.dataset import LabelledDataset
-from backend.learning.policy import TURN_CANDIDATES, KeypointPolicy, Policy, goal_in_gripper
+from backend.learning.policy import (
+    TURN_CANDIDATES,
+    KeypointPolicy,
+    Policy,
+    candidate_lanes,
+    goal_in_gripper,
+)
 from backend.sim import limits
 from backend.sim.limits import normalise_control
 
@@ -310,14 +317,38 @@ def hindsight_turns(dataset: LabelledDataset) -> np.ndarray:
 
 
 @torch.no_grad()
-def gripper_goals(policy: KeypointPolicy, pooled: np.ndarray, states: torch.Tensor) -> torch.Tensor:
-    """policy.goal_in_gripper of every frame, once: the frame's random shifts leave it as it is
-    (both centroids move alike), so the training steps need not measure it again."""
-    chunks = [
-        goal_in_gripper(policy.pooled_input(pooled[s : s + EVAL_BATCH]), states[s : s + EVAL_BATCH])
-        for s in range(0, len(pooled), EVAL_BATCH)
-    ]
-    return torch.cat(chunks) if chunks else torch.empty(0, 3)
+def frame_measures(
+    policy: KeypointPolicy, pooled: np.ndarray, states: torch.Tensor | None
+) -> dict[str, Any]:
+    """What the keypoint network measures from each frame without parameters, once per frame
+    for a whole training run (forward_members' keywords): goal_in_gripper's offsets (the
+    frame's random shifts leave them as they are: both centroids move alike) and
+    candidate_lanes' clutter (measured on the frame as acting sees it, unshifted). They took
+    most of a training step's time where they were measured batch by batch."""
+    a = policy.architecture
+    wanted = {"gripper_goal": a.gripper_goal, "lanes": a.turn_candidates}
+    if not any(wanted.values()):
+        return {}
+    parts: dict[str, list] = {name: [] for name, on in wanted.items() if on}
+    for s in range(0, len(pooled), EVAL_BATCH):
+        x, state = policy.pooled_input(pooled[s : s + EVAL_BATCH]), states[s : s + EVAL_BATCH]
+        if "gripper_goal" in parts:
+            parts["gripper_goal"].append(goal_in_gripper(x, state))
+        if "lanes" in parts:
+            parts["lanes"].append(candidate_lanes(x, state))
+    measures: dict[str, Any] = {}
+    for name, chunks in parts.items():
+        if name == "lanes":
+            measures[name] = tuple(torch.cat(c) for c in zip(*chunks, strict=True))
+        else:
+            measures[name] = torch.cat(chunks)
+    return measures
+
+
+def _rows(measure: Any, idx: np.ndarray, dev: torch.device) -> Any:
+    if isinstance(measure, tuple):
+        return tuple(m[idx].to(dev) for m in measure)
+    return measure[idx].to(dev)
 
 
 def _train_portable(
@@ -329,18 +360,17 @@ def _train_portable(
     pooled = isinstance(policy, KeypointPolicy)
     frames = dataset.pooled(policy.architecture.pool) if pooled else dataset.packed
     shifts = torch.Generator().manual_seed(config.seed)
-    turns = goals = None
+    turns = None
     if pooled and policy.architecture.turn_candidates and config.turn_choice_weight > 0:
         turns = torch.from_numpy(hindsight_turns(dataset))
-    if pooled and policy.architecture.gripper_goal:
-        goals = gripper_goals(policy, frames, states)
+    measures = frame_measures(policy, frames, states) if pooled else {}
     for i in range(iterations):
         idx = sampler.next()
         s = states[idx].to(dev) if states is not None else None
         if pooled:
             counts = random_shift(torch.from_numpy(frames[idx]), config.shift, shifts)
-            goal = goals[idx].to(dev) if goals is not None else None
-            out = policy.forward_members(policy.pooled_input(counts), s, goal)
+            batch = {k: _rows(v, idx, dev) for k, v in measures.items()}
+            out = policy.forward_members(policy.pooled_input(counts), s, **batch)
         else:
             out = policy(preprocess.unpack_to_tensor(frames[idx]).to(dev), s)
         loss = weights.loss(out, labels[idx].to(dev), idx)

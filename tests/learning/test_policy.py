@@ -35,7 +35,7 @@ from backend.learning.policy import (
     spatial_softmax,
     table_frame_view,
 )
-from backend.learning.training import gripper_goals
+from backend.learning.training import frame_measures
 from backend.sim import robot
 from backend.sim.camera import world_to_pixel
 from backend.sim.limits import JOINT_LIMITS, STEP_BOUNDS
@@ -634,16 +634,23 @@ def test_a_gripper_goal_network_reads_three_more_inputs_and_round_trips(tmp_path
     np.testing.assert_array_equal(back.act_batch(frames, states), p.act_batch(frames, states))
 
 
-def test_the_gripper_goal_measured_once_per_frame_is_what_the_network_would_measure() -> None:
-    """Training measures goal_in_gripper once per frame (training.gripper_goals) and hands it to
-    forward_members: the same inputs, so the same controls."""
+def test_what_training_measures_once_per_frame_is_what_the_network_would_measure() -> None:
+    """Training measures the gripper goal and the candidate lanes once per frame
+    (training.frame_measures) and hands them to forward_members: the same inputs, the same
+    controls."""
     torch.manual_seed(0)
     p = build_policy("keypoint", gripper_goal=True, **SMALL_KEYPOINT)
     frames, states = _frames(5, seed=16), _states(5, seed=16)
     pooled = preprocess.pool_binary(preprocess.binarise(frames), p.architecture.pool)
     features = preprocess.state_features(states)
-    goals = gripper_goals(p, pooled, features)
+    measures = frame_measures(p, pooled, features)
     x = p.pooled_input(pooled)
-    torch.testing.assert_close(goals, goal_in_gripper(x, features))
-    given, measured = p.forward_members(x, features, goals), p.forward_members(x, features)
+    torch.testing.assert_close(measures["gripper_goal"], goal_in_gripper(x, features))
+    given, measured = p.forward_members(x, features, **measures), p.forward_members(x, features)
     torch.testing.assert_close(given, measured)
+    turns = build_policy("keypoint", turn_candidates=True, **SMALL_KEYPOINT)
+    measures = frame_measures(turns, pooled, features)
+    assert set(measures) == {"gripper_goal", "lanes"}
+    given = turns.forward_members(x, features, **measures)
+    torch.testing.assert_close(given, turns.forward_members(x, features))
+    assert frame_measures(build_policy("keypoint", gripper_goal=False), pooled, features) == {}
