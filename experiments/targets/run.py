@@ -44,7 +44,7 @@ from backend.learning.architecture import architecture_to_dict  # noqa: E402
 from backend.learning.dagger import run_offline  # noqa: E402
 from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
 from backend.learning.policy import PolicyController  # noqa: E402
-from backend.learning.spec import RunSpec  # noqa: E402
+from backend.learning.spec import RunSpec, seeded_policy  # noqa: E402
 from backend.sim.scenes import TEST_SET, VALIDATION_SET  # noqa: E402
 
 SEED_BASE = 3000  # run seeds 3000, 3001, ... (scenes, tiers' noise, initial weights, training)
@@ -120,6 +120,22 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
         "beta": 0.9,
         "shift": 4,
     },
+    # 18 Dec, a later session: β 0, as the paper's experiments run every tier after its first
+    # round (where expert_only fell from 1.65 to 0.20 on the test set at its first on-policy
+    # round); with the turn chosen among candidate lanes, whose clutter the network then reads
+    # (a learner that can tell a blocked lane from a clear one, which the on-policy labels'
+    # "pull back and turn" needs).
+    "5 a round, β 0, warm start, gripper goal": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "shift": 4,
+    },
+    "5 a round, β 0, warm start, gripper goal, turn candidates": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+    },
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
     "targets": (CONDITIONS, TEST_SET, "results"),
@@ -157,9 +173,15 @@ def run(study: str, names: list[str], seeds: list[int], jobs: int, tag: str) -> 
             seed = SEED_BASE + i
             if (name, seed) in done:
                 continue
-            spec = RunSpec(name=name, seed=seed, **conditions[name])
+            settings = dict(conditions[name])
+            # keypoint settings beyond the run specification's (its network's default shape)
+            architecture = settings.pop("architecture", None)
+            spec = RunSpec(name=name, seed=seed, **settings)
+            initial = None
+            if architecture:
+                initial = seeded_policy(spec.network, seed, members=spec.members, **architecture)
             t0 = time.perf_counter()
-            policy, history = run_offline(spec, progress=True, processes=jobs)
+            policy, history = run_offline(spec, policy=initial, progress=True, processes=jobs)
             trained = time.perf_counter() - t0
             result = evaluate(PolicyController(policy), configs, processes=jobs)
             results["runs"].append(
