@@ -15,12 +15,13 @@ simulating it forward on a private copy of the pymunk world, with a receding hor
   look-ahead simulates what is executed; on a policy's roll-out the gripper component of its
   label is the policy's own control (base.as_label, applied by backend.learning.rollouts).
 - Each label: the incumbent plan (warm start: the previous frame's best, carried over when
-  frames arrive in order) and the crowd's by-eye choice are rolled out on copies for `horizon`
-  steps (or to the episode's end, whichever is sooner). If one of them already predicts a clean
-  grasp it is kept; otherwise fresh samples (around the incumbent, plus a few table angles
-  drawn all the way round for exploration) are rolled out too, the best `elites` refit the
-  sampling distribution, and so on for `iterations` CEM iterations. The best plan's first
-  control is the label. So the look-ahead spends its compute where the outcome is in doubt.
+  frames arrive in order), the crowd's by-eye choice and (`carry_on`) reaching in at the table's
+  present angle are rolled out on copies for `horizon` steps (or to the episode's end, whichever
+  is sooner). If one of them already predicts a clean grasp it is kept; otherwise fresh samples
+  (around the incumbent, plus a few table angles drawn all the way round for exploration) are
+  rolled out too, the best `elites` refit the sampling distribution, and so on for `iterations`
+  CEM iterations. The best plan's first control is the label. So the look-ahead spends its
+  compute where the outcome is in doubt.
 - Rollouts are scored by a shaped objective at their last state: the outcome (0/1/2; 2 only
   with no clutter caught between the fingers), a penalty for clutter between the fingers, the
   goal's distance from the gripper's centre, and a bonus for enclosing the goal early (robust to
@@ -113,9 +114,9 @@ class SimExpertSupervisor:
     samples: candidate rollouts per CEM iteration; iterations: CEM iterations per label;
       elites: how many best candidates refit the sampling distribution.
     horizon: look-ahead in control steps (capped by the steps left in the episode).
-    A label simulates two rollouts (warm start, by-eye plan) when one of them predicts a clean
-    grasp, else up to samples * iterations, each up to `horizon` steps: about 2 ms per copy
-    plus 0.1-0.3 ms per simulated step on one core.
+    A label simulates up to three rollouts (warm start, by-eye plan, carrying on) when one of
+    them predicts a clean grasp, else up to samples * iterations, each up to `horizon` steps:
+    about 2 ms per copy plus 0.1-0.3 ms per simulated step on one core.
     """
 
     seed: int = 0
@@ -127,6 +128,10 @@ class SimExpertSupervisor:
     elites: int = 2
     horizon: int = 45
     episode_length: int = limits.T
+    # Also try carrying on at the table's present angle (reaching in from where it stands):
+    # on a policy's roll-out the look-ahead otherwise weighs only its own plan and the by-eye
+    # one, and asks to pull back and turn even where reaching on would make a clean grasp.
+    carry_on: bool = False
     _incumbent: Approach | None = field(default=None, init=False, repr=False)
     _last_t: int | None = field(default=None, init=False, repr=False)
     _scene: int | None = field(default=None, init=False, repr=False)
@@ -207,6 +212,9 @@ class SimExpertSupervisor:
         by_eye, _ = clearest_approach(world, depth=DEFAULT_DEPTH, opening=float(lo[2]))
         conventional = self._vector(by_eye)
         seeds = [by_eye]
+        present = float(world.state[3])
+        if self.carry_on and abs(present - by_eye.turntable) > 1e-9:
+            seeds.append(dataclasses.replace(by_eye, turntable=present))
         if warm:
             assert self._incumbent is not None
             # at today's opening: on a policy's roll-out the policy may have moved the gripper
@@ -215,9 +223,9 @@ class SimExpertSupervisor:
         std = np.array([math.radians(40.0), 0.02, 0.0, 0.006])  # no search over the opening
 
         evaluated: list[Rollout] = []
-        # The warm start and the by-eye plan first: while one of them predicts a clean grasp,
-        # the better of the two is kept without sampling more (so most labels of an episode
-        # that is going well cost two rollouts).
+        # The warm start, the by-eye plan and carrying on first: while one of them predicts a
+        # clean grasp, the best of them is kept without sampling more (so most labels of an
+        # episode that is going well cost two or three rollouts).
         evaluated.extend(self._simulate(blob, plan, steps, conventional) for plan in seeds)
         for iteration in range(self.iterations):
             if any(r.clean for r in evaluated):

@@ -139,3 +139,17 @@ def test_holds_a_clean_grasp_whatever_table_angle_it_had_planned(drive, easy_sce
     expert._incumbent, expert._scene, expert._last_t = elsewhere, scene_key(world), world.t - 1
     label = expert.control(Observation(world.state, render(world), world))
     assert np.all(label == 0.0)
+
+
+def test_carry_on_also_weighs_reaching_in_at_the_present_table_angle(blocked_scene):
+    # Where the by-eye plan turns the table, carry_on adds reaching in from where it stands
+    # to the plans the look-ahead weighs (on a policy's roll-out: carrying on where it works).
+    world = World(blocked_scene)
+    obs = Observation(world.state, render(world), world)
+    present = float(world.state[3])
+    for carry_on in (False, True):
+        expert = SimExpertSupervisor(seed=0, carry_on=carry_on, **QUICK)
+        expert.control(obs)
+        tried = [r.plan.turntable for r in expert.last_rollouts]
+        assert tried[0] != present  # the by-eye plan turns here
+        assert (present in tried) == carry_on
