@@ -57,6 +57,7 @@ _DAGGER_20 = {
     "members": 1,
     "shift": 0,  # as run before the shift augmentation was the default
 }
+_CARRY_ON = {"sim_expert": {"carry_on": True}}  # the expert that also tries reaching on
 CONDITIONS: dict[str, dict[str, Any]] = {
     "bc_sim_expert_20": {**_BC_20, "shift": 0},  # as run before the shifts were the default
     # the same, with the median of 3 keypoint networks
@@ -135,6 +136,43 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
         "rollouts_per_round": 5,
         "shift": 4,
         "architecture": {"turn_candidates": True},
+    },
+    # From 0288bf7 on, training measures the candidate lanes once per frame, unshifted (before,
+    # on each batch's shifted frames, as the condition above ran), and BC beside DAgger on the
+    # same machine.
+    "BC, 20 demos, gripper goal": {**_BC_20, "shift": 4},
+    "BC, 20 demos, gripper goal, turn candidates (lanes once)": {
+        **_BC_20,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+    },
+    "5 a round, β 0, warm start, gripper goal, turn candidates (lanes once)": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+    },
+    "5 a round, β 0.9, warm start, gripper goal, turn candidates (lanes once)": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.9,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+    },
+    # The expert that also tries reaching on at the table's present angle (sim_expert
+    # carry_on; the conditions above ran without it).
+    "BC, 20 demos, gripper goal, turn candidates (lanes once), expert carrying on": {
+        **_BC_20,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+        "supervisors": _CARRY_ON,
+    },
+    "5 a round, β 0, warm start, gripper goal, turn candidates (lanes once), expert carrying on": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+        "supervisors": _CARRY_ON,
     },
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
