@@ -17,11 +17,14 @@ from backend.db.jobs import (
     complete_job,
     enqueue_job,
     fail_job,
+    failed_jobs,
     held_job,
+    job_with_key,
     release_job,
     renew_lease,
 )
-from backend.db.models import Job
+from backend.db.models import Job, RunStatus
+from backend.db.online import ACTIVE_RUN_STATUSES
 from backend.db.session import Database
 
 
@@ -106,6 +109,24 @@ def test_a_decision_fails_the_job_for_good(world):
     with world.db.session() as session:
         claim_job(session, "w1", 60)
         assert fail_job(session, job_id, "w1", "bad run settings").status == "failed"
+
+
+def test_a_key_finds_its_job_and_failed_jobs_are_listed_while_their_run_is_active(world):
+    run_id = world.run()
+    with world.db.session() as session:
+        job_id = enqueue_job(session, "start_run", run_id=run_id, idempotency_key="start").id
+        enqueue_job(session, "rollout", run_id=run_id)
+    with world.db.session() as session:
+        assert job_with_key(session, "start").id == job_id
+        assert job_with_key(session, "other") is None
+        claim_job(session, "w1", 60)
+        fail_job(session, job_id, "w1", "bad run settings")
+    with world.db.session() as session:
+        assert [
+            (r.run_id, r.id, r.kind, r.status, r.last_error)
+            for r in failed_jobs(session, ACTIVE_RUN_STATUSES)
+        ] == [(run_id, job_id, "start_run", "failed", "bad run settings")]
+        assert failed_jobs(session, [RunStatus.done]) == []
 
 
 def test_a_job_whose_workers_keep_dying_becomes_dead(world):
