@@ -3,9 +3,9 @@ and on PostgreSQL.
 
 Migrations run once per session into a template (a SQLite file / a PostgreSQL template database);
 each test gets a copy (file copy / CREATE DATABASE ... TEMPLATE), which is both clean and fast.
-Tests using the `db_url` fixture run on both backends; the PostgreSQL half carries the
-`postgres` marker. One backend only: `@pytest.mark.parametrize("backend", ["sqlite"],
-indirect=True)`.
+Tests using the `db_url` fixture (or `settings` or `db`, built on it) run on both backends; the
+PostgreSQL half carries the `postgres` marker. One backend only:
+`@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)`.
 """
 
 from __future__ import annotations
@@ -15,10 +15,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from database_support import pg_database, pg_url
+from database_support import cheap_settings, pg_database, pg_url
 
 from backend.db.migrate import upgrade
 from backend.db.session import Database
+from backend.settings import Settings
 
 
 @pytest.fixture(scope="session")
@@ -55,3 +56,17 @@ def db_url(backend: str, request: pytest.FixtureRequest, tmp_path: Path) -> Iter
         return
     with pg_database("ladder_test", template=request.getfixturevalue("pg_template")) as name:
         yield pg_url(name)
+
+
+@pytest.fixture
+def settings(db_url: str, tmp_path: Path) -> Settings:
+    """Cheap settings on this test's database, with a data folder of its own."""
+    return cheap_settings(tmp_path / "data", db_url)
+
+
+@pytest.fixture
+def db(db_url: str) -> Iterator[Database]:
+    """This test's database, opened (the API tests' is the app's own: tests/api/conftest.py)."""
+    database = Database(db_url)
+    yield database
+    database.dispose()

@@ -1,4 +1,5 @@
-"""Test databases on PostgreSQL: made for a test (empty, or a copy of a template) and dropped after.
+"""Test databases on PostgreSQL: made for a test (empty, or a copy of a template) and dropped after;
+and the settings tests open a database with (cheap_settings).
 
 A unique module name: tests/ folders are not packages, so every folder's conftest.py is a module
 named conftest. The fixtures built on this are in tests/conftest.py.
@@ -10,11 +11,28 @@ import itertools
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import psycopg
 
+from backend.settings import Settings
+
 PG_ADMIN_URL = os.environ.get("LADDER_TEST_PG_ADMIN", "postgresql://postgres@127.0.0.1:5432/test")
 _names = itertools.count()
+
+
+def cheap_settings(data_dir: Path, url: str, **overrides) -> Settings:
+    """Settings for tests: a cheap password hash (tests hash many), a fixed secret."""
+    values = dict(
+        data_dir=data_dir,
+        database_url=url,
+        secret_key="test-secret-key-" + "x" * 32,
+        argon2_time_cost=1,
+        argon2_memory_kib=8,
+        argon2_parallelism=1,
+    )
+    values.update(overrides)
+    return Settings(**values)
 
 
 def pg_url(name: str) -> str:

@@ -27,20 +27,6 @@ PASSWORD = "correct horse battery"
 counter = itertools.count()
 
 
-def cheap_settings(data_dir: Path, url: str, **overrides) -> Settings:
-    """Settings for tests: a cheap password hash (tests hash many), a fixed secret."""
-    values = dict(
-        data_dir=data_dir,
-        database_url=url,
-        secret_key="test-secret-key-" + "x" * 32,
-        argon2_time_cost=1,
-        argon2_memory_kib=8,
-        argon2_parallelism=1,
-    )
-    values.update(overrides)
-    return Settings(**values)
-
-
 @lru_cache(maxsize=4)
 def rendered_frames(seed: int = 0, n: int = T) -> tuple[FrameIn, ...]:
     """A real roll-out's frames from the simulator (random actions), cached for the session."""

@@ -1,24 +1,18 @@
-"""Fixtures for the API tests: the app in-process on this test's clean database (`db_url`, from
+"""Fixtures for the API tests: the app in-process on this test's clean database (`settings`, from
 tests/conftest.py: SQLite and PostgreSQL), a test World, real server processes."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import pytest
-from api_support import Server, World, cheap_settings, start_server, stop_server
+from api_support import Server, World, start_server, stop_server
 from fastapi.testclient import TestClient
 
 from backend.api.app import create_app
 from backend.db.frames import FrameStore
 from backend.db.session import Database
 from backend.settings import Settings
-
-
-@pytest.fixture
-def settings(db_url: str, tmp_path: Path) -> Settings:
-    return cheap_settings(tmp_path / "data", db_url)
 
 
 @pytest.fixture
@@ -36,6 +30,7 @@ def client(app) -> Iterator[TestClient]:
 
 @pytest.fixture
 def db(app) -> Database:
+    """The app's own database object (in place of tests/conftest.py's)."""
     return app.state.db
 
 

@@ -6,7 +6,8 @@ import time
 
 import jwt
 import pytest
-from api_support import PASSWORD, cheap_settings
+from api_support import PASSWORD
+from database_support import cheap_settings
 from fastapi.testclient import TestClient
 
 from backend.api.app import create_app

@@ -116,7 +116,7 @@ def test_a_full_database_says_storage_full_and_health_reports_it(world, db, back
 
 
 def test_health_reports_storage_full_when_the_data_folder_has_too_little_space(db_url, tmp_path):
-    from api_support import cheap_settings
+    from database_support import cheap_settings
     from fastapi.testclient import TestClient
 
     from backend.api.app import create_app

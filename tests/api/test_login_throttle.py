@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
-from api_support import cheap_settings
+from database_support import cheap_settings
 from fastapi.testclient import TestClient
 
 from backend.api.app import create_app

@@ -10,7 +10,8 @@ import re
 from urllib.parse import urlencode
 
 import pytest
-from api_support import PASSWORD, cheap_settings
+from api_support import PASSWORD
+from database_support import cheap_settings
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 

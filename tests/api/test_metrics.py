@@ -10,7 +10,8 @@ import time
 
 import httpx
 import pytest
-from api_support import PASSWORD, REPO, cheap_settings, labels_body, start_server
+from api_support import PASSWORD, REPO, labels_body, start_server
+from database_support import cheap_settings
 from prometheus_client.parser import text_string_to_metric_families
 
 from backend.db.jobs import enqueue_job

@@ -5,7 +5,8 @@ from __future__ import annotations
 import subprocess
 
 import pytest
-from api_support import REPO, cheap_settings
+from api_support import REPO
+from database_support import cheap_settings
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError
 

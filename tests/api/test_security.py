@@ -333,7 +333,7 @@ def test_an_oversized_body_is_413_everywhere_and_changes_nothing(world, site):
 
 
 def test_the_body_limit_is_a_setting(db_url, tmp_path):
-    from api_support import cheap_settings
+    from database_support import cheap_settings
     from fastapi.testclient import TestClient
 
     from backend.api.app import create_app

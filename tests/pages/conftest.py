@@ -1,5 +1,5 @@
-"""Fixtures for the pages' server side without a browser: this test's migrated database (`db_url`,
-from tests/conftest.py: SQLite and PostgreSQL), and the app in-process."""
+"""Fixtures for the pages' server side without a browser: a frame store and the app in-process
+(the test's migrated database, `db`, is tests/conftest.py's: SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -7,20 +7,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from database_support import cheap_settings
 from fastapi.testclient import TestClient
-from pages_support import cheap_settings
 
 from backend.api.app import create_app
 from backend.db.frames import FrameStore
 from backend.db.migrate import upgrade
-from backend.db.session import Database
-
-
-@pytest.fixture
-def db(db_url: str) -> Iterator[Database]:
-    database = Database(db_url)
-    yield database
-    database.dispose()
 
 
 @pytest.fixture

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from database_support import cheap_settings
 from fastapi.testclient import TestClient
 
 from backend.db import known_answers as ka
@@ -15,20 +16,8 @@ from backend.db.rollouts import create_rollout, queue_for_labelling
 from backend.db.runs import create_run, update_run_state
 from backend.db.schemas import FrameIn, RunCreate
 from backend.db.session import Database
-from backend.settings import Settings
 
 PASSWORD = "pages-test-password"
-
-
-def cheap_settings(data_dir: Path, url: str) -> Settings:
-    return Settings(
-        data_dir=data_dir,
-        database_url=url,
-        secret_key="pages-tests-secret-key-of-sufficient-length",
-        argon2_time_cost=1,
-        argon2_memory_kib=256,
-        argon2_parallelism=1,
-    )
 
 
 def frames(n: int, seed: int = 0) -> list[FrameIn]:

@@ -7,8 +7,9 @@ import json
 import os
 from pathlib import Path
 
+from database_support import cheap_settings
 from fastapi.testclient import TestClient
-from pages_support import cheap_settings, person, token
+from pages_support import person, token
 
 from backend.api.app import create_app
 from backend.db.migrate import upgrade

@@ -1,11 +1,10 @@
-"""Fixtures of the worker tests: settings with a data folder on this test's clean database
-(`db_url`, from tests/conftest.py: SQLite, and PostgreSQL under the `postgres` marker), and
-workers with short leases."""
+"""Fixtures of the worker tests: runs and workers with short leases, on this test's `settings` and
+`db` (tests/conftest.py: a clean database on SQLite, and on PostgreSQL under the `postgres`
+marker)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from pathlib import Path
+from collections.abc import Callable
 
 import pytest
 
@@ -26,25 +25,6 @@ TINY_SETTINGS = {
     "eval_configs": 1,
     "clutter": [0, 2],
 }
-
-
-@pytest.fixture
-def settings(db_url: str, tmp_path: Path) -> Settings:
-    return Settings(
-        data_dir=tmp_path / "data",
-        database_url=db_url,
-        secret_key="worker-test-secret-" + "x" * 32,
-        argon2_time_cost=1,
-        argon2_memory_kib=8,
-        argon2_parallelism=1,
-    )
-
-
-@pytest.fixture
-def db(settings: Settings) -> Iterator[Database]:
-    database = Database(settings.sqlalchemy_url)
-    yield database
-    database.dispose()
 
 
 @pytest.fixture
