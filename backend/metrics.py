@@ -36,7 +36,7 @@ from prometheus_client.mmap_dict import _INITIAL_MMAP_SIZE, MmapedDict
 from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.registry import Collector
 
-from backend.db.jobs import JobKind
+from backend.db.jobs import JobKind, live_job_counts
 from backend.db.models import AssignmentStatus, JobStatus
 
 log = logging.getLogger("ladder.metrics")
@@ -430,20 +430,12 @@ class DatabaseCollector(Collector):
         from sqlalchemy import and_, case, func, select
 
         from backend.db.base import utcnow
-        from backend.db.models import Assignment, Job, Run
+        from backend.db.models import Assignment, Run
 
         now = utcnow()
         with self.db.session(write=False) as session:
-            # Done jobs are history (ladder_jobs_finished_total counts them): the index on
-            # status keeps this a look at the live part of the table.
-            jobs = {
-                (kind, status): count
-                for kind, status, count in session.execute(
-                    select(Job.kind, Job.status, func.count())
-                    .where(Job.status != JobStatus.done)
-                    .group_by(Job.kind, Job.status)
-                )
-            }
+            # Done jobs are history (ladder_jobs_finished_total counts them).
+            jobs = live_job_counts(session)
             status = case(
                 (
                     and_(

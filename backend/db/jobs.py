@@ -1,6 +1,7 @@
 """The job queue's SQL, all of it: enqueue idempotently, claim with a lease, renew or release the
-lease, finish or retry, and find jobs (by key, failed ones, the admin's list). The worker
-(worker/loop.py, worker/handlers.py) and the admin's job list call these; nothing else writes jobs.
+lease, finish or retry, and find jobs (by key, failed ones, the admin's list, the metrics' counts).
+The worker (worker/loop.py, worker/handlers.py), the admin's job list and the metrics call these;
+nothing else writes jobs.
 
 Claiming: PostgreSQL selects the next due job `FOR UPDATE SKIP LOCKED` (any number of workers on
 any number of machines); SQLite claims inside a `BEGIN IMMEDIATE` transaction. A job whose lease
@@ -16,7 +17,7 @@ from datetime import datetime, timedelta
 from enum import StrEnum
 from typing import Any
 
-from sqlalchemy import Row, and_, or_, select, update
+from sqlalchemy import Row, and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -97,6 +98,19 @@ def list_jobs(
     if status is not None:
         query = query.where(Job.status == status)
     return list(session.scalars(query))
+
+
+def live_job_counts(session: Session) -> dict[tuple[str, str], int]:
+    """How many jobs there are of each (kind, status), done ones left out: the index on status
+    keeps this a look at the live part of the table."""
+    return {
+        (kind, status): count
+        for kind, status, count in session.execute(
+            select(Job.kind, Job.status, func.count())
+            .where(Job.status != JobStatus.done)
+            .group_by(Job.kind, Job.status)
+        )
+    }
 
 
 def failed_jobs(session: Session, run_statuses: Sequence[RunStatus]) -> list[Row]:
