@@ -20,6 +20,13 @@ from typing import Any
 from backend.learning.spec import RunSpec
 from backend.sim.scenes import TEST_SET
 
+# β after a tier's first round: each step of an on-policy roll-out executes the (simulated)
+# tier's control with this probability. Chosen on the validation set for this learner
+# (experiments/targets, dagger_defaults.md: DAgger from sim_expert at β 0 scored 0.00 and 0.20,
+# at β 0.9 1.30; at β 0 the on-policy labels' "pull back and turn" undo what it learnt, and the
+# quick preset's expert_only fell from 1.65 to 0.20 on its first on-policy round). Every tier
+# here is simulated and can drive; people labelling in a browser afterwards could not (β 0).
+BETA = 0.9
 SEED_BASE = 5000  # run seeds 5000, 5001, ...: apart from issue 10's 3000+ and the demo run's
 
 
@@ -90,14 +97,14 @@ PRESETS: dict[str, Preset] = {
         paper_training={**_PAPER_LR, "min_iterations": 1, "max_iterations": 1},
         about="checks the runner end to end in the tests; its numbers mean nothing",
     ),
-    # The paper's proportions at a tenth of its demonstrations, 3 seeds, short training.
+    # The paper's proportions at a tenth of its demonstrations, 3 seeds, RunSpec's training
+    # rule (the learner's; a fixed 60 batches a round, before, left every policy near 0).
     "quick": Preset(
         "quick",
         scale=1 / 10,
         seeds=3,
         rollouts_per_round=6,
         eval_configs=len(TEST_SET),
-        training={"min_iterations": 60, "max_iterations": 60},
         paper_training={**_PAPER_LR, "min_iterations": 15, "max_iterations": 15},
         about="the paper's proportions at 1/10 of its demonstrations, 3 seeds",
     ),
@@ -140,6 +147,7 @@ def run_spec(c: Condition, p: Preset, seed_index: int) -> RunSpec:
         "epsilon": 0.0,  # every tier gives all its demonstrations: the paper's counts
         "max_rounds_per_tier": 10_000,
         "rollouts_per_round": p.rollouts_per_round,
+        "beta": BETA,
         "seed": SEED_BASE + seed_index,
         "eval_configs": p.eval_configs,
         **p.training,
