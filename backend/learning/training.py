@@ -326,22 +326,19 @@ def frame_measures(
     candidate_lanes' clutter (measured on the frame as acting sees it, unshifted). They took
     most of a training step's time where they were measured batch by batch."""
     a = policy.architecture
-    wanted = {"gripper_goal": a.gripper_goal, "lanes": a.turn_candidates}
-    if not any(wanted.values()):
-        return {}
-    parts: dict[str, list] = {name: [] for name, on in wanted.items() if on}
+    goals: list[torch.Tensor] = []
+    lanes: list[tuple[torch.Tensor, torch.Tensor]] = []
     for s in range(0, len(pooled), EVAL_BATCH):
         x, state = policy.pooled_input(pooled[s : s + EVAL_BATCH]), states[s : s + EVAL_BATCH]
-        if "gripper_goal" in parts:
-            parts["gripper_goal"].append(goal_in_gripper(x, state))
-        if "lanes" in parts:
-            parts["lanes"].append(candidate_lanes(x, state))
+        if a.gripper_goal:
+            goals.append(goal_in_gripper(x, state))
+        if a.turn_candidates:
+            lanes.append(candidate_lanes(x, state))
     measures: dict[str, Any] = {}
-    for name, chunks in parts.items():
-        if name == "lanes":
-            measures[name] = tuple(torch.cat(c) for c in zip(*chunks, strict=True))
-        else:
-            measures[name] = torch.cat(chunks)
+    if goals:
+        measures["gripper_goal"] = torch.cat(goals)
+    if lanes:
+        measures["lanes"] = tuple(torch.cat(part) for part in zip(*lanes, strict=True))
     return measures
 
 

@@ -114,7 +114,7 @@ class SimExpertSupervisor:
     samples: candidate rollouts per CEM iteration; iterations: CEM iterations per label;
       elites: how many best candidates refit the sampling distribution.
     horizon: look-ahead in control steps (capped by the steps left in the episode).
-    A label simulates up to three rollouts (warm start, by-eye plan, carrying on) when one of
+    A label simulates two rollouts (warm start, by-eye plan; with carry_on three) when one of
     them predicts a clean grasp, else up to samples * iterations, each up to `horizon` steps:
     about 2 ms per copy plus 0.1-0.3 ms per simulated step on one core.
     """
