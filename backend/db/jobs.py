@@ -72,7 +72,7 @@ def enqueue_job(
         with session.begin_nested():
             session.add(job)
     except IntegrityError:
-        existing = job_with_key(session, idempotency_key) if idempotency_key else None
+        existing = None if idempotency_key is None else job_with_key(session, idempotency_key)
         if existing is None:
             raise
         return existing

@@ -399,13 +399,14 @@ class RunSpec(BaseModel):
             progress=False,
         )
 
-    def initial_policy(self) -> Policy:
+    def initial_policy(self, **shape: Any) -> Policy:
         """The run's untrained policy (version 0): its network, initialised from the run's seed
-        without disturbing the caller's torch generator."""
+        without disturbing the caller's torch generator. shape: architecture settings beyond
+        the run's (an experiment's candidate network)."""
 
         keypoint = self.network == Network.KEYPOINT and self.members is not None
         settings = {"members": self.members} if keypoint else {}
-        return seeded_policy(self.network, self.seed, **settings)
+        return seeded_policy(self.network, self.seed, **settings, **shape)
 
     def supervisor(self, tier: str, seed: int | None = None) -> Supervisor:
         """A fresh supervisor of a programmatic tier with this run's settings for it, reseeded

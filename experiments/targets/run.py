@@ -44,7 +44,7 @@ from backend.learning.architecture import architecture_to_dict  # noqa: E402
 from backend.learning.dagger import run_offline  # noqa: E402
 from backend.learning.evaluation import evaluate, score_confidence_interval  # noqa: E402
 from backend.learning.policy import PolicyController  # noqa: E402
-from backend.learning.spec import RunSpec, seeded_policy  # noqa: E402
+from backend.learning.spec import RunSpec  # noqa: E402
 from backend.sim.scenes import TEST_SET, VALIDATION_SET  # noqa: E402
 
 SEED_BASE = 3000  # run seeds 3000, 3001, ... (scenes, tiers' noise, initial weights, training)
@@ -215,9 +215,7 @@ def run(study: str, names: list[str], seeds: list[int], jobs: int, tag: str) -> 
             # keypoint settings beyond the run specification's (its network's default shape)
             architecture = settings.pop("architecture", None)
             spec = RunSpec(name=name, seed=seed, **settings)
-            initial = None
-            if architecture:
-                initial = seeded_policy(spec.network, seed, members=spec.members, **architecture)
+            initial = spec.initial_policy(**architecture) if architecture else None
             t0 = time.perf_counter()
             policy, history = run_offline(spec, policy=initial, progress=True, processes=jobs)
             trained = time.perf_counter() - t0
