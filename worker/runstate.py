@@ -10,8 +10,6 @@ policy store), and its dataset as an .npz file in the content-addressed dataset 
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,8 +48,8 @@ def policy_bytes(policy: Policy, version: int, extra: dict[str, Any] | None = No
 
 
 def dataset_bytes(dataset: LabelledDataset) -> bytes:
-    with tempfile.TemporaryDirectory() as tmp:
-        return dataset.save(Path(tmp) / "dataset.npz").read_bytes()
+    """The dataset file (LabelledDataset.save's format) as bytes, for the dataset store."""
+    return dataset.to_bytes()
 
 
 def load_policy(session: Any, settings: Settings, run_id: int, version: int) -> Policy:

@@ -14,7 +14,9 @@ avoids even that.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -295,12 +297,25 @@ class LabelledDataset:
     # -- persistence ---------------------------------------------------------------------------
 
     def save(self, path: str | Path) -> Path:
-        """Write the dataset to an .npz file (uncompressed: packed bits do not compress much)."""
+        """Write the dataset to an .npz file (to_bytes()'s format), replacing it whole."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
+        with tmp.open("wb") as file:
+            self._write_npz(file)
+        tmp.replace(path)  # readers never see a half-written dataset
+        return path
+
+    def to_bytes(self) -> bytes:
+        """The dataset's .npz file as bytes (what save() writes), e.g. for a blob store."""
+        buffer = io.BytesIO()
+        self._write_npz(buffer)
+        return buffer.getvalue()
+
+    def _write_npz(self, file: BinaryIO) -> None:
+        # Uncompressed: packed bits do not compress much.
         np.savez(
-            tmp,
+            file,
             format_version=np.int64(_DATASET_FORMAT_VERSION),
             packed=self.packed,
             controls=self.controls,
@@ -310,8 +325,6 @@ class LabelledDataset:
             rollout_ids=self.rollout_ids,
             ts=self.ts,
         )
-        tmp.replace(path)
-        return path
 
     @classmethod
     def load(cls, path: str | Path) -> LabelledDataset:
@@ -319,11 +332,20 @@ class LabelledDataset:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"no dataset file at {path}")
-        with np.load(path, allow_pickle=False) as data:
+        return cls._read_npz(path, str(path))
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> LabelledDataset:
+        """Read a dataset from to_bytes()'s (or a saved file's) bytes."""
+        return cls._read_npz(io.BytesIO(data), "the dataset")
+
+    @classmethod
+    def _read_npz(cls, file: str | Path | BinaryIO, name: str) -> LabelledDataset:
+        with np.load(file, allow_pickle=False) as data:
             version = int(data["format_version"]) if "format_version" in data else None
             if version != _DATASET_FORMAT_VERSION:
                 raise ValueError(
-                    f"{path} has dataset format version {version}, "
+                    f"{name} has dataset format version {version}, "
                     f"expected {_DATASET_FORMAT_VERSION}"
                 )
             names = [str(x) for x in data["tier_names"]]

@@ -273,3 +273,21 @@ def test_pool_binary_counts_a_full_block_and_refuses_bad_input() -> None:
         preprocess.pool_binary(full, 0)
     with pytest.raises(ValueError, match="binary frames must be"):
         preprocess.pool_binary(full[0], 2)
+
+
+def test_bytes_round_trip(tmp_path) -> None:
+    ds = LabelledDataset()
+    ds.add(_frames(3), _controls(3), states=_states(3), tier="crowd", rollout_id=5)
+    data = ds.to_bytes()
+    # the bytes are the saved file's format: either reader reads either
+    (tmp_path / "ds.npz").write_bytes(data)
+    for back in (LabelledDataset.from_bytes(data), LabelledDataset.load(tmp_path / "ds.npz")):
+        assert np.array_equal(back.packed, ds.packed)
+        assert np.array_equal(back.controls, ds.controls)
+        assert np.array_equal(back.states, ds.states)
+        assert back.tiers.tolist() == ds.tiers.tolist()
+        assert np.array_equal(back.rollout_ids, ds.rollout_ids)
+        assert np.array_equal(back.ts, ds.ts)
+    saved = LabelledDataset.from_bytes(ds.save(tmp_path / "saved.npz").read_bytes())
+    assert np.array_equal(saved.packed, ds.packed)
+    assert len(LabelledDataset.from_bytes(LabelledDataset().to_bytes())) == 0
