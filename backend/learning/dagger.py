@@ -61,7 +61,12 @@ from backend.learning.training import TrainingConfig, mean_loss, train
 from backend.sim.config import SceneConfig
 from backend.sim.scenes import sample_scene
 from backend.sim.seeds import derive_seed
-from backend.supervisors.agreement import ALL_COMPONENTS, HUMAN_COMPONENTS, agrees
+from backend.supervisors.agreement import (
+    ALL_COMPONENTS,
+    HUMAN_COMPONENTS,
+    agrees,
+    control_distances,
+)
 from backend.supervisors.tiers import HUMAN_TIERS
 
 # Reasons for moving up a tier, in the order they are checked.
@@ -310,6 +315,13 @@ class HierarchicalDAgger:
             plan, rollouts, labels_per_rollout
         )
         keep = _kept_frames(plan, rollouts, kept)
+        if cfg.label_until_diverged is not None and plan.beta < 1:
+            compared = HUMAN_COMPONENTS if tier in HUMAN_TIERS else ALL_COMPONENTS
+            keep &= until_diverged(
+                control_distances(labels, own, compared) > cfg.divergence,
+                rollout_ids,
+                cfg.label_until_diverged,
+            )
         left_out = int((~keep).sum())
         if left_out:
             frames, states, labels = frames[keep], states[keep], labels[keep]
@@ -490,6 +502,21 @@ def _kept_frames(
             )
         masks.append(mask)
     return np.concatenate(masks)
+
+
+def until_diverged(disagree: np.ndarray, rollout_ids: np.ndarray, run: int) -> np.ndarray:
+    """Per frame: does it come before (or end) the first `run` disagreements in a row of its
+    roll-out? Frames in roll-out order; a roll-out that never disagrees so long keeps all."""
+    keep = np.ones(disagree.shape[0], dtype=bool)
+    for rid in np.unique(rollout_ids):
+        (at,) = np.nonzero(rollout_ids == rid)
+        streak = 0
+        for i in at:
+            if streak >= run:
+                keep[i] = False
+            else:
+                streak = streak + 1 if disagree[i] else 0
+    return keep
 
 
 def _stack_round(

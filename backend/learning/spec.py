@@ -254,6 +254,22 @@ class RunSpec(BaseModel):
         default=True,
         description="each round continues from the current weights (else from a fresh init)",
     )
+    label_until_diverged: int | None = Field(
+        default=None,
+        ge=1,
+        le=10_000,
+        description="on-policy rounds (beta < 1): a roll-out's frames count only until the "
+        "policy's control has been `divergence` from the tier's label on this many frames in a "
+        "row; the states after follow from its mistake (none: every frame counts)",
+    )
+    divergence: float = Field(
+        default=0.25,
+        gt=0,
+        le=4,
+        allow_inf_nan=False,
+        description="label_until_diverged's distance: the mean over the compared components of "
+        "the squared difference in steps (a full step on one of three components: 0.33)",
+    )
 
     # -- online runs -------------------------------------------------------------------------------
     eval_configs: int = Field(

@@ -174,6 +174,17 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
         "architecture": {"turn_candidates": True},
         "supervisors": _CARRY_ON,
     },
+    # 18 Dec, a third session: on-policy roll-outs learned from only until the policy's control
+    # has been a step or so from the expert's label (RunSpec.divergence) on 5 frames in a row
+    # (RunSpec.label_until_diverged): at β 0 the policy does not follow the label, so the rest
+    # of a roll-out repeats "pull back and turn" from states its own mistake led to.
+    "5 a round, β 0, warm start, gripper goal, turn candidates (lanes once), until diverged 5": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+        "label_until_diverged": 5,
+    },
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
     "targets": (CONDITIONS, TEST_SET, "results"),
@@ -265,17 +276,19 @@ def report(study: str) -> str:
         + results.get("machine", "?")
         + ".",
         "",
-        "| condition | network | labelled roll-outs | scores per seed (seed) | mean | 95% CI | "
-        "train+label s (median) |",
-        "|---|---|---|---|---|---|---|",
+        "| condition | network | labelled roll-outs | frames learned from | scores per seed (seed) "
+        "| mean | 95% CI | train+label s (median) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name in dict.fromkeys(r["name"] for r in results["runs"]):
         mine = [r for r in results["runs"] if r["name"] == name]
         outcomes = [o for r in mine for o in r["outcomes"]]
         lo, hi = score_confidence_interval(outcomes)
         per_seed = ", ".join(f"{r['score']:.2f} ({r['seed']})" for r in mine)
+        rollouts = sum(t["demos"] for t in mine[0]["spec"]["tiers"])
+        labels = ", ".join(f"{r['labels']:,}" for r in mine)
         lines.append(
-            f"| {name} | {mine[0]['spec']['network']} | {mine[0]['labels'] // 100} | {per_seed} | "
+            f"| {name} | {mine[0]['spec']['network']} | {rollouts} | {labels} | {per_seed} | "
             f"{np.mean([r['score'] for r in mine]):.2f} | [{lo:.2f}, {hi:.2f}] | "
             f"{np.median([r['seconds'] for r in mine]):.0f} |"
         )

@@ -17,6 +17,7 @@ from backend.learning.dagger import (
     HierarchicalDAgger,
     RoundPlan,
     run_offline,
+    until_diverged,
 )
 from backend.learning.dataset import LabelledDataset
 from backend.learning.policy import PaperArchitecture, Policy, PolicyController, build_policy
@@ -310,6 +311,43 @@ def test_labels_of_the_wrong_shape_or_out_of_bounds_are_refused():
     with pytest.raises(ValueError, match=r"\[7\] component 1"):
         loop.complete_round(plan, done, [too_far])
     assert loop.history == [] and loop.policy_version == 0
+
+
+def test_until_diverged_keeps_each_rollouts_frames_to_its_first_run_of_disagreements():
+    disagree = np.array([0, 1, 1, 0, 1, 1, 1, 0, 0, 1, 1, 1, 1], dtype=bool)
+    rollout_ids = np.array([7] * 9 + [8] * 4)
+    keep = until_diverged(disagree, rollout_ids, 3)
+    assert keep.astype(int).tolist() == [1, 1, 1, 1, 1, 1, 1, 0, 0, 1, 1, 1, 0]
+    assert until_diverged(disagree, rollout_ids, 4).all()
+
+
+def test_label_until_diverged_leaves_out_on_policy_frames_after_the_policy_goes_wrong():
+    """On an on-policy round, the frames after the policy has disagreed with the tier on
+    label_until_diverged frames in a row are not learned from; a demonstration keeps all."""
+    loop = HierarchicalDAgger(
+        config(tiers=[("analytical", 2)], label_until_diverged=2, first_round_beta=1.0),
+        tiny_policy(),
+    )
+    analytical = AnalyticalSupervisor()
+    labels = []
+    for beta in (1.0, 0.0):
+        plan = loop.plan_round()
+        assert plan.beta == beta
+        s = plan.rollouts[0]
+        done = [
+            rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
+        ]
+        given = done[0].policy_controls.copy()  # agreeing with the policy but at steps 20-22
+        wrong = [20, 21, 22]  # turning a full step the other way
+        given[wrong, 0] = -STEP_BOUNDS[0] * np.where(given[wrong, 0] >= 0, 1.0, -1.0)
+        labels.append(loop.complete_round(plan, done, [given]))
+    demo, on_policy = labels
+    assert (demo.labels, demo.left_out) == (T, 0)
+    assert (on_policy.labels, on_policy.left_out) == (22, T - 22)
+    assert loop.dataset.ts[-1] == 21
+    for bad in ({"label_until_diverged": 0}, {"divergence": 0}):
+        with pytest.raises(ValidationError, match=next(iter(bad))):
+            config(**bad)
 
 
 def test_frames_left_out_keep_their_steps_and_a_round_with_none_kept_does_not_retrain():
