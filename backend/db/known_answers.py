@@ -5,9 +5,8 @@ a physics look-ahead planner): the answer is a *simulation* result and is named 
 is shown. There are two disjoint sets, by `purpose`:
 
 - **practice** frames, for the tutorial, where a person answers them and is shown the expert's
-  answer. They are ordinary `frames` rows of one dedicated roll-out (of a run marked
-  `options["purpose"] == KNOWN_ANSWER_PURPOSE`, status `done`, so it never hands out work).
-  Their answers are public, so they are never used to measure anyone.
+  answer. They are `frames` rows of no roll-out (rollout_id NULL; no run holds them), numbered
+  t = 0, 1, ... as built. Their answers are public, so they are never used to measure anyone.
 - **quality** frames: a few frames of each real roll-out queued for people, answered by the
   simulated expert from the frame's stored world when the worker stores the roll-out
   (`answer_rollout_frames`, `add_rollout_known_answers`). They are the roll-out's own frames,
@@ -54,8 +53,6 @@ from backend.db.models import (
     KnownAnswer,
     KnownAnswerResponse,
     Person,
-    Run,
-    RunStatus,
 )
 from backend.db.schemas import FrameIn, check_control
 from backend.db.session import connection_of, db_time, json_value, run_sql
@@ -63,8 +60,6 @@ from backend.sim import limits
 from backend.supervisors.agreement import HUMAN_COMPONENTS, control_distance
 from backend.supervisors.tiers import Tier
 
-KNOWN_ANSWER_PURPOSE = "known_answers"
-KNOWN_ANSWER_RUN_NAME = "Known-answer frames (simulated expert)"
 # Normalised mean squared distance over the corrected components: RMS 25% of the step bound.
 AGREEMENT_TOLERANCE: float = 0.25**2
 # How many known-answer frames go unannounced into each real assignment.
@@ -74,18 +69,6 @@ PURPOSES: tuple[str, ...] = ("practice", "quality")
 
 
 # --- building the set -------------------------------------------------------------------------
-
-
-def known_answer_run(session: Session) -> Run | None:
-    """The run that holds the known-answer roll-out, or None before the set is built."""
-    for run in session.scalars(select(Run).where(Run.name == KNOWN_ANSWER_RUN_NAME)):
-        if (run.options or {}).get("purpose") == KNOWN_ANSWER_PURPOSE:
-            return run
-    return None
-
-
-def is_known_answer_run(run: Run) -> bool:
-    return (run.options or {}).get("purpose") == KNOWN_ANSWER_PURPOSE
 
 
 @dataclass(frozen=True)
@@ -154,42 +137,27 @@ def generate_frames(count: int, *, seed: int = 7) -> list[GeneratedFrame]:
 def add_known_answers(
     session: Session, store: FrameStore, generated: Sequence[GeneratedFrame]
 ) -> list[KnownAnswer]:
-    """Store generated known-answer frames in the dedicated roll-out (created on first use)."""
-    from backend.db.rollouts import create_rollout
+    """Store generated known-answer frames as practice frames (frames of no roll-out), numbered
+    after those already stored."""
+    from backend.db.rollouts import new_frame_rows
 
-    run = known_answer_run(session)
-    if run is None:
-        run = Run(
-            name=KNOWN_ANSWER_RUN_NAME,
-            tiers=[{"tier": Tier.sim_expert.value, "demos": 0, "cost_per_demo": 0.0}],
-            strategy="aggregate",
-            epsilon=0.0,
-            rollouts_per_round=0,
-            seed=0,
-            max_rounds_per_tier=0,
-            beta=0.0,
-            budget=None,
-            options={"purpose": KNOWN_ANSWER_PURPOSE},
-            status=RunStatus.done,
-            current_tier=None,
-            round=0,
-        )
-        session.add(run)
-        session.flush()
-    rollout = create_rollout(
-        session, run.id, 0, None, [g.frame for g in generated], store, tier=Tier.sim_expert
+    start = session.scalar(
+        select(func.coalesce(func.max(Frame.t) + 1, 0)).where(Frame.rollout_id.is_(None))
     )
-    frames = session.scalars(
-        select(Frame).where(Frame.rollout_id == rollout.id).order_by(Frame.t)
-    ).all()
+    frames = [
+        Frame(**{**row, "t": start + row["t"]})
+        for row in new_frame_rows([g.frame for g in generated], store)
+    ]
+    session.add_all(frames)
+    session.flush()
     answers = [
         KnownAnswer(
-            frame_id=f.id,
+            frame_id=frame.id,
             expert_control=g.expert_control,
             source=Tier.sim_expert,
             scene_seed=g.scene_seed,
         )
-        for f, g in zip(frames, generated, strict=True)
+        for frame, g in zip(frames, generated, strict=True)
     ]
     session.add_all(answers)
     session.flush()
@@ -411,7 +379,7 @@ def mixed_frames(session: Session, assignment_id: str) -> list[tuple[int, Frame]
             .join(Assignment, Assignment.id == KnownAnswerResponse.assignment_id)
             .where(
                 KnownAnswerResponse.assignment_id == assignment_id,
-                Frame.rollout_id != Assignment.rollout_id,
+                Frame.rollout_id.is_distinct_from(Assignment.rollout_id),
             )
             .order_by(KnownAnswerResponse.position)
         )
@@ -430,7 +398,8 @@ def mixed_frame_positions(
             "SELECT r.position, k.frame_id FROM known_answer_responses r"
             " JOIN known_answers k ON k.id = r.known_answer_id"
             " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
-            " WHERE r.assignment_id = ? AND f.rollout_id != a.rollout_id ORDER BY r.position",
+            " WHERE r.assignment_id = ? AND (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id)"
+            " ORDER BY r.position",
             (str(assignment_id),),
         )
     ]
@@ -468,7 +437,7 @@ def take_known_answer_labels(
         for response_id, frame_id, expert, answered, foreign in run_sql(
             connection,
             "SELECT r.id, k.frame_id, k.expert_control, r.control IS NOT NULL,"
-            " f.rollout_id != a.rollout_id"
+            " (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id)"
             " FROM known_answer_responses r JOIN known_answers k ON k.id = r.known_answer_id"
             " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
             " WHERE r.assignment_id = ? AND r.person_id = ?",

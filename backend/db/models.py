@@ -6,6 +6,7 @@ people ─< assignments >─ label_tasks >─ rollouts >─ runs
                 │                           │
               labels >── frames ────────────┘        cost_ledger (append-only) >─ runs
 runs ─< policy_versions ─< evaluations               jobs (the worker's queue) >─ runs
+known_answer_responses >─ known_answers ── frames (a practice frame's rollout_id is NULL)
 
 Enumerated columns hold a StrEnum's values (Enum(native_enum=False): VARCHAR, read back as the
 enum) with CHECK constraints where the value set is closed (adding a value is a small migration).
@@ -197,7 +198,8 @@ class Frame(Base):
     __table_args__ = (UniqueConstraint("rollout_id", "t"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    rollout_id: Mapped[int] = mapped_column(ForeignKey("rollouts.id"))
+    # None: a practice frame of the tutorial (known_answers), which belongs to no roll-out.
+    rollout_id: Mapped[int | None] = mapped_column(ForeignKey("rollouts.id"))
     t: Mapped[int] = mapped_column(Integer)
     image_key: Mapped[str] = mapped_column(String(64))  # sha256 of the PNG, see frames.FrameStore
     state: Mapped[list[float]] = mapped_column(JSON)
@@ -205,7 +207,7 @@ class Frame(Base):
     # Enough of the physics world for programmatic supervisors to label this frame later.
     world_snapshot: Mapped[dict[str, Any] | None] = mapped_column(JSON)
 
-    rollout: Mapped[Rollout] = relationship(back_populates="frames", lazy="raise_on_sql")
+    rollout: Mapped[Rollout | None] = relationship(back_populates="frames", lazy="raise_on_sql")
 
 
 class LabelTask(Base):
@@ -369,7 +371,8 @@ class Job(Base):
 
 
 class KnownAnswer(Base):
-    """One frame with its simulated expert's answer: a practice frame or a quality frame."""
+    """One frame with its simulated expert's answer: a practice frame (a frame of no roll-out,
+    rollout_id None) or a quality frame (a frame of a real roll-out)."""
 
     __tablename__ = "known_answers"
     __table_args__ = (CheckConstraint("purpose IN ('practice', 'quality')", name="purpose"),)

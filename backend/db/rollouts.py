@@ -47,17 +47,7 @@ def create_rollout(
         raise ValueError("a roll-out needs at least one frame")
     if outcome is not None and outcome not in tuple(Outcome):
         raise ValueError(f"outcome is 0, 1 or 2, got {outcome!r}")
-    rows = []
-    for t, frame in enumerate(frames):
-        rows.append(
-            {
-                "t": t,
-                "image_key": store.put_image(frame.image),
-                "state": check_vector4(frame.state, f"frame {t} state"),
-                "policy_control": check_vector4(frame.policy_control, f"frame {t} policy_control"),
-                "world_snapshot": frame.world_snapshot,
-            }
-        )
+    rows = new_frame_rows(frames, store)
     rollout = Rollout(
         run_id=run.id,
         round=round,
@@ -72,6 +62,21 @@ def create_rollout(
     session.flush()
     session.execute(insert(Frame), [{"rollout_id": rollout.id, **row} for row in rows])
     return rollout
+
+
+def new_frame_rows(frames: Sequence[FrameIn], store: FrameStore) -> list[dict[str, Any]]:
+    """The frames table's rows for `frames` (t = 0, 1, ... in the order given), less their
+    rollout_id; their PNGs are written to the store."""
+    return [
+        {
+            "t": t,
+            "image_key": store.put_image(frame.image),
+            "state": check_vector4(frame.state, f"frame {t} state"),
+            "policy_control": check_vector4(frame.policy_control, f"frame {t} policy_control"),
+            "world_snapshot": frame.world_snapshot,
+        }
+        for t, frame in enumerate(frames)
+    ]
 
 
 def random_frames(n: int = T, seed: int = 0) -> list[FrameIn]:

@@ -163,6 +163,35 @@ def test_a_frame_mixed_in_before_the_upgrade_is_labelled_exactly_once(world: Wor
         assert ka.quality_scores(session)["sam"].answered == 3
 
 
+def test_practice_frames_belong_to_no_run_and_are_served_as_frames(world: World):
+    from backend.db.models import Frame, Rollout, Run
+
+    with world.db.session() as session:
+        first = ka.add_known_answers(session, world.store, _practice(2))
+        more = ka.add_known_answers(session, world.store, _practice(1))  # numbered after them
+    with world.db.session(write=False) as session:
+        assert session.scalar(select(func.count()).select_from(Run)) == 0
+        assert session.scalar(select(func.count()).select_from(Rollout)) == 0
+        frames = session.scalars(select(Frame).order_by(Frame.id)).all()
+        assert [(f.rollout_id, f.t) for f in frames] == [(None, 0), (None, 1), (None, 2)]
+        assert [a.frame_id for a in first + more] == [f.id for f in frames]
+    crowd = world.user("crowd")
+    assert world.client.get("/api/v1/runs", headers=crowd).json() == []
+    items = world.client.get("/api/v1/tutorial/practice", headers=crowd).json()["items"]
+    assert [i["frame_id"] for i in items] == [f.id for f in frames]
+    for item in items:
+        assert item["image_url"] == f"/api/v1/frames/{item['frame_id']}.png"
+        png = world.client.get(item["image_url"], headers=crowd)
+        assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+
+
+def _practice(n: int) -> list[ka.GeneratedFrame]:
+    return [
+        ka.GeneratedFrame(f, [0.05, 0.005, 0.0, 0.0], k)
+        for k, f in enumerate(rendered_frames(5, n))
+    ]
+
+
 def _person_id(world: World, username: str) -> int:
     from backend.db.people import get_person_by_username
 

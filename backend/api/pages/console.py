@@ -28,7 +28,7 @@ from backend.api.deps import DatabaseDep, FrameStoreDep, SettingsDep
 from backend.api.pages.rendering import forbidden, page_user, render, secure_headers, to_login
 from backend.api.security import CSRF_FORM_FIELD, Principal, check_csrf
 from backend.db.errors import Conflict, NotFound
-from backend.db.known_answers import is_known_answer_run, quality_scores
+from backend.db.known_answers import quality_scores
 from backend.db.ledger import costs_by_person, costs_for_run
 from backend.db.models import Frame, KnownAnswer, KnownAnswerResponse, Person, Role, Rollout
 from backend.db.online import (
@@ -462,8 +462,6 @@ def _run_page(
             run = get_run(session, run_id)
         except NotFound as exc:
             return not_found(request, user, str(exc))
-        if is_known_answer_run(run):
-            return not_found(request, user, f"run {run_id} holds the known-answer frames")
         costs = costs_for_run(session, run_id)
         rejected = rejected_costs(session, run_id)
         scores = scores_for_run(session, run_id)
@@ -740,7 +738,7 @@ def review_page(
             before_id=before,
             limit=page_size + 1,
         )
-        runs = [r for r in list_runs(session) if not is_known_answer_run(r)]
+        runs = list_runs(session)
     more = len(items) > page_size
     items = items[:page_size]
     shown = [

@@ -114,10 +114,8 @@ class Overview(BaseModel):
 
 
 def _dashboard_runs(session: Session) -> list[Run]:
-    """Every run except the known-answer frames' holder (it is not a training)."""
-    return [
-        r for r in session.scalars(select(Run).order_by(Run.id)) if not ka.is_known_answer_run(r)
-    ]
+    """Every run."""
+    return list(session.scalars(select(Run).order_by(Run.id)))
 
 
 def _version(session: Session, run_id: int | None = None) -> str:

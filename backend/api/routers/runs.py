@@ -9,7 +9,6 @@ from fastapi import APIRouter, Path
 from backend.api.deps import AdminUser, CurrentUser, DatabaseDep
 from backend.api.errors import responses
 from backend.api.schemas import MAX_ID, CostsOut, RunCreate, RunOut, ScoreOut, TierCostOut
-from backend.db.known_answers import is_known_answer_run
 from backend.db.ledger import costs_for_run
 from backend.db.models import Run
 from backend.db.policies import scores_for_run
@@ -44,8 +43,7 @@ def post_run(body: RunCreate, user: AdminUser, db: DatabaseDep) -> RunOut:
 )
 def get_runs(user: CurrentUser, db: DatabaseDep) -> list[RunOut]:
     with db.session(write=False) as session:
-        # The known-answer frames' holder is the system's, not a training run.
-        return [run_out(r) for r in list_runs(session) if not is_known_answer_run(r)]
+        return [run_out(r) for r in list_runs(session)]
 
 
 @router.get(
