@@ -24,28 +24,30 @@ from backend.supervisors.tiers import Tier
 
 ADMIN_USERNAME = "admin"
 DEMO_RUN_NAME = "demo"
-# Small enough that 2 cores finish it in minutes with the simulated labellers, and big enough to
-# show learning on the score-against-cost plot: the run's own network and training settings
-# (RunSpec's defaults), a few demonstrations per tier, tiers and costs the paper's. The analytical
-# tier gives most of the data (its labels on the policy's own states help; the simulated
-# people's, few here, do not yet: experiments/targets), `aggregate` keeps it when the crowd's few
-# on-policy roll-outs arrive (with transfer_agree, 4 crowd roll-outs would be the whole dataset),
-# and half the test set scores each policy version.
+# Small enough that 2 cores finish it within 10 minutes with the simulated labellers (8.4 min,
+# 18 Dec), and big enough to show learning on the score-against-cost plot: the run's own network
+# and training settings (RunSpec's defaults), a few demonstrations per tier, tiers and costs the
+# paper's. The analytical tier gives most of the data, `aggregate` keeps it when the people's few
+# on-policy roll-outs arrive, their frames count only until the policy has gone wrong
+# (label_until_diverged: the rest repeat "pull back" from states its mistake led to), and half
+# the test set scores each policy version. Two expert bots label the expert's two roll-outs side
+# by side.
 DEMO_RUN: dict[str, Any] = {
     "name": DEMO_RUN_NAME,
     "tiers": [
-        {"tier": "analytical", "demos": 20},
-        {"tier": "crowd", "demos": 4},
+        {"tier": "analytical", "demos": 10},
+        {"tier": "crowd", "demos": 2},
         {"tier": "expert", "demos": 2},
     ],
     "strategy": "aggregate",
     "epsilon": 0.05,
     "rollouts_per_round": 10,
     "max_rounds_per_tier": 3,
+    "label_until_diverged": 5,
     "seed": 0,
     "eval_configs": 10,
 }
-BOTS: tuple[tuple[Tier, int], ...] = ((Tier.crowd, 2), (Tier.expert, 1))
+BOTS: tuple[tuple[Tier, int], ...] = ((Tier.crowd, 2), (Tier.expert, 2))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -255,7 +257,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         if state["demo_run_id"] is not None:
             print(f"  demo run {state['demo_run_id']}: analytical -> crowd -> expert", flush=True)
         if args.bots:
-            print("  simulated labellers: crowd-bot-1, crowd-bot-2, expert-bot-1", flush=True)
+            from backend.bots import bot_username
+
+            names = [bot_username(t.value, i + 1) for t, n in BOTS for i in range(n)]
+            print(f"  simulated labellers: {', '.join(names)}", flush=True)
         print(f"  database: {state['url'].split('@')[-1]}", flush=True)
         print("  Ctrl-C stops the server and the worker.\n", flush=True)
         while not stopping:
