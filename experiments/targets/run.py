@@ -90,6 +90,21 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "beta": 0.9,
         "shift": 4,
     },
+    # The turn chosen among candidate lanes (lanes measured once per frame), which the
+    # dagger-defaults study on the validation set ranks above the default network for both BC
+    # (1.90 against 1.57) and DAgger at β 0.9 (1.73 against 1.30), 2 seeds each.
+    "bc_sim_expert_20_turn_candidates": {
+        **_BC_20,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+    },
+    "dagger_sim_expert_20_turn_candidates": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.9,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+    },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
