@@ -200,6 +200,14 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
         "architecture": {"turn_candidates": True},
         "label_until_diverged": 5,
     },
+    "5 a round, β 0.5, warm start, gripper goal, turn candidates (lanes once), until diverged 5": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.5,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+        "label_until_diverged": 5,
+    },
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
     "targets": (CONDITIONS, TEST_SET, "results"),
