@@ -315,8 +315,10 @@ class HierarchicalDAgger:
             plan, rollouts, labels_per_rollout
         )
         keep = _kept_frames(plan, rollouts, kept)
+        # People (and the simulated people) correct rotation, extension and the turntable; their
+        # gripper is the policy's own, so only those three are compared for them.
+        compared = HUMAN_COMPONENTS if tier in HUMAN_TIERS else ALL_COMPONENTS
         if cfg.label_until_diverged is not None and plan.beta < 1:
-            compared = HUMAN_COMPONENTS if tier in HUMAN_TIERS else ALL_COMPONENTS
             keep &= until_diverged(
                 control_distances(labels, own, compared) > cfg.divergence,
                 rollout_ids,
@@ -339,9 +341,6 @@ class HierarchicalDAgger:
             # Where the new tier agrees with the policy (which carries the tiers below), the
             # policy's own control is added as a label too. The dataset knows only real tiers,
             # so these rows carry the new tier's name; they follow the round's own labels.
-            # People (and the simulated people) correct rotation, extension and the turntable;
-            # their gripper is the policy's own, so only those three are compared for them.
-            compared = HUMAN_COMPONENTS if tier in HUMAN_TIERS else ALL_COMPONENTS
             same = agrees(labels, own, cfg.eps_agree, compared)
             agreed = int(same.sum())
             if agreed:
