@@ -208,6 +208,44 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
         "architecture": {"turn_candidates": True},
         "label_until_diverged": 5,
     },
+    # 18 Dec, a fourth session: is it the warm start? β 0.9's on-policy roll-outs are nearly
+    # demonstrations (a tenth of their steps the policy's), yet it scores below BC; here each
+    # round retrains from fresh weights, as BC trains once.
+    "5 a round, β 0.9, retrain, gripper goal, turn candidates (lanes once)": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.9,
+        "shift": 4,
+        "warm_start": False,
+        "architecture": {"turn_candidates": True},
+    },
+    # The control: the same rounds and warm starts with the expert driving every step (β 1),
+    # so no roll-out is the policy's: what the rounds cost without any on-policy state.
+    "5 a round, β 1, warm start, gripper goal, turn candidates (lanes once)": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 1.0,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+    },
+    # Retraining each round with more of the policy's own steps.
+    "5 a round, β 0.7, retrain, gripper goal, turn candidates (lanes once)": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.7,
+        "shift": 4,
+        "warm_start": False,
+        "architecture": {"turn_candidates": True},
+    },
+    "5 a round, β 0.5, retrain, gripper goal, turn candidates (lanes once), until diverged 5": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.5,
+        "shift": 4,
+        "warm_start": False,
+        "architecture": {"turn_candidates": True},
+        "label_until_diverged": 5,
+    },
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {
     "targets": (CONDITIONS, TEST_SET, "results"),
