@@ -21,7 +21,8 @@ simulating it forward on a private copy of the pymunk world, with a receding hor
   (around the incumbent, plus a few table angles drawn all the way round for exploration) are
   rolled out too, the best `elites` refit the sampling distribution, and so on for `iterations`
   CEM iterations. The best plan's first control is the label. So the look-ahead spends its
-  compute where the outcome is in doubt.
+  compute where the outcome is in doubt. With `hold_turn` the table angle of the episode's
+  first plan is kept: later labels search only the reach (aim offset, depth) at it.
 - Rollouts are scored by a shaped objective at their last state: the outcome (0/1/2; 2 only
   with no clutter caught between the fingers), a penalty for clutter between the fingers, the
   goal's distance from the gripper's centre, and a bonus for enclosing the goal early (robust to
@@ -132,6 +133,12 @@ class SimExpertSupervisor:
     # on a policy's roll-out the look-ahead otherwise weighs only its own plan and the by-eye
     # one, and asks to pull back and turn even where reaching on would make a clean grasp.
     carry_on: bool = False
+    # Keep to the table angle of the scene's first plan: later labels of the scene re-plan only
+    # the reach (aim offset, depth) at that angle, as a person holds to the way round they chose.
+    # On a policy's roll-out the look-ahead otherwise re-plans the turn from every state the
+    # policy's mistakes lead to, and its target angle flips between directions frame to frame.
+    hold_turn: bool = False
+    _held_turn: float | None = field(default=None, init=False, repr=False)
     _incumbent: Approach | None = field(default=None, init=False, repr=False)
     _last_t: int | None = field(default=None, init=False, repr=False)
     _scene: int | None = field(default=None, init=False, repr=False)
@@ -155,18 +162,21 @@ class SimExpertSupervisor:
             if not isinstance(seed, int | np.integer) or seed < 0:
                 raise ValueError(f"seed must be a non-negative int, got {seed!r}")
             self.seed = int(seed)
-        self._incumbent = self._last_t = self._scene = None
+        self._incumbent = self._last_t = self._scene = self._held_turn = None
 
     # --- planning -----------------------------------------------------------------------------
 
-    def _bounds(self, world: World) -> tuple[np.ndarray, np.ndarray]:
+    def _bounds(self, world: World, turn: float | None) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds of the plan vector [turntable, aim_offset, opening, depth].
 
-        The opening is pinned to the current one: the gripper is not the expert's to command.
+        The opening is pinned to the current one: the gripper is not the expert's to command;
+        so is the table angle to `turn` where one is held.
         """
         opening = float(world.state[2])
         lo = np.array([_JL[3, 0], -_OFFSET_RANGE, opening, _DEPTH_RANGE[0]])
         hi = np.array([_JL[3, 1], _OFFSET_RANGE, opening, _DEPTH_RANGE[1]])
+        if turn is not None:
+            lo[0] = hi[0] = turn
         return lo, hi
 
     @staticmethod
@@ -203,24 +213,31 @@ class SimExpertSupervisor:
         """The best approach found from this world's state (updates the warm start)."""
         t = int(world.t)
         key = scene_key(world)
-        warm = self._incumbent is not None and self._scene == key and self._last_t == t - 1
+        same_scene = self._scene == key
+        warm = self._incumbent is not None and same_scene and self._last_t == t - 1
+        held = self._held_turn if self.hold_turn and same_scene else None
         rng = np.random.default_rng([int(self.seed), key, t])
         steps = max(min(self.horizon, self.episode_length - t), 1)
         blob = pickle.dumps(world, protocol=pickle.HIGHEST_PROTOCOL)
-        lo, hi = self._bounds(world)
+        lo, hi = self._bounds(world, held)
 
         by_eye, _ = clearest_approach(world, depth=DEFAULT_DEPTH, opening=float(lo[2]))
         conventional = self._vector(by_eye)
         seeds = [by_eye]
         present = float(world.state[3])
-        if self.carry_on and abs(present - by_eye.turntable) > 1e-9:
+        if self.carry_on and held is None and abs(present - by_eye.turntable) > 1e-9:
             seeds.append(dataclasses.replace(by_eye, turntable=present))
         if warm:
             assert self._incumbent is not None
             # at today's opening: on a policy's roll-out the policy may have moved the gripper
             seeds.insert(0, dataclasses.replace(self._incumbent, opening=float(lo[2])))
+        if held is not None:  # every plan at the held angle (the by-eye one too, then)
+            seeds = [dataclasses.replace(plan, turntable=held) for plan in seeds]
+            if warm and seeds[0] == seeds[-1]:
+                seeds.pop()
         mean = self._vector(seeds[0])
-        std = np.array([math.radians(40.0), 0.02, 0.0, 0.006])  # no search over the opening
+        # no search over the opening, nor over the table angle while one is held
+        std = np.array([0.0 if held is not None else math.radians(40.0), 0.02, 0.0, 0.006])
 
         evaluated: list[Rollout] = []
         # The warm start, the by-eye plan and carrying on first: while one of them predicts a
@@ -233,7 +250,7 @@ class SimExpertSupervisor:
             count = self.samples - (len(seeds) if iteration == 0 else 0)
             vectors = mean + rng.normal(size=(max(count, 0), 4)) * std
             # Exploration: a third of the fresh samples try a table angle drawn all round.
-            explore = rng.random(len(vectors)) < 1.0 / 3.0
+            explore = rng.random(len(vectors)) < (0.0 if held is not None else 1.0 / 3.0)
             vectors[explore, 0] = rng.uniform(lo[0], hi[0], size=int(explore.sum()))
             vectors = np.clip(vectors, lo, hi)
             evaluated.extend(
@@ -247,6 +264,8 @@ class SimExpertSupervisor:
         best = max(evaluated, key=lambda r: r.score)
         self.last_rollouts = evaluated
         self._incumbent, self._scene, self._last_t = best.plan, key, t
+        if held is None:
+            self._held_turn = best.plan.turntable
         return best.plan
 
     def control(self, obs: Observation) -> np.ndarray:

@@ -58,6 +58,7 @@ _DAGGER_20 = {
     "shift": 0,  # as run before the shift augmentation was the default
 }
 _CARRY_ON = {"sim_expert": {"carry_on": True}}  # the expert that also tries reaching on
+_HOLD_TURN = {"sim_expert": {"hold_turn": True}}  # the expert that keeps its first table angle
 CONDITIONS: dict[str, dict[str, Any]] = {
     "bc_sim_expert_20": {**_BC_20, "shift": 0},  # as run before the shifts were the default
     # the same, with the median of 3 keypoint networks
@@ -245,6 +246,42 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
         "warm_start": False,
         "architecture": {"turn_candidates": True},
         "label_until_diverged": 5,
+    },
+    # A better policy before the first on-policy round: 10 demonstrations, then 10 roll-outs.
+    "10 a round, β 0.5, retrain, gripper goal, turn candidates (lanes once)": {
+        **_DAGGER_20,
+        "rollouts_per_round": 10,
+        "beta": 0.5,
+        "shift": 4,
+        "warm_start": False,
+        "architecture": {"turn_candidates": True},
+    },
+    # The expert that keeps to the table angle of its first plan of the scene (sim_expert
+    # hold_turn): on a policy's roll-out its labels then ask for the same turn on every frame
+    # instead of one re-planned from each state; BC beside it, since its demonstrations change.
+    "BC, 20 demos, gripper goal, turn candidates (lanes once), expert holding its turn": {
+        **_BC_20,
+        "shift": 4,
+        "architecture": {"turn_candidates": True},
+        "supervisors": _HOLD_TURN,
+    },
+    "5 a round, β 0.9, retrain, gripper goal, turn candidates, expert holding its turn": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.9,
+        "shift": 4,
+        "warm_start": False,
+        "architecture": {"turn_candidates": True},
+        "supervisors": _HOLD_TURN,
+    },
+    "5 a round, β 0.5, retrain, gripper goal, turn candidates, expert holding its turn": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.5,
+        "shift": 4,
+        "warm_start": False,
+        "architecture": {"turn_candidates": True},
+        "supervisors": _HOLD_TURN,
     },
 }
 STUDIES: dict[str, tuple[dict[str, dict[str, Any]], Any, str]] = {

@@ -153,3 +153,21 @@ def test_carry_on_also_weighs_reaching_in_at_the_present_table_angle(blocked_sce
         tried = [r.plan.turntable for r in expert.last_rollouts]
         assert tried[0] != present  # the by-eye plan turns here
         assert (present in tried) == carry_on
+
+
+def test_hold_turn_keeps_the_scene_s_first_table_angle_wherever_the_policy_turns(blocked_scene):
+    # A policy's roll-out: the table turned a long way from the expert's plan. The expert that
+    # holds its turn plans only the reach at the angle it chose at the scene's first frame.
+    for hold_turn in (False, True):
+        expert = SimExpertSupervisor(seed=0, hold_turn=hold_turn, **QUICK)
+        world = World(blocked_scene)
+        expert.control(Observation(world.state, render(world), world))
+        chosen = expert._incumbent.turntable
+        away = -1.0 if chosen > float(world.state[3]) else 1.0
+        for _ in range(12):  # the policy turns the other way, out of order for the warm start
+            world.step(np.array([0.0, 0.0, 0.0, away * STEP_BOUNDS[3]]))
+        expert.control(Observation(world.state, render(world), world))
+        tried = {r.plan.turntable for r in expert.last_rollouts}
+        assert (tried == {chosen}) == hold_turn
+    expert.reset()
+    assert expert._held_turn is None  # a new episode plans its turn afresh
