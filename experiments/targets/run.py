@@ -106,6 +106,17 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "shift": 4,
         "architecture": {"turn_candidates": True},
     },
+    # Retrained from fresh weights each round: the best DAgger on the validation set in the
+    # dagger-defaults study of 18 Dec, a fourth session (1.80 against warm starts' 1.73; β 0.7
+    # 1.70, β 0.5 with the cut at divergence 1.00, 10 a round at β 0.5 1.55; 2 seeds each).
+    "dagger_sim_expert_20_turn_candidates_retrain": {
+        **_DAGGER_20,
+        "rollouts_per_round": 5,
+        "beta": 0.9,
+        "shift": 4,
+        "warm_start": False,
+        "architecture": {"turn_candidates": True},
+    },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
         "rollouts_per_round": 20,
