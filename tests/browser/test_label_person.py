@@ -87,9 +87,12 @@ def test_i_cant_tell_is_sent_stored_as_such_and_not_paid(page, server, data):
     page.keyboard.press("x")  # X again takes it back
     assert page.locator("#unsure").get_attribute("aria-pressed") == "false"
     page.keyboard.press("x")
-    for _ in frames:
+    # "." stepped past the first frame: one Enter fewer reaches the last, then Submit has the
+    # focus. (One Enter more would press "Next roll-out" once the labels are in, and hide them.)
+    for _ in frames[1:]:
         page.keyboard.press("Enter")
-    page.keyboard.press("Enter")  # Submit has the focus after the last frame
+    assert page.evaluate("document.activeElement.id") == "submit", page.inner_text("#status")
+    page.keyboard.press("Enter")
     page.wait_for_selector("#done:not([hidden])")
     assert "1 marked “I can't tell”, not paid" in page.inner_text("#done-text")
 
