@@ -79,6 +79,14 @@ CONDITIONS: dict[str, dict[str, Any]] = {
         "epsilon": 0.0,
         "members": 1,
     },
+    # The same, run again on the code of 18 Dec's fourth session (the network's defaults and
+    # the simulated tiers' grasp changed since the first run).
+    "analytical_only_100_again": {
+        "tiers": [{"tier": "analytical", "demos": 100}],
+        "rollouts_per_round": 10,
+        "epsilon": 0.0,
+        "members": 1,
+    },
     # BC with the defaults since 18 Dec (the keypoint network also reads the goal's offset from
     # the gripper; the simulated expert makes its grasp to the plan's depth): the same
     # specification as bc_sim_expert_20_shift4, run with today's code.
