@@ -59,6 +59,10 @@ _DAGGER_20 = {
 }
 _CARRY_ON = {"sim_expert": {"carry_on": True}}  # the expert that also tries reaching on
 _HOLD_TURN = {"sim_expert": {"hold_turn": True}}  # the expert that keeps its first table angle
+# The turn chosen among candidate lanes, shifts up to 4 px; DAgger in rounds of 5.
+_TC = {"shift": 4, "architecture": {"turn_candidates": True}}
+_BC_TC = {**_BC_20, **_TC}
+_DAGGER_TC = {**_DAGGER_20, "rollouts_per_round": 5, **_TC}
 CONDITIONS: dict[str, dict[str, Any]] = {
     "bc_sim_expert_20": {**_BC_20, "shift": 0},  # as run before the shifts were the default
     # the same, with the median of 3 keypoint networks
@@ -103,27 +107,19 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     # dagger-defaults study on the validation set ranks above the default network for both BC
     # (1.90 against 1.57) and DAgger at β 0.9 (1.73 against 1.30), 2 seeds each.
     "bc_sim_expert_20_turn_candidates": {
-        **_BC_20,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_BC_TC,
     },
     "dagger_sim_expert_20_turn_candidates": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.9,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
     },
     # Retrained from fresh weights each round: the best DAgger on the validation set in the
     # dagger-defaults study of 18 Dec, a fourth session (1.80 against warm starts' 1.73; β 0.7
     # 1.70, β 0.5 with the cut at divergence 1.00, 10 a round at β 0.5 1.55; 2 seeds each).
     "dagger_sim_expert_20_turn_candidates_retrain": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.9,
-        "shift": 4,
         "warm_start": False,
-        "architecture": {"turn_candidates": True},
     },
     "bc_sim_expert_20_paper": {
         "tiers": [{"tier": "sim_expert", "demos": 20}],
@@ -167,46 +163,30 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
         "shift": 4,
     },
     "5 a round, β 0, warm start, gripper goal, turn candidates": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_DAGGER_TC,
     },
     # From 0288bf7 on, training measures the candidate lanes once per frame, unshifted (before,
     # on each batch's shifted frames, as the condition above ran), and BC beside DAgger on the
     # same machine.
     "BC, 20 demos, gripper goal": {**_BC_20, "shift": 4},
     "BC, 20 demos, gripper goal, turn candidates (lanes once)": {
-        **_BC_20,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_BC_TC,
     },
     "5 a round, β 0, warm start, gripper goal, turn candidates (lanes once)": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_DAGGER_TC,
     },
     "5 a round, β 0.9, warm start, gripper goal, turn candidates (lanes once)": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.9,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
     },
     # The expert that also tries reaching on at the table's present angle (sim_expert
     # carry_on; the conditions above ran without it).
     "BC, 20 demos, gripper goal, turn candidates (lanes once), expert carrying on": {
-        **_BC_20,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_BC_TC,
         "supervisors": _CARRY_ON,
     },
     "5 a round, β 0, warm start, gripper goal, turn candidates (lanes once), expert carrying on": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_DAGGER_TC,
         "supervisors": _CARRY_ON,
     },
     # 18 Dec, a third session: on-policy roll-outs learned from only until the policy's control
@@ -214,56 +194,38 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
     # (RunSpec.label_until_diverged): at β 0 the policy does not follow the label, so the rest
     # of a roll-out repeats "pull back and turn" from states its own mistake led to.
     "5 a round, β 0, warm start, gripper goal, turn candidates (lanes once), until diverged 5": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_DAGGER_TC,
         "label_until_diverged": 5,
     },
     "5 a round, β 0.5, warm start, gripper goal, turn candidates (lanes once), until diverged 5": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.5,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
         "label_until_diverged": 5,
     },
     # 18 Dec, a fourth session: is it the warm start? β 0.9's on-policy roll-outs are nearly
     # demonstrations (a tenth of their steps the policy's), yet it scores below BC; here each
     # round retrains from fresh weights, as BC trains once.
     "5 a round, β 0.9, retrain, gripper goal, turn candidates (lanes once)": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.9,
-        "shift": 4,
         "warm_start": False,
-        "architecture": {"turn_candidates": True},
     },
     # The control: the same rounds and warm starts with the expert driving every step (β 1),
     # so no roll-out is the policy's: what the rounds cost without any on-policy state.
     "5 a round, β 1, warm start, gripper goal, turn candidates (lanes once)": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 1.0,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
     },
     # Retraining each round with more of the policy's own steps.
     "5 a round, β 0.7, retrain, gripper goal, turn candidates (lanes once)": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.7,
-        "shift": 4,
         "warm_start": False,
-        "architecture": {"turn_candidates": True},
     },
     "5 a round, β 0.5, retrain, gripper goal, turn candidates (lanes once), until diverged 5": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.5,
-        "shift": 4,
         "warm_start": False,
-        "architecture": {"turn_candidates": True},
         "label_until_diverged": 5,
     },
     # A better policy before the first on-policy round: 10 demonstrations, then 10 roll-outs.
@@ -279,27 +241,19 @@ DAGGER_DEFAULTS: dict[str, dict[str, Any]] = {
     # hold_turn): on a policy's roll-out its labels then ask for the same turn on every frame
     # instead of one re-planned from each state; BC beside it, since its demonstrations change.
     "BC, 20 demos, gripper goal, turn candidates (lanes once), expert holding its turn": {
-        **_BC_20,
-        "shift": 4,
-        "architecture": {"turn_candidates": True},
+        **_BC_TC,
         "supervisors": _HOLD_TURN,
     },
     "5 a round, β 0.9, retrain, gripper goal, turn candidates, expert holding its turn": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.9,
-        "shift": 4,
         "warm_start": False,
-        "architecture": {"turn_candidates": True},
         "supervisors": _HOLD_TURN,
     },
     "5 a round, β 0.5, retrain, gripper goal, turn candidates, expert holding its turn": {
-        **_DAGGER_20,
-        "rollouts_per_round": 5,
+        **_DAGGER_TC,
         "beta": 0.5,
-        "shift": 4,
         "warm_start": False,
-        "architecture": {"turn_candidates": True},
         "supervisors": _HOLD_TURN,
     },
 }
