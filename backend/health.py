@@ -68,7 +68,7 @@ def start_server(
     *,
     log_level: str = "warning",
     stdout: int | IO[bytes] | None = subprocess.DEVNULL,
-    timeout: float = 60.0,
+    timeout: float = 120.0,
 ) -> subprocess.Popen:
     """`ladder serve` on 127.0.0.1:`port` with `env`, its output (and errors) to `stdout`; the
     process, once it answers. RuntimeError, the process stopped, if it does not in `timeout`

@@ -31,7 +31,7 @@ from backend.api.transactions import read_transaction
 from backend.db.frames import FrameStore
 from backend.db.labelling import get_assignment
 from backend.db.models import Assignment, Role
-from backend.db.session import Database, run_sql
+from backend.db.session import Database, statement
 from backend.settings import Settings
 
 TOKEN_URL = "/api/v1/auth/token"
@@ -62,10 +62,10 @@ FrameStoreDep = Annotated[FrameStore, Depends(get_frame_store)]
 # One indexed lookup per request: the account, and whether this token was signed out. Not
 # cached, so a sign-out, a disable or a password change acts from the next request on, in every
 # server process.
-_TOKEN_SQL = (
+_TOKEN_SQL = statement(
     "SELECT p.id, p.username, p.role, p.disabled, p.tokens_valid_after,"
-    " EXISTS (SELECT 1 FROM revoked_tokens r WHERE r.token_hash = ?)"
-    " FROM people p WHERE p.id = ?"
+    " EXISTS (SELECT 1 FROM revoked_tokens r WHERE r.token_hash = :token_hash)"
+    " FROM people p WHERE p.id = :person_id"
 )
 
 
@@ -73,7 +73,9 @@ def token_principal(connection: Connection, subject: TokenSubject) -> Principal:
     """The signed-in person of a verified token, if the token still counts: HTTP 401 for an
     account that is gone or disabled, a signed-out token, or one issued before the account's
     password changed."""
-    row = run_sql(connection, _TOKEN_SQL, (subject.token_hash, int(subject))).fetchone()
+    row = connection.execute(
+        _TOKEN_SQL, {"token_hash": subject.token_hash, "person_id": int(subject)}
+    ).fetchone()
     if row is None:
         raise unauthorized("this account no longer exists")
     person_id, username, role, disabled, valid_after, revoked = row

@@ -15,7 +15,7 @@ from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
 from backend.db.models import Assignment, AssignmentStatus, CostEntry, Run, UnsureFrame
-from backend.db.session import connection_of, run_sql
+from backend.db.session import connection_of, statement
 from backend.db.unsure import unsure_counts
 
 
@@ -85,16 +85,17 @@ def record_of(session: Session, person_id: int, limit: int = 100) -> Record:
     return Record(submissions, int(count), int(labels), int(unsure_total or 0), float(earned))
 
 
+_TUTORIAL_PROGRESS = statement(
+    "SELECT (SELECT COUNT(DISTINCT known_answer_id) FROM known_answer_responses"
+    "  WHERE person_id = :person_id AND context = 'tutorial'),"
+    " (SELECT COUNT(*) FROM known_answers WHERE purpose = 'practice')"
+)
+
+
 def tutorial_progress(session: Session | Connection, person_id: int) -> tuple[int, int]:
     """(practice frames this person has answered in the tutorial, practice frames there are).
     Takes a Connection too (the async handing-out of work reads it in a read transaction)."""
-    row = run_sql(
-        connection_of(session),
-        "SELECT (SELECT COUNT(DISTINCT known_answer_id) FROM known_answer_responses"
-        "  WHERE person_id = ? AND context = 'tutorial'),"
-        " (SELECT COUNT(*) FROM known_answers WHERE purpose = 'practice')",
-        (person_id,),
-    ).fetchone()
+    row = connection_of(session).execute(_TUTORIAL_PROGRESS, {"person_id": person_id}).one()
     return int(row[0] or 0), int(row[1] or 0)
 
 

@@ -16,8 +16,8 @@ is shown. There are two disjoint sets, by `purpose`:
   is their **quality score** (`quality_scores`).
 
 Assignments handed out before this (schema before ka02) may still carry practice frames mixed
-in from elsewhere (`mixed_frames`): they are shown, must be labelled exactly once, and are split
-out of the submission as before.
+in from elsewhere (`mixed_frame_positions`): they are shown, must be labelled exactly once,
+and are split out of the submission as before.
 
 Agreement is backend.supervisors.agreement's normalised distance over the components people
 correct (HUMAN_COMPONENTS: rotation, extension, turntable), with a tolerance looser than the
@@ -27,7 +27,6 @@ supervisors' EPSILON_TILDE: a person dragging a mouse is not a planner, and 25% 
 
 from __future__ import annotations
 
-import json
 import math
 import random
 from collections.abc import Collection, Sequence
@@ -35,15 +34,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import (
-    Connection,
-    case,
-    func,
-    select,
-)
+from sqlalchemy import JSON, Connection, case, func, select
 from sqlalchemy.orm import Session
 
-from backend.db.base import utcnow
+from backend.db.base import UTCDateTime, utcnow
 from backend.db.errors import InvalidInput, NotFound
 from backend.db.frames import FrameStore
 from backend.db.labelling import check_assignment_id
@@ -55,7 +49,7 @@ from backend.db.models import (
     Person,
 )
 from backend.db.schemas import FrameIn, check_control
-from backend.db.session import connection_of, db_time, json_value, run_sql
+from backend.db.session import connection_of, statement
 from backend.sim import limits
 from backend.supervisors.agreement import HUMAN_COMPONENTS, control_distance
 from backend.supervisors.tiers import Tier
@@ -341,68 +335,62 @@ def plan_known_answers(session: Session, assignment: Assignment) -> list[KnownAn
     return list(session.scalars(query.order_by(KnownAnswerResponse.position)))
 
 
-def mix_into_new_assignment(
-    session: Session | Connection, assignment: Assignment, n_frames: int | None = None
-) -> list[tuple[int, int]]:
-    """plan_known_answers for an assignment just claimed, at the driver level for the hot path
+_QUALITY_FRAMES_OF = statement(
+    "SELECT k.id, f.t FROM known_answers k JOIN frames f ON f.id = k.frame_id"
+    " WHERE f.rollout_id = :rollout_id AND k.purpose = 'quality' ORDER BY f.t"
+)
+_INSERT_PENDING = statement(
+    "INSERT INTO known_answer_responses (known_answer_id, person_id, assignment_id, context,"
+    " position, created_at) VALUES (:known_answer_id, :person_id, :assignment_id, 'assignment',"
+    " :position, :created_at)",
+    created_at=UTCDateTime(),
+)
+
+
+def mix_into_new_assignment(session: Session | Connection, assignment: Assignment) -> None:
+    """plan_known_answers for an assignment just claimed, in Core statements for the hot path
     of handing out work. Its roll-out's own quality frames become pending responses; no frame is
-    added to what the person sees, so this returns [] (the (position, frame id) of frames to
-    insert, which only assignments from before ka02 have). `n_frames` is accepted for callers
-    that pass it."""
+    added to what the person sees (only assignments from before ka02 show frames from
+    elsewhere)."""
     connection = connection_of(session)
-    rows = run_sql(
-        connection,
-        "SELECT k.id, f.t FROM known_answers k JOIN frames f ON f.id = k.frame_id"
-        " WHERE f.rollout_id = ? AND k.purpose = 'quality' ORDER BY f.t",
-        (assignment.rollout_id,),
-    ).fetchall()
+    rows = connection.execute(_QUALITY_FRAMES_OF, {"rollout_id": assignment.rollout_id}).all()
     if rows:
-        stamp = db_time(connection, utcnow())
-        run_sql(
-            connection,
-            "INSERT INTO known_answer_responses (known_answer_id, person_id, assignment_id,"
-            " context, position, created_at) VALUES (?, ?, ?, 'assignment', ?, ?)",
-            [(ka_id, assignment.person_id, assignment.id, t, stamp) for ka_id, t in rows],
+        now = utcnow()
+        connection.execute(
+            _INSERT_PENDING,
+            [
+                {
+                    "known_answer_id": ka_id,
+                    "person_id": assignment.person_id,
+                    "assignment_id": assignment.id,
+                    "position": t,
+                    "created_at": now,
+                }
+                for ka_id, t in rows
+            ],
         )
-    return []
 
 
-def mixed_frames(session: Session, assignment_id: str) -> list[tuple[int, Frame]]:
-    """Frames from elsewhere mixed into an assignment handed out before ka02: (position in the
-    mixed list, frame), in position order. Empty for every assignment handed out since (its
-    quality frames are its roll-out's own)."""
-    return list(
-        session.execute(
-            select(KnownAnswerResponse.position, Frame)
-            .join(KnownAnswer, KnownAnswer.id == KnownAnswerResponse.known_answer_id)
-            .join(Frame, Frame.id == KnownAnswer.frame_id)
-            .join(Assignment, Assignment.id == KnownAnswerResponse.assignment_id)
-            .where(
-                KnownAnswerResponse.assignment_id == assignment_id,
-                Frame.rollout_id.is_distinct_from(Assignment.rollout_id),
-            )
-            .order_by(KnownAnswerResponse.position)
-        )
-    )
+_MIXED_FRAME_POSITIONS = statement(
+    "SELECT r.position, k.frame_id FROM known_answer_responses r"
+    " JOIN known_answers k ON k.id = r.known_answer_id"
+    " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
+    " WHERE r.assignment_id = :assignment_id"
+    " AND (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id) ORDER BY r.position"
+)
 
 
 def mixed_frame_positions(
     session: Session | Connection, assignment_id: str
 ) -> list[tuple[int, int]]:
-    """mixed_frames as (position, frame id), at the driver level: for an assignment given back
-    to its holder (POST /assignments resuming it), which is shown as it was first handed out."""
-    return [
-        (int(position), int(frame_id))
-        for position, frame_id in run_sql(
-            connection_of(session),
-            "SELECT r.position, k.frame_id FROM known_answer_responses r"
-            " JOIN known_answers k ON k.id = r.known_answer_id"
-            " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
-            " WHERE r.assignment_id = ? AND (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id)"
-            " ORDER BY r.position",
-            (str(assignment_id),),
-        )
-    ]
+    """Frames from elsewhere mixed into an assignment handed out before ka02, as (position in
+    the mixed list, frame id) in position order; the assignment is shown with them as it was
+    first handed out. Empty for every assignment handed out since (its quality frames are its
+    roll-out's own)."""
+    rows = connection_of(session).execute(
+        _MIXED_FRAME_POSITIONS, {"assignment_id": str(assignment_id)}
+    )
+    return [(int(position), int(frame_id)) for position, frame_id in rows]
 
 
 def insert_mixed(items: list[Any], mixed: Sequence[tuple[int, Any]]) -> list[Any]:
@@ -411,6 +399,22 @@ def insert_mixed(items: list[Any], mixed: Sequence[tuple[int, Any]]) -> list[Any
     for position, item in mixed:
         out.insert(min(max(position, 0), len(out)), item)
     return out
+
+
+_PENDING_ANSWERS = statement(
+    "SELECT r.id, k.frame_id, k.expert_control, r.control IS NOT NULL,"
+    " (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id)"
+    " FROM known_answer_responses r JOIN known_answers k ON k.id = r.known_answer_id"
+    " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
+    " WHERE r.assignment_id = :assignment_id AND r.person_id = :person_id",
+    columns={"expert_control": JSON},
+)
+_RECORD_ANSWER = statement(
+    "UPDATE known_answer_responses SET control = :control, distance = :distance,"
+    " agrees = :agrees, answered_at = :answered_at WHERE id = :id",
+    control=JSON(),
+    answered_at=UTCDateTime(),
+)
 
 
 def take_known_answer_labels(
@@ -433,15 +437,9 @@ def take_known_answer_labels(
     check_assignment_id(assignment_id)  # before the first query: a NUL byte was a 500 on PostgreSQL
     connection = connection_of(session)
     pending = {
-        frame_id: (response_id, json_value(expert), answered, foreign)
-        for response_id, frame_id, expert, answered, foreign in run_sql(
-            connection,
-            "SELECT r.id, k.frame_id, k.expert_control, r.control IS NOT NULL,"
-            " (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id)"
-            " FROM known_answer_responses r JOIN known_answers k ON k.id = r.known_answer_id"
-            " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
-            " WHERE r.assignment_id = ? AND r.person_id = ?",
-            (str(assignment_id), person_id),
+        frame_id: (response_id, expert, answered, foreign)
+        for response_id, frame_id, expert, answered, foreign in connection.execute(
+            _PENDING_ANSWERS, {"assignment_id": str(assignment_id), "person_id": person_id}
         )
     }
     if not pending:
@@ -450,7 +448,7 @@ def take_known_answer_labels(
     answers = []
     seen: dict[int, int] = {}
     errors: list[dict] = []
-    stamp = db_time(connection, utcnow())
+    now = utcnow()
     for i, (frame_id, control) in enumerate(labels):
         hit = pending.get(int(frame_id)) if isinstance(frame_id, int | np.integer) else None
         if hit is None:
@@ -466,7 +464,7 @@ def take_known_answer_labels(
         seen[int(frame_id)] = i
         if int(frame_id) in unsure:
             continue
-        if answered or int(frame_id) in {a[-1] for a in answers}:
+        if answered or int(frame_id) in {a["frame_id"] for a in answers}:
             continue  # answered by an earlier (identical) submission, or above
         try:
             verdict = judge(control, expert)
@@ -475,14 +473,14 @@ def take_known_answer_labels(
                 errors.append({"loc": ["labels", i, "control"], "msg": str(exc)})
             continue  # an own frame's control is checked with the others
         answers.append(
-            (
-                json.dumps(verdict.control),
-                float(verdict.distance),
-                bool(verdict.agrees),
-                stamp,
-                response_id,
-                int(frame_id),
-            )
+            {
+                "control": list(verdict.control),
+                "distance": float(verdict.distance),
+                "agrees": bool(verdict.agrees),
+                "answered_at": now,
+                "id": response_id,
+                "frame_id": int(frame_id),
+            }
         )
     missing = sorted(f for f, hit in pending.items() if hit[3] and f not in seen)
     if missing:
@@ -496,12 +494,7 @@ def take_known_answer_labels(
     if errors:
         raise InvalidInput(errors)
     if answers:
-        run_sql(
-            connection,
-            "UPDATE known_answer_responses SET control = ?json, distance = ?, agrees = ?,"
-            " answered_at = ? WHERE id = ?",
-            [a[:-1] for a in answers],
-        )
+        connection.execute(_RECORD_ANSWER, answers)
     return real
 
 

@@ -31,11 +31,12 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 import numpy as np
-from sqlalchemy import Connection, func, select, update
+import orjson
+from sqlalchemy import JSON, Connection, bindparam, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from backend.db.base import utcnow
+from backend.db.base import UTCDateTime, utcnow
 from backend.db.errors import Conflict, InvalidInput, NotFound
 from backend.db.ledger import append_charge, charge
 from backend.db.models import (
@@ -51,7 +52,7 @@ from backend.db.models import (
 from backend.db.rollouts import get_rollout
 from backend.db.runs import get_run
 from backend.db.schemas import check_control
-from backend.db.session import connection_of, db_time, json_value, run_sql
+from backend.db.session import connection_of, statement
 from backend.db.unsure import record_unsure
 from backend.sim.limits import STEP_BOUNDS
 from backend.supervisors.tiers import PROGRAMMATIC_TIERS, cost_per_label
@@ -64,30 +65,52 @@ def _is_postgres(session: Session) -> bool:
     return session.get_bind().dialect.name == "postgresql"
 
 
-@functools.cache
-def _claim_sql(postgres: bool, by_run: bool, skipped_runs: int = 0) -> str:
-    idle = ", ".join(f"'{s}'" for s in _IDLE_RUN_STATUSES)
-    return (
-        "SELECT t.id, t.run_id, t.rollout_id, t.lease_expires_at IS NOT NULL, r.budget"
-        " FROM label_tasks t JOIN runs r ON r.id = t.run_id"
-        " WHERE t.tier = ? AND t.status = 'open'"
-        " AND (t.lease_expires_at IS NULL OR t.lease_expires_at <= ?)"
-        f" AND r.status NOT IN ({idle})"
-        # A spent budget hands out nothing (the exact cost of one roll-out is checked after).
-        f" AND (r.budget IS NULL OR r.budget > {_COMMITTED_SQL.format(run='r.id')})"
-        + (" AND t.run_id = ?" if by_run else "")
-        + (f" AND t.run_id NOT IN ({', '.join('?' * skipped_runs)})" if skipped_runs else "")
-        + " ORDER BY t.id LIMIT 1"
-        + (" FOR UPDATE OF t SKIP LOCKED" if postgres else "")
-    )
-
-
-# What a run has spent (its ledger) plus what its open assignments hold in reserve; the one
-# parameter is "now" (a lapsed lease reserves nothing).
+# What a run has spent (its ledger) plus what its open assignments hold in reserve at :now
+# (a lapsed lease reserves nothing).
 _COMMITTED_SQL = (
     "(SELECT COALESCE(SUM(l.amount), 0) FROM cost_ledger l WHERE l.run_id = {run})"
     " + (SELECT COALESCE(SUM(a.reserved), 0) FROM assignments a WHERE a.run_id = {run}"
-    " AND a.status = 'active' AND a.expires_at > ?)"
+    " AND a.status = 'active' AND a.expires_at > :now)"
+)
+
+
+@functools.cache
+def _claim_statement(postgres: bool, by_run: bool, skipping: bool):
+    idle = ", ".join(f"'{s}'" for s in _IDLE_RUN_STATUSES)
+    sql = (
+        "SELECT t.id, t.run_id, t.rollout_id, t.lease_expires_at IS NOT NULL, r.budget"
+        " FROM label_tasks t JOIN runs r ON r.id = t.run_id"
+        " WHERE t.tier = :tier AND t.status = 'open'"
+        " AND (t.lease_expires_at IS NULL OR t.lease_expires_at <= :now)"
+        f" AND r.status NOT IN ({idle})"
+        # A spent budget hands out nothing (the exact cost of one roll-out is checked after).
+        f" AND (r.budget IS NULL OR r.budget > {_COMMITTED_SQL.format(run='r.id')})"
+        + (" AND t.run_id = :run_id" if by_run else "")
+        + (" AND t.run_id NOT IN :skipped" if skipping else "")
+        + " ORDER BY t.id LIMIT 1"
+        + (" FOR UPDATE OF t SKIP LOCKED" if postgres else "")
+    )
+    clause = statement(sql, now=UTCDateTime())
+    return clause.bindparams(bindparam("skipped", expanding=True)) if skipping else clause
+
+
+_RUN_TIERS = statement("SELECT tiers FROM runs WHERE id = :id", columns={"tiers": JSON})
+_FRAME_COUNT = statement("SELECT count(*) FROM frames WHERE rollout_id = :rollout_id")
+_COMMITTED = statement("SELECT " + _COMMITTED_SQL.format(run=":run_id"), now=UTCDateTime())
+_ADVISORY_LOCK = statement("SELECT pg_advisory_xact_lock(:kind, :key)")
+_EXPIRE_TASK_LEASES = statement(
+    "UPDATE assignments SET status = 'expired' WHERE task_id = :task_id AND status = 'active'"
+)
+_INSERT_ASSIGNMENT = statement(
+    "INSERT INTO assignments (id, task_id, run_id, rollout_id, tier, person_id, status,"
+    " created_at, expires_at, reserved) VALUES (:id, :task_id, :run_id, :rollout_id, :tier,"
+    " :person_id, 'active', :created_at, :expires_at, :reserved)",
+    created_at=UTCDateTime(),
+    expires_at=UTCDateTime(),
+)
+_LEASE_TASK = statement(
+    "UPDATE label_tasks SET lease_expires_at = :expires_at WHERE id = :id",
+    expires_at=UTCDateTime(),
 )
 # pg_advisory_xact_lock's first key: this lock class (the second is the run id).
 _BUDGET_LOCK_CLASS = 0x1ADD
@@ -95,24 +118,25 @@ _BUDGET_LOCK_CLASS = 0x1ADD
 
 def _assignment_cost(connection: Connection, run_id: int, rollout_id: int, tier: str) -> float:
     """What submitting this roll-out will be charged: one label per frame at the run's rate."""
-    (tiers,) = run_sql(connection, "SELECT tiers FROM runs WHERE id = ?", (run_id,)).fetchone()
-    (frames,) = run_sql(
-        connection, "SELECT count(*) FROM frames WHERE rollout_id = ?", (rollout_id,)
-    ).fetchone()
-    return tier_cost_per_label(json_value(tiers), tier) * int(frames)
+    tiers = connection.execute(_RUN_TIERS, {"id": run_id}).scalar_one()
+    frames = connection.execute(_FRAME_COUNT, {"rollout_id": rollout_id}).scalar_one()
+    return tier_cost_per_label(tiers, tier) * int(frames)
+
+
+def _advisory_lock(connection: Connection, kind: int, key: int) -> None:
+    """A PostgreSQL lock of (kind, key) held until the transaction ends."""
+    connection.execute(_ADVISORY_LOCK, {"kind": kind, "key": key})
 
 
 def _budget_covers(
-    connection: Connection, run_id: int, budget: float, cost: float, stamp: object
+    connection: Connection, run_id: int, budget: float, cost: float, now: datetime
 ) -> bool:
     """Whether what is left of the run's budget covers `cost`. On PostgreSQL claims of one
     run are serialised first (a transaction-scoped advisory lock), so two claims never both
     spend the same remainder; SQLite's write lock already serialises them."""
     if connection.dialect.name == "postgresql":
-        run_sql(connection, "SELECT pg_advisory_xact_lock(?, ?)", (_BUDGET_LOCK_CLASS, run_id))
-    (committed,) = run_sql(
-        connection, "SELECT " + _COMMITTED_SQL.format(run="?"), (run_id, run_id, stamp)
-    ).fetchone()
+        _advisory_lock(connection, _BUDGET_LOCK_CLASS, run_id)
+    committed = connection.execute(_COMMITTED, {"run_id": run_id, "now": now}).scalar_one()
     return float(committed) + cost <= budget + 1e-9
 
 
@@ -128,25 +152,20 @@ def claim_assignment(
     """Lease the next roll-out waiting for `tier` to a person, or None when there is no work.
 
     Call inside a write unit of work (Database.session() or .connection()); the lease is taken
-    when it commits. The
-    rows are written at the driver level (the hot path of handing out work): the Assignment
-    returned carries the new row's values but is not attached to the session.
+    when it commits. The rows are written with Core statements (the hot path of handing out
+    work): the Assignment returned carries the new row's values but is not attached to the
+    session.
     """
     now = now or utcnow()
     connection = connection_of(session)
     postgres = connection.dialect.name == "postgresql"
-    stamp_now = db_time(connection, now)
     # Runs whose budget cannot cover their next roll-out are skipped, and the next run's work
     # is looked at: a few runs at most in practice.
     skipped: list[int] = []
     while True:
-        params: tuple = (tier, stamp_now, stamp_now)
-        if run_id is not None:
-            params += (run_id,)
-        params += tuple(skipped)
-        row = run_sql(
-            connection, _claim_sql(postgres, run_id is not None, len(skipped)), params
-        ).fetchone()
+        params = {"tier": tier, "now": now, "run_id": run_id, "skipped": skipped}
+        claim = _claim_statement(postgres, run_id is not None, bool(skipped))
+        row = connection.execute(claim, params).fetchone()
         if row is None:
             return None
         task_id, task_run_id, rollout_id, leased_before, budget = row
@@ -154,15 +173,11 @@ def claim_assignment(
         if budget is None:
             break
         reserved = _assignment_cost(connection, task_run_id, rollout_id, tier)
-        if _budget_covers(connection, task_run_id, float(budget), reserved, stamp_now):
+        if _budget_covers(connection, task_run_id, float(budget), reserved, now):
             break
         skipped.append(task_run_id)
     if leased_before:  # leased before and the lease ran out
-        run_sql(
-            connection,
-            "UPDATE assignments SET status = 'expired' WHERE task_id = ? AND status = 'active'",
-            (task_id,),
-        )
+        connection.execute(_EXPIRE_TASK_LEASES, {"task_id": task_id})
     expires_at = now + timedelta(seconds=lease_seconds)
     assignment = Assignment(
         id=str(uuid.uuid4()),
@@ -175,22 +190,42 @@ def claim_assignment(
         created_at=now,
         expires_at=expires_at,
     )
-    stamp = db_time(connection, expires_at)
-    run_sql(
-        connection,
-        "INSERT INTO assignments (id, task_id, run_id, rollout_id, tier, person_id, status,"
-        " created_at, expires_at, reserved) VALUES (?, ?, ?, ?, ?, ?, 'active', ?, ?, ?)",
-        (assignment.id, task_id, task_run_id, rollout_id, tier, person_id,
-         stamp_now, stamp, reserved),
-    )  # fmt: skip
-    run_sql(
-        connection, "UPDATE label_tasks SET lease_expires_at = ? WHERE id = ?", (stamp, task_id)
+    connection.execute(
+        _INSERT_ASSIGNMENT,
+        {
+            "id": assignment.id,
+            "task_id": task_id,
+            "run_id": task_run_id,
+            "rollout_id": rollout_id,
+            "tier": tier,
+            "person_id": person_id,
+            "created_at": now,
+            "expires_at": expires_at,
+            "reserved": reserved,
+        },
     )
+    connection.execute(_LEASE_TASK, {"expires_at": expires_at, "id": task_id})
     return assignment
 
 
 # pg_advisory_xact_lock's first key for one person's claims (the second is the person's id).
 _PERSON_LOCK_CLASS = 0x1ADE
+
+
+_ASSIGNMENT_TIMES = {name: UTCDateTime() for name in ("created_at", "expires_at", "submitted_at")}
+# [by tier]: a select() built per call cost 0.6 ms more than this (and the claim's others).
+_OPEN_ASSIGNMENT = {
+    by_tier: statement(
+        f"SELECT {', '.join(Assignment.__table__.columns.keys())} FROM assignments"
+        " WHERE person_id = :person_id AND status = 'active'"
+        " AND expires_at > :now"
+        + (" AND tier = :tier" if by_tier else "")
+        + " ORDER BY created_at LIMIT 1",
+        columns=_ASSIGNMENT_TIMES,
+        now=UTCDateTime(),
+    )
+    for by_tier in (False, True)
+}
 
 
 def open_assignment(
@@ -202,16 +237,9 @@ def open_assignment(
 ) -> Assignment | None:
     """The person's own open assignment (active, lease not run out) for `tier` (any tier when
     None), the oldest first; None if they hold none. Not attached to any session."""
-    connection = connection_of(session)
-    table = Assignment.__table__
-    query = select(table).where(
-        table.c.person_id == person_id,
-        table.c.status == AssignmentStatus.active,
-        table.c.expires_at > (now or utcnow()),
-    )
-    if tier is not None:
-        query = query.where(table.c.tier == tier)
-    row = connection.execute(query.order_by(table.c.created_at).limit(1)).mappings().first()
+    params = {"person_id": person_id, "now": now or utcnow(), "tier": tier}
+    row = connection_of(session).execute(_OPEN_ASSIGNMENT[tier is not None], params)
+    row = row.mappings().first()
     return Assignment(**row) if row is not None else None
 
 
@@ -232,7 +260,7 @@ def take_assignment(
     connection = connection_of(session)
     if connection.dialect.name == "postgresql":
         # Two requests of one person at once (two devices) must not both find none and claim.
-        run_sql(connection, "SELECT pg_advisory_xact_lock(?, ?)", (_PERSON_LOCK_CLASS, person_id))
+        _advisory_lock(connection, _PERSON_LOCK_CLASS, person_id)
     held = open_assignment(connection, person_id, tier, now=now)
     if held is not None:
         if run_id is not None and held.run_id != run_id:
@@ -245,19 +273,38 @@ def take_assignment(
     return (claimed, False) if claimed is not None else None
 
 
+_LOCK_TASK_OF = statement(
+    "SELECT id FROM label_tasks"
+    " WHERE id = (SELECT task_id FROM assignments WHERE id = :id) FOR UPDATE"
+)
+
+
 def _lock_task_of(connection: Connection, assignment_id: str) -> bool:
     """On PostgreSQL, lock the assignment's task row first, the order claims use, so a release
     or submission never deadlocks with a claim; the caller then locks the assignment (True).
     SQLite's write transaction already holds the database's write lock (False)."""
     if connection.dialect.name != "postgresql":
         return False
-    run_sql(
-        connection,
-        "SELECT id FROM label_tasks"
-        " WHERE id = (SELECT task_id FROM assignments WHERE id = ?) FOR UPDATE",
-        (assignment_id,),
-    )
+    connection.execute(_LOCK_TASK_OF, {"id": assignment_id})
     return True
+
+
+@functools.cache
+def _release_statements(lock: bool) -> tuple:
+    return (
+        statement(
+            "SELECT person_id, status, expires_at <= :now, task_id, tier FROM assignments"
+            " WHERE id = :id" + (" FOR UPDATE" if lock else ""),
+            now=UTCDateTime(),
+        ),
+        statement(
+            "UPDATE assignments SET status = 'expired', expires_at = :now WHERE id = :id",
+            now=UTCDateTime(),
+        ),
+        statement(
+            "UPDATE label_tasks SET lease_expires_at = NULL WHERE id = :id AND status = 'open'"
+        ),
+    )
 
 
 def release_assignment(
@@ -275,14 +322,8 @@ def release_assignment(
     now = now or utcnow()
     check_assignment_id(assignment_id)
     connection = connection_of(session)
-    lock = " FOR UPDATE" if _lock_task_of(connection, assignment_id) else ""
-    stamp = db_time(connection, now)
-    row = run_sql(
-        connection,
-        "SELECT person_id, status, expires_at <= ?, task_id, tier FROM assignments WHERE id = ?"
-        + lock,
-        (stamp, assignment_id),
-    ).fetchone()
+    select_row, expire, unlease = _release_statements(_lock_task_of(connection, assignment_id))
+    row = connection.execute(select_row, {"now": now, "id": assignment_id}).fetchone()
     if row is None:
         raise NotFound(f"no assignment {assignment_id}")
     owner, status, lapsed, task_id, tier = row
@@ -292,16 +333,8 @@ def release_assignment(
         raise Conflict(f"assignment {assignment_id} is already submitted; nothing to release")
     if status != AssignmentStatus.active or lapsed:
         return None  # already back in the queue (perhaps handed to someone else since)
-    run_sql(
-        connection,
-        "UPDATE assignments SET status = 'expired', expires_at = ? WHERE id = ?",
-        (stamp, assignment_id),
-    )
-    run_sql(
-        connection,
-        "UPDATE label_tasks SET lease_expires_at = NULL WHERE id = ? AND status = 'open'",
-        (task_id,),
-    )
+    connection.execute(expire, {"now": now, "id": assignment_id})
+    connection.execute(unlease, {"id": task_id})
     if isinstance(session, Session):  # an Assignment it loaded before is stale now
         loaded = session.identity_map.get(session.identity_key(Assignment, assignment_id))
         if loaded is not None:
@@ -360,10 +393,20 @@ class Submission:
     created: bool  # False: the same body was submitted before; nothing new was stored or charged
 
 
-def submission_digest(labels: Sequence[tuple[int, Sequence[float]]]) -> str:
-    """A digest of a submission's content, independent of the order of its labels."""
-    canonical = sorted((int(f), [float(x) for x in c]) for f, c in labels)
-    return hashlib.sha256(json.dumps(canonical).encode()).hexdigest()
+def _digest(canonical: Sequence[tuple[int, Sequence[float]]], unsure: Collection[int]) -> str:
+    digest = hashlib.sha256(json.dumps(canonical).encode()).hexdigest()
+    if unsure:  # part of what was submitted: the same labels with other flags are another body
+        digest = hashlib.sha256(f"{digest} unsure {sorted(unsure)}".encode()).hexdigest()
+    return digest
+
+
+def submission_digest(
+    labels: Sequence[tuple[int, Sequence[float]]], unsure: Collection[int] = ()
+) -> str:
+    """A digest of a submission's content (labels and "can't tell" flags), independent of the
+    order of its labels: a repeated submission is the same body if and only if it matches."""
+    canonical = sorted((int(f), [float(x) + 0.0 for x in c]) for f, c in labels)
+    return _digest(canonical, {int(f) for f in unsure})
 
 
 def run_cost_per_label(run: Run, tier: str) -> float:
@@ -379,43 +422,88 @@ def tier_cost_per_label(tiers: list[dict], tier: str) -> float:
     raise ValueError(f"tier {str(tier)!r} is not in this run's hierarchy")
 
 
-_LABEL_COLUMNS = (
-    "frame_id", "rollout_id", "run_id", "tier", "person_id", "assignment_id", "ledger_entry_id",
-    "control", "cost", "created_at",
-)  # fmt: skip
+@functools.cache
+def _insert_labels_statement(postgres: bool):
+    # One statement whatever the number of labels: the (frame id, control) pairs travel as one
+    # JSON array that the database unpacks, the rest of each row is the same for every label.
+    # An executemany (Core insert() or text()) spends 5-10 us of SQLAlchemy per row.
+    if postgres:
+        pairs = "json_array_elements(CAST(:pairs AS JSON)) AS j"
+        frame, control = "CAST(j.value ->> 0 AS INTEGER)", "j.value -> 1"
+    else:
+        pairs = "json_each(:pairs) AS j"
+        frame, control = "json_extract(j.value, '$[0]')", "json_extract(j.value, '$[1]')"
+    return statement(
+        "INSERT INTO labels (frame_id, rollout_id, run_id, tier, person_id, assignment_id,"
+        f" ledger_entry_id, control, cost, created_at) SELECT {frame},"
+        " CAST(:rollout_id AS INTEGER), CAST(:run_id AS INTEGER), CAST(:tier AS VARCHAR),"
+        " CAST(:person_id AS INTEGER), CAST(:assignment_id AS VARCHAR),"
+        f" CAST(:ledger_entry_id AS INTEGER), {control}, CAST(:cost AS FLOAT), :created_at"
+        f" FROM {pairs}",
+        created_at=UTCDateTime(),
+    )
 
 
-_INSERT_LABELS = (
-    f"INSERT INTO labels ({', '.join(_LABEL_COLUMNS)}) VALUES"
-    f" ({', '.join('?json' if c == 'control' else '?' for c in _LABEL_COLUMNS)})"
-)
-
-
-def insert_labels(session: Session | Connection, rows: Sequence[tuple]) -> None:
-    """Bulk-insert label rows (values in _LABEL_COLUMNS order) with one driver executemany.
-
-    The hot path of every submission, so it skips SQLAlchemy's per-row parameter processing:
-    the control is JSON-encoded here as the JSON column would (a str is taken as that JSON
-    already), and the timestamp is stored the way UTCDateTime stores it on each backend.
-    """
-    if not rows:
+def insert_labels(
+    session: Session | Connection,
+    pairs: Sequence[tuple[int, Sequence[float]]],
+    *,
+    rollout_id: int,
+    run_id: int,
+    tier: str,
+    ledger_entry_id: int,
+    cost: float,
+    created_at: datetime,
+    person_id: int | None = None,
+    assignment_id: str | None = None,
+) -> None:
+    """One label row per (frame id, control) pair, the other columns alike, in one statement.
+    Controls are checked before this (finite floats: orjson would write NaN as null)."""
+    if not pairs:
         return
     connection = connection_of(session)
-    stored = {t: db_time(connection, t) for t in {row[9] for row in rows}}
-    # repr() of a finite float is valid JSON, and controls are checked finite before this.
-    run_sql(
-        connection,
-        _INSERT_LABELS,
-        [
-            (
-                *row[:7],
-                row[7] if row[7].__class__ is str else "[" + ", ".join(map(repr, row[7])) + "]",
-                row[8],
-                stored[row[9]],
-            )
-            for row in rows
-        ],
+    connection.execute(
+        _insert_labels_statement(connection.dialect.name == "postgresql"),
+        {
+            "pairs": orjson.dumps(pairs).decode(),
+            "rollout_id": rollout_id,
+            "run_id": run_id,
+            "tier": tier,
+            "person_id": person_id,
+            "assignment_id": assignment_id,
+            "ledger_entry_id": ledger_entry_id,
+            "cost": cost,
+            "created_at": created_at,
+        },
     )
+
+
+_SUBMISSION_COLUMNS = (
+    "SELECT a.person_id, a.status, a.submission_hash, a.labels_count, a.cost,"
+    " a.expires_at <= :now AS lapsed, a.expires_at, a.task_id, a.run_id, a.rollout_id, a.tier,"
+    " r.tiers FROM assignments a JOIN runs r ON r.id = a.run_id WHERE a.id = :id"
+)
+_SUBMISSION_TYPES = {"expires_at": UTCDateTime(), "tiers": JSON}
+_SUBMISSION_ROW = {
+    lock: statement(
+        _SUBMISSION_COLUMNS + (" FOR UPDATE OF a" if lock else ""),
+        columns=_SUBMISSION_TYPES,
+        now=UTCDateTime(),
+    )
+    for lock in (False, True)
+}
+_ROLLOUT_FRAME_IDS = statement("SELECT id FROM frames WHERE rollout_id = :rollout_id")
+_MARK_SUBMITTED = statement(
+    "UPDATE assignments SET status = 'submitted', submitted_at = :now, submission_hash = :digest,"
+    " labels_count = :labels, cost = :cost WHERE id = :id",
+    now=UTCDateTime(),
+)
+_MARK_TASK_DONE = statement(
+    "UPDATE label_tasks SET status = 'done', done_at = :now, lease_expires_at = NULL"
+    " WHERE id = :id",
+    now=UTCDateTime(),
+)
+_MARK_ROLLOUT_LABELLED = statement("UPDATE rollouts SET status = 'labelled' WHERE id = :id")
 
 
 def submit_labels(
@@ -437,54 +525,36 @@ def submit_labels(
     submitted with different labels; InvalidInput (a ValueError) if a control is out of bounds
     or the frames are not exactly the roll-out's.
 
-    The hot path of labelling, so it runs about ten driver-level statements and no ORM.
+    The hot path of labelling: nine Core statements and no ORM.
     """
     now = now or utcnow()
     check_assignment_id(assignment_id)
     connection = connection_of(session)
-    lock = " FOR UPDATE OF a" if _lock_task_of(connection, assignment_id) else ""
-    row = run_sql(
-        connection,
-        "SELECT a.person_id, a.status, a.submission_hash, a.labels_count, a.cost,"
-        " a.expires_at <= ?, a.task_id, a.run_id, a.rollout_id, a.tier, r.tiers"
-        " FROM assignments a JOIN runs r ON r.id = a.run_id WHERE a.id = ?" + lock,
-        (db_time(connection, now), assignment_id),
-    ).fetchone()
+    lock = _lock_task_of(connection, assignment_id)
+    row = connection.execute(_SUBMISSION_ROW[lock], {"now": now, "id": assignment_id}).fetchone()
     if row is None:
         raise NotFound(f"no assignment {assignment_id}")
-    owner, status, digest_before, count_before, cost_before, lapsed = row[:6]
-    task_id, run_id, rollout_id, tier, tiers = row[6:]
+    owner, status, digest_before, count_before, cost_before, lapsed, expires_at = row[:7]
+    task_id, run_id, rollout_id, tier, tiers = row[7:]
     if owner != person_id:
         raise Conflict(f"assignment {assignment_id} belongs to someone else")
     checked = _checked_labels(labels)
-    # Each control's JSON text, made once: for the digest and for the stored rows.
-    texts = {id(c): "[" + ", ".join(map(repr, c)) + "]" for _, c in checked}
-    digest = hashlib.sha256(
-        ("[" + ", ".join(f"[{f}, {texts[id(c)]}]" for f, c in sorted(checked)) + "]").encode()
-    ).hexdigest()  # == submission_digest(checked), without re-encoding every float
     unsure = {int(f) for f in unsure}
-    if unsure:  # part of what was submitted: the same labels with other flags are another body
-        digest = hashlib.sha256(f"{digest} unsure {sorted(unsure)}".encode()).hexdigest()
+    digest = _digest(sorted(checked), unsure)  # == submission_digest(labels, unsure)
     if status == AssignmentStatus.submitted:
         if digest_before == digest:
             return Submission(assignment_id, count_before or 0, cost_before or 0.0, False)
         raise Conflict(f"assignment {assignment_id} was already submitted with different labels")
     if status == AssignmentStatus.expired or lapsed:
-        expires_at = connection.scalar(
-            select(Assignment.expires_at).where(Assignment.id == assignment_id)
-        )
         raise Conflict(f"assignment {assignment_id} expired at {expires_at.isoformat()}")
 
-    frame_ids = {
-        r[0]
-        for r in run_sql(connection, "SELECT id FROM frames WHERE rollout_id = ?", (rollout_id,))
-    }
+    frame_ids = set(connection.execute(_ROLLOUT_FRAME_IDS, {"rollout_id": rollout_id}).scalars())
     _check_frames_match(frame_ids, [f for f, _ in checked])
     unsure &= frame_ids
     if unsure:
         checked = [(f, c) for f, c in checked if f not in unsure]
 
-    per_label = tier_cost_per_label(json_value(tiers), tier)
+    per_label = tier_cost_per_label(tiers, tier)
     amount = per_label * len(checked)
     # The assignment is active and locked: no charge for it can exist yet (and the unique
     # idempotency key would refuse a second one).
@@ -504,27 +574,24 @@ def submit_labels(
         now=now,
     )
     insert_labels(
-        session,
-        [
-            (frame_id, rollout_id, run_id, tier, person_id, assignment_id, entry_id,
-             texts[id(control)], per_label, now)
-            for frame_id, control in checked
-        ],
-    )  # fmt: skip
+        connection,
+        checked,
+        rollout_id=rollout_id,
+        run_id=run_id,
+        tier=tier,
+        ledger_entry_id=entry_id,
+        cost=per_label,
+        created_at=now,
+        person_id=person_id,
+        assignment_id=assignment_id,
+    )
     record_unsure(connection, assignment_id, person_id, unsure, now)
-    stamp = db_time(connection, now)
-    run_sql(
-        connection,
-        "UPDATE assignments SET status = 'submitted', submitted_at = ?, submission_hash = ?,"
-        " labels_count = ?, cost = ? WHERE id = ?",
-        (stamp, digest, len(checked), amount, assignment_id),
+    connection.execute(
+        _MARK_SUBMITTED,
+        {"now": now, "digest": digest, "labels": len(checked), "cost": amount, "id": assignment_id},
     )
-    run_sql(
-        connection,
-        "UPDATE label_tasks SET status = 'done', done_at = ?, lease_expires_at = NULL WHERE id = ?",
-        (stamp, task_id),
-    )
-    run_sql(connection, "UPDATE rollouts SET status = 'labelled' WHERE id = ?", (rollout_id,))
+    connection.execute(_MARK_TASK_DONE, {"now": now, "id": task_id})
+    connection.execute(_MARK_ROLLOUT_LABELLED, {"id": rollout_id})
     if isinstance(session, Session):  # an Assignment it loaded before is stale now
         loaded = session.identity_map.get(session.identity_key(Assignment, assignment_id))
         if loaded is not None:
@@ -666,20 +733,15 @@ def record_programmatic_labels(
             insert_labels(
                 session,
                 [
-                    (
-                        frame_id,
-                        rollout_id,
-                        run.id,
-                        tier,
-                        None,
-                        None,
-                        entry.id,
-                        control,
-                        per_label,
-                        now,
-                    )
+                    (frame_id, control)
                     for (frame_id, _t), control in zip(frames, checked, strict=True)
                 ],
+                rollout_id=rollout_id,
+                run_id=run.id,
+                tier=tier,
+                ledger_entry_id=entry.id,
+                cost=per_label,
+                created_at=now,
             )
             labelled = update(Rollout).where(Rollout.id == rollout_id)
             session.execute(labelled.values(status=RolloutStatus.labelled))

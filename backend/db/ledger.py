@@ -12,10 +12,10 @@ from datetime import datetime
 from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
-from backend.db.base import utcnow
+from backend.db.base import UTCDateTime, utcnow
 from backend.db.models import CostEntry, Person
 from backend.db.runs import get_run
-from backend.db.session import db_time, run_sql
+from backend.db.session import statement
 
 
 def charge(
@@ -65,6 +65,15 @@ def charge(
     return entry, True
 
 
+_APPEND_CHARGE = statement(
+    "INSERT INTO cost_ledger (run_id, tier, person_id, rollout_id, assignment_id, labels,"
+    " demos, amount, reason, idempotency_key, created_at) VALUES (:run_id, :tier, :person_id,"
+    " :rollout_id, :assignment_id, :labels, :demos, :amount, :reason, :idempotency_key,"
+    " :created_at) RETURNING id",
+    created_at=UTCDateTime(),
+)
+
+
 def append_charge(
     connection: Connection,
     *,
@@ -83,18 +92,24 @@ def append_charge(
     """Append a charge the caller knows to be new (its own locked state proves no charge under
     `idempotency_key` exists; the unique key refuses a duplicate all the same); returns its id.
 
-    The driver-level twin of `charge(..., known_new=True)` for the label submission hot path.
+    The Core twin of `charge(..., known_new=True)` for the label submission hot path.
     """
     if amount < 0 or labels < 0 or demos < 0:
         raise ValueError("a charge's amount, labels and demos are never negative")
-    return run_sql(
-        connection,
-        "INSERT INTO cost_ledger (run_id, tier, person_id, rollout_id, assignment_id, labels,"
-        " demos, amount, reason, idempotency_key, created_at)"
-        " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
-        (run_id, tier, person_id, rollout_id, assignment_id, labels, demos, amount,
-         reason[:200], idempotency_key, db_time(connection, now or utcnow())),
-    ).fetchone()[0]  # fmt: skip
+    values = {
+        "run_id": run_id,
+        "tier": tier,
+        "person_id": person_id,
+        "rollout_id": rollout_id,
+        "assignment_id": assignment_id,
+        "labels": labels,
+        "demos": demos,
+        "amount": amount,
+        "reason": reason[:200],
+        "idempotency_key": idempotency_key,
+        "created_at": now or utcnow(),
+    }
+    return connection.execute(_APPEND_CHARGE, values).scalar_one()
 
 
 @dataclass

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import Connection, func, insert, select
+import orjson
+from sqlalchemy import Connection, bindparam, func, insert, select
 from sqlalchemy.orm import Session
 
 from backend.db.errors import Conflict, NotFound
@@ -14,7 +14,7 @@ from backend.db.frames import FrameStore
 from backend.db.models import Frame, LabelTask, Rollout, RolloutStatus, TaskStatus
 from backend.db.runs import get_run
 from backend.db.schemas import FrameIn, check_vector4
-from backend.db.session import connection_of, run_sql
+from backend.db.session import connection_of, statement
 from backend.sim.limits import T, denormalise_action
 from backend.sim.outcome import Outcome
 from backend.supervisors.tiers import HUMAN_TIERS, validate_tier
@@ -146,50 +146,40 @@ def frames_of(session: Session, rollout_id: int) -> list[Frame]:
     )
 
 
-_FRAME_COLUMNS = "id, t, CAST(state AS TEXT), CAST(policy_control AS TEXT)"
+# A frame as the labelling endpoints show it: (id, t, state, policy_control).
+FrameRow = tuple[int, int, list[float], list[float]]
+
+# The JSON columns read as text and decoded in one orjson call per request (SQLAlchemy's JSON
+# type decodes each value on its own, about 3 us each: 200 per roll-out).
+_FRAME_COLUMNS = "SELECT id, t, CAST(state AS TEXT), CAST(policy_control AS TEXT) FROM frames"
+_FRAMES_OF_ROLLOUT = statement(f"{_FRAME_COLUMNS} WHERE rollout_id = :rollout_id ORDER BY t")
+_FRAMES_BY_ID = statement(f"{_FRAME_COLUMNS} WHERE id IN :ids").bindparams(
+    bindparam("ids", expanding=True)
+)
 
 
-def frame_text_rows(
-    session: Session | Connection, rollout_id: int
-) -> list[tuple[int, int, str, str]]:
-    """(id, t, state JSON, policy_control JSON) of a roll-out's frames in time order, the JSON
-    columns as the stored text: one driver-level query, for the hot path of handing out work
-    (the response is made from the text without decoding it)."""
-    return run_sql(
-        connection_of(session),
-        f"SELECT {_FRAME_COLUMNS} FROM frames WHERE rollout_id = ? ORDER BY t",
-        (rollout_id,),
-    ).fetchall()
-
-
-def frame_text_rows_by_id(
-    session: Session | Connection, frame_ids: Sequence[int]
-) -> dict[int, tuple]:
-    """frame id -> (id, t, state JSON, policy_control JSON) of any frames (known-answer frames
-    mixed into an assignment)."""
-    if not frame_ids:
-        return {}
-    ids = tuple(int(f) for f in frame_ids)
-    rows = run_sql(
-        connection_of(session),
-        f"SELECT {_FRAME_COLUMNS} FROM frames WHERE id IN ({', '.join('?' for _ in ids)})",
-        ids,
-    ).fetchall()
-    return {row[0]: row for row in rows}
-
-
-def frame_rows(session: Session, rollout_id: int) -> list[tuple[int, int, list, list]]:
-    """(id, t, state, policy_control) of a roll-out's frames in time order (frame_text_rows
-    decoded in one json.loads call for the whole roll-out instead of one per value)."""
-    return decode_frame_rows(frame_text_rows(session, rollout_id))
-
-
-def decode_frame_rows(rows: Sequence[Any]) -> list[tuple[int, int, list, list]]:
-    """Text rows (frame_text_rows) with their JSON decoded."""
+def _decoded(rows: Sequence[Any]) -> list[FrameRow]:
     if not rows:
         return []
-    vectors = json.loads("[" + ",".join(f"{r[2]},{r[3]}" for r in rows) + "]")
+    vectors = orjson.loads("[" + ",".join(f"{r[2]},{r[3]}" for r in rows) + "]")
     return [(r[0], r[1], vectors[2 * i], vectors[2 * i + 1]) for i, r in enumerate(rows)]
+
+
+def frame_rows(session: Session | Connection, rollout_id: int) -> list[FrameRow]:
+    """A roll-out's frames in time order, as the labelling endpoints show them."""
+    rows = connection_of(session).execute(_FRAMES_OF_ROLLOUT, {"rollout_id": rollout_id})
+    return _decoded(rows.all())
+
+
+def frame_rows_by_id(
+    session: Session | Connection, frame_ids: Sequence[int]
+) -> dict[int, FrameRow]:
+    """frame id -> its row, for any frames (known-answer frames mixed into an assignment)."""
+    if not frame_ids:
+        return {}
+    ids = [int(f) for f in frame_ids]
+    rows = connection_of(session).execute(_FRAMES_BY_ID, {"ids": ids}).all()
+    return {row[0]: row for row in _decoded(rows)}
 
 
 def get_frame(session: Session, frame_id: int) -> Frame:

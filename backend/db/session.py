@@ -12,18 +12,15 @@ checkpoint runs inside whichever commit crosses 1000 WAL pages and took 20-120 m
 
 from __future__ import annotations
 
-import functools
-import json
 import logging
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
-from datetime import UTC, datetime
 from typing import Any, TypeVar
 
-from sqlalchemy import Connection, Engine, create_engine, event
+from sqlalchemy import Connection, Engine, TextClause, bindparam, create_engine, event, text
 from sqlalchemy.engine import make_url
-from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 log = logging.getLogger("ladder.db")
@@ -174,7 +171,7 @@ class Database:
     @contextmanager
     def connection(self, *, write: bool = True) -> Iterator[Connection]:
         """The same unit of work as session(), as a bare Core connection: for the hot paths
-        that run driver-level SQL only (no ORM Session to build, flush and close: about
+        that run Core statements only (no ORM Session to build, flush and close: about
         150 us less per transaction)."""
         lock = self._write_lock if write and self._write_lock is not None else nullcontext()
         bind = self._write_bind if write else self.engine
@@ -216,58 +213,25 @@ class Database:
         self.engine.dispose()
 
 
-# ---- driver-level SQL for the hot paths ------------------------------------------------------
-# The labelling endpoints run about ten statements per request; through the ORM or even Core
-# each costs 100-300 us of Python (compilation cache keys, parameter processing, result
-# objects), through SQLAlchemy's exec_driver_sql 8-18 us, on the DBAPI cursor 1-2 us. These
-# helpers keep such SQL portable: write it with `?` placeholders (`?json` for a JSON value),
-# bind times with db_time and read JSON with json_value. Statements run inside the
-# Connection's transaction, and errors are raised as SQLAlchemy's (OperationalError -> 503,
-# IntegrityError), as from any other statement.
+# ---- SQL statements for the hot paths -------------------------------------------------------
+# The labelling endpoints run a dozen statements per request, written as SQLAlchemy text()
+# with named bound parameters (portable: SQLAlchemy renders each driver's placeholders) and
+# types where a value needs converting (UTCDateTime, JSON). Executing a text() statement costs
+# 15-35 us of SQLAlchemy per statement, the ORM (building, flushing and expiring objects) far
+# more; so the hot paths use these on a Connection and no ORM.
 
 
-@functools.cache
-def _driver_sql(sql: str, dialect: str) -> str:
-    if dialect == "postgresql":
-        return sql.replace("?json", "%s::json").replace("?", "%s")
-    return sql.replace("?json", "?")
+def statement(sql: str, *, columns: dict[str, Any] | None = None, **types: Any) -> TextClause:
+    """text(sql) with the bound parameters named in `types` typed (name=UTCDateTime(), ...)
+    and, given `columns` (name -> type), its result columns typed, e.g. {"tiers": JSON}."""
+    clause = text(sql)
+    if types:
+        clause = clause.bindparams(*(bindparam(name, type_=t) for name, t in types.items()))
+    if columns:
+        return clause.columns(**columns)  # type: ignore[return-value]
+    return clause
 
 
 def connection_of(unit: Session | Connection) -> Connection:
     """The Connection of a unit of work: a Session's (its transaction begins) or itself."""
     return unit if isinstance(unit, Connection) else unit.connection()
-
-
-def run_sql(
-    connection: Connection, sql: str, params: Sequence[Any] | list[Sequence[Any]] = ()
-) -> Any:
-    """Execute `sql` (`?` placeholders) on the connection's DBAPI cursor, which it returns
-    (fetchone(), fetchall(), iteration; rows are tuples). A list of tuples is an executemany."""
-    if not connection.in_transaction():
-        connection.begin()  # as SQLAlchemy's own execute would (autobegin)
-    dialect = connection.dialect
-    statement = _driver_sql(sql, dialect.name)
-    cursor = connection.connection.cursor()
-    try:
-        if isinstance(params, list):
-            cursor.executemany(statement, params)
-        else:
-            cursor.execute(statement, params)
-    except dialect.loaded_dbapi.Error as exc:
-        raise DBAPIError.instance(
-            statement, params, exc, dialect.loaded_dbapi.Error, dialect=dialect
-        ) from exc
-    return cursor
-
-
-def db_time(connection: Connection, value: datetime | None) -> Any:
-    """A UTC datetime as UTCDateTime stores it: naive UTC text on SQLite (so SQL comparisons
-    with stored values are text comparisons of one format), the aware value elsewhere."""
-    if value is None or connection.dialect.name != "sqlite":
-        return value
-    return value.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S.%f")
-
-
-def json_value(value: Any) -> Any:
-    """A JSON column read by the driver: text on SQLite, already decoded by psycopg."""
-    return json.loads(value) if isinstance(value, str | bytes) else value

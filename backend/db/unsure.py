@@ -17,8 +17,15 @@ from datetime import datetime
 from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
+from backend.db.base import UTCDateTime
 from backend.db.models import UnsureFrame
-from backend.db.session import connection_of, db_time, run_sql
+from backend.db.session import connection_of, statement
+
+_INSERT_UNSURE = statement(
+    "INSERT INTO unsure_frames (assignment_id, frame_id, person_id, created_at)"
+    " VALUES (:assignment_id, :frame_id, :person_id, :created_at)",
+    created_at=UTCDateTime(),
+)
 
 
 def record_unsure(
@@ -31,14 +38,16 @@ def record_unsure(
     """One row per frame the person could not tell (in the submission's transaction)."""
     if not frame_ids:
         return
-    connection = connection_of(session)
-    stamp = db_time(connection, now)
-    run_sql(
-        connection,
-        "INSERT INTO unsure_frames (assignment_id, frame_id, person_id, created_at)"
-        " VALUES (?, ?, ?, ?)",
-        [(assignment_id, int(f), person_id, stamp) for f in sorted(frame_ids)],
-    )
+    rows = [
+        {
+            "assignment_id": assignment_id,
+            "frame_id": int(f),
+            "person_id": person_id,
+            "created_at": now,
+        }
+        for f in sorted(frame_ids)
+    ]
+    connection_of(session).execute(_INSERT_UNSURE, rows)
 
 
 def unsure_counts(session: Session, assignment_ids: Sequence[str]) -> dict[str, int]:

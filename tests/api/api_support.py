@@ -99,7 +99,7 @@ class Server:
 def start_server(
     settings: Settings,
     port: int | None = None,
-    timeout: float = 60.0,
+    timeout: float = 120.0,
     log_level: str = "warning",
     **env_extra: str,
 ) -> Server:

@@ -107,6 +107,32 @@ def test_current_resumes_the_open_assignment_or_says_there_is_none(world: World)
     assert world.client.get("/api/v1/assignments/current", headers=crowd).status_code == 204
 
 
+def test_every_way_of_showing_an_assignment_writes_the_same_json(world: World):
+    """POST /assignments (new and resumed), GET /assignments/current and GET /assignments/{id}
+    answer one serialisation, byte for byte but for `resumed`, and it is AssignmentOut's."""
+    run_id = world.run()
+    world.rollout(run_id, "crowd", n=5)
+    crowd = world.user("crowd")
+    new = _take(world, crowd)
+    aid = new.json()["assignment_id"]
+    shown = {
+        "new": new,
+        "resumed": _take(world, crowd),
+        "current": world.client.get("/api/v1/assignments/current", headers=crowd),
+        "one": world.client.get(f"/api/v1/assignments/{aid}", headers=crowd),
+    }
+    resumed = {"new": "false", "resumed": "true", "current": "true", "one": "null"}
+    for name, response in shown.items():
+        assert response.status_code in (200, 201), (name, response.text)
+        assert response.headers["content-type"] == "application/json"
+        text = response.content.decode()
+        assert text.startswith(f'{{"resumed":{resumed[name]},'), (name, text[:40])
+        assert text.split(",", 1)[1] == new.content.decode().split(",", 1)[1], name
+    body = new.json()
+    assert list(body["frames"][0]["state"]) == ["rotation", "extension", "gripper", "turntable"]
+    assert all(isinstance(v, float) for f in body["frames"] for v in f["state"].values())
+
+
 def test_release_puts_the_rollout_back_at_once_and_charges_nothing(world: World):
     admin = world.user("admin")
     run_id = world.run()

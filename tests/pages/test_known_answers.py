@@ -53,7 +53,7 @@ def test_a_rollouts_own_quality_frames_measure_the_person_labelling_it(db, store
     assert {r.id for r in planned} == {r.id for r in again}  # asking again changes nothing
     assert [r.position for r in planned] == [2, 4]
     with db.session(write=False) as s:
-        assert ka.mixed_frames(s, assignment_id) == []  # nothing shown from elsewhere
+        assert ka.mixed_frame_positions(s, assignment_id) == []  # nothing shown from elsewhere
         real = list(
             s.scalars(select(Frame).where(Frame.rollout_id == rollout_id).order_by(Frame.t))
         )

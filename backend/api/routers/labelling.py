@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import functools
-import json
 import threading
 from collections.abc import Sequence
 from typing import Annotated
 
+import orjson
 from cachetools import LRUCache
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from sqlalchemy import Connection
@@ -42,9 +42,9 @@ from backend.db.labelling import (
     submit_labels,
     take_assignment,
 )
-from backend.db.models import Assignment, Frame, Role
-from backend.db.rollouts import frame_rows, frame_text_rows, frame_text_rows_by_id
-from backend.db.session import run_sql
+from backend.db.models import Assignment, Role
+from backend.db.rollouts import FrameRow, frame_rows, frame_rows_by_id
+from backend.db.session import connection_of, statement
 from backend.sim.limits import CONTROL_NAMES
 
 router = APIRouter(tags=["labelling"])
@@ -60,104 +60,54 @@ def frame_url(frame_id: int) -> str:
     return f"{API_PREFIX}/frames/{frame_id}.png"
 
 
-def _assignment_payload(
-    assignment: Assignment,
-    frames: list[tuple[int, int, list, list]],
-    mixed: Sequence[tuple[int, tuple[int, int, list, list]]],
-    resumed: bool | None = None,
-) -> dict:
-    if mixed:
-        frames = known_answers.insert_mixed(frames, mixed)
-    return {
-        "resumed": resumed,
-        "assignment_id": assignment.id,
-        "run_id": assignment.run_id,
-        "rollout_id": assignment.rollout_id,
-        "tier": assignment.tier,
-        "status": assignment.status,
-        "expires_at": assignment.expires_at.isoformat().replace("+00:00", "Z"),
-        "frames": [
-            {
-                "frame_id": frame_id,
-                "t": t,
-                "image_url": frame_url(frame_id),
-                "state": dict(zip(CONTROL_NAMES, state, strict=True)),
-                "policy_control": control,
-            }
-            for frame_id, t, state, control in frames
-        ],
-    }
-
-
-def _frame_row(frame: Frame) -> tuple[int, int, list, list]:
-    return (frame.id, frame.t, frame.state, frame.policy_control)
-
-
-def assignment_out(
-    assignment: Assignment,
-    frames: list[tuple[int, int, list, list]],
-    mixed: Sequence[tuple[int, Frame]] = (),
-    resumed: bool | None = None,
-) -> AssignmentOut:
-    """The assignment with its frames (rows of rollouts.frame_rows).
-
-    `mixed`: (position, frame) pairs of known-answer frames to insert among them
-    (known_answers.mixed_frames), which the person labels like the others.
-    """
-    rows = [(pos, _frame_row(f)) for pos, f in mixed]
-    return AssignmentOut.model_validate(_assignment_payload(assignment, frames, rows, resumed))
-
-
-_FRAME_TEMPLATE = (
-    '{"frame_id": %d, "t": %d, "image_url": "'
-    + API_PREFIX
-    + '/frames/%d.png", "state": {'
-    + ", ".join(f'"{name}": %s' for name in CONTROL_NAMES)
-    + '}, "policy_control": %s}'
-)
-
-
-def _state_parts(frame_id: int, state: str) -> list[str]:
-    """The 4 numbers of a stored state as JSON text, however the list was spaced."""
-    decoded = json.loads(state)
-    if not isinstance(decoded, list) or len(decoded) != len(CONTROL_NAMES):
-        raise ValueError(f"frame {frame_id}'s state is not 4 numbers: {state[:80]!r}")
-    return [json.dumps(float(v)) for v in decoded]
-
-
-def _frame_json(frame_id: int, t: int, state: str, control: str) -> str:
-    """One frame of an assignment as JSON, made from the stored JSON text of its vectors (a
-    flat list of 4 numbers: the state becomes an object by splitting it, nothing is decoded)."""
-    parts = state[1:-1].split(", ")  # as json.dumps wrote it
-    if len(parts) != len(CONTROL_NAMES) or state[0] != "[":
-        parts = _state_parts(frame_id, state)
-    return _FRAME_TEMPLATE % (frame_id, t, frame_id, *parts, control)
-
-
 def assignment_json(
     assignment: Assignment,
-    frames: Sequence[tuple[int, int, str, str]],
-    mixed: Sequence[tuple[int, tuple[int, int, str, str]]] = (),
+    frames: Sequence[FrameRow],
+    mixed: Sequence[tuple[int, FrameRow]] = (),
     resumed: bool | None = None,
 ) -> bytes:
-    """The assignment as AssignmentOut's JSON, made from frame text rows (frame_text_rows;
-    `mixed`: (position, text row) pairs) without decoding and re-encoding their vectors or
-    re-validating them: the hot path of handing out work."""
+    """The assignment as AssignmentOut's JSON (what every endpoint that shows one answers):
+    its roll-out's frames (rollouts.frame_rows) with `mixed`, (position, frame) pairs of
+    known-answer frames from elsewhere (assignment_view), inserted among them. Built as a dict
+    and written by orjson, not validated by AssignmentOut (which documents it): validating 100
+    frames costs more than the rest of handing out work."""
     if mixed:
         frames = known_answers.insert_mixed(list(frames), mixed)
-    head = json.dumps(
+    return orjson.dumps(
         {
+            "resumed": resumed,
             "assignment_id": assignment.id,
             "run_id": assignment.run_id,
             "rollout_id": assignment.rollout_id,
             "tier": assignment.tier,
             "status": assignment.status,
             "expires_at": assignment.expires_at.isoformat().replace("+00:00", "Z"),
-            "resumed": resumed,
+            "frames": [
+                {
+                    "frame_id": frame_id,
+                    "t": t,
+                    "image_url": frame_url(frame_id),
+                    "state": dict(zip(CONTROL_NAMES, state, strict=True)),
+                    "policy_control": control,
+                }
+                for frame_id, t, state, control in frames
+            ],
         }
     )
-    body = ", ".join(_frame_json(*row) for row in frames)
-    return f'{head[:-1]}, "frames": [{body}]}}'.encode()
+
+
+def assignment_view(
+    connection: Connection, assignment: Assignment
+) -> tuple[list[FrameRow], list[tuple[int, FrameRow]]]:
+    """(frames, mixed) of an assignment for assignment_json: its roll-out's frames and the
+    known-answer frames from elsewhere that it was handed out with."""
+    frames = frame_rows(connection, assignment.rollout_id)
+    planned = known_answers.mixed_frame_positions(connection, assignment.id)
+    mixed = []
+    if planned:
+        by_id = frame_rows_by_id(connection, [frame_id for _, frame_id in planned])
+        mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
+    return frames, mixed
 
 
 def lease_work(
@@ -170,21 +120,17 @@ def lease_work(
     """(assignment, frames, mixed, resumed) for assignment_json: a new lease, or the person's
     own open assignment (take_assignment), with its known-answer frames; None: no work.
 
-    One short write transaction of driver-level SQL: the lease, the known-answer frames, and
-    the frames read back (a second, read transaction would cost more than the read)."""
+    One short write transaction: the lease, the known-answer frames, and the frames read back
+    (a second, read transaction would cost more than the read)."""
     taken = take_assignment(connection, person_id, tier, lease_seconds, run_id=run_id)
     if taken is None:
         return None
     assignment, resumed = taken
-    frames = frame_text_rows(connection, assignment.rollout_id)
     if resumed:  # shown as first handed out (frames mixed in before ka02 included)
-        planned = known_answers.mixed_frame_positions(connection, assignment.id)
-    else:
-        planned = known_answers.mix_into_new_assignment(connection, assignment, len(frames))
-    mixed = []
-    if planned:
-        by_id = frame_text_rows_by_id(connection, [frame_id for _, frame_id in planned])
-        mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
+        frames, mixed = assignment_view(connection, assignment)
+    else:  # a new assignment's known answers are its own frames: nothing mixed in
+        frames, mixed = frame_rows(connection, assignment.rollout_id), []
+        known_answers.mix_into_new_assignment(connection, assignment)
     return assignment, frames, mixed, resumed
 
 
@@ -282,16 +228,12 @@ def get_current_assignment(
 ) -> AssignmentOut | Response:
     if user.role != Role.admin:
         tier = _labelling_tier(user, tier)
-    with db.session(write=False) as session:
-        assignment = open_assignment(session, user.id, tier)
+    with db.connection(write=False) as connection:
+        assignment = open_assignment(connection, user.id, tier)
         if assignment is None:
             return Response(status_code=status.HTTP_204_NO_CONTENT)
-        return assignment_out(
-            assignment,
-            frame_rows(session, assignment.rollout_id),
-            known_answers.mixed_frames(session, assignment.id),
-            resumed=True,
-        )
+        body = assignment_json(assignment, *assignment_view(connection, assignment), resumed=True)
+    return Response(body, media_type="application/json")
 
 
 @router.post(
@@ -322,16 +264,14 @@ async def post_release(
     summary="One of the caller's assignments again (admins: anyone's)",
     responses=responses(401, 403, 404, 422, 503),
 )
-def get_one_assignment(
-    assignment_id: AssignmentId, user: CurrentUser, db: DatabaseDep
-) -> AssignmentOut:
+def get_one_assignment(assignment_id: AssignmentId, user: CurrentUser, db: DatabaseDep) -> Response:
     with db.session(write=False) as session:
         assignment = readable_assignment(session, assignment_id, user)
-        return assignment_out(
-            assignment,
-            frame_rows(session, assignment.rollout_id),
-            known_answers.mixed_frames(session, assignment.id),
-        )
+        body = assignment_json(assignment, *assignment_view(connection_of(session), assignment))
+    return Response(body, media_type="application/json")
+
+
+_TIER_OF = statement("SELECT tier FROM assignments WHERE id = :id")
 
 
 @router.post(
@@ -369,8 +309,7 @@ async def post_labels(
         # For the metrics: an admin labels for the tier the assignment was leased for.
         if user.tier is not None:
             return submission, user.tier
-        row = run_sql(connection, "SELECT tier FROM assignments WHERE id = ?", (assignment_id,))
-        return submission, row.fetchone()[0]
+        return submission, connection.execute(_TIER_OF, {"id": assignment_id}).scalar_one()
 
     submission, tier = await write_transaction(db, submit)
     metrics.submission(tier, submission.created, submission.labels)
@@ -382,10 +321,13 @@ async def post_labels(
         "cost": submission.cost,
     }
     return Response(
-        json.dumps(out).encode(),
+        orjson.dumps(out),
         status_code=status.HTTP_201_CREATED if submission.created else status.HTTP_200_OK,
         media_type="application/json",
     )
+
+
+_IMAGE_KEY = statement("SELECT image_key FROM frames WHERE id = :id")
 
 
 class FrameKeyCache:
@@ -401,12 +343,9 @@ class FrameKeyCache:
 
     def load(self, connection: Connection, frame_id: int) -> str:
         """Read the frame's key (NotFound if there is no such frame) and cache it."""
-        row = run_sql(
-            connection, "SELECT image_key FROM frames WHERE id = ?", (frame_id,)
-        ).fetchone()
-        if row is None:
+        key = connection.execute(_IMAGE_KEY, {"id": frame_id}).scalar()
+        if key is None:
             raise NotFound(f"no frame {frame_id}")
-        key = row[0]
         with self._lock:
             self._keys[frame_id] = key
         return key
