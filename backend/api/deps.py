@@ -65,7 +65,8 @@ FrameStoreDep = Annotated[FrameStore, Depends(get_frame_store)]
 _TOKEN_SQL = statement(
     "SELECT p.id, p.username, p.role, p.disabled, p.tokens_valid_after,"
     " EXISTS (SELECT 1 FROM revoked_tokens r WHERE r.token_hash = :token_hash)"
-    " FROM people p WHERE p.id = :person_id"
+    " FROM people p WHERE p.id = :person_id",
+    columns="id username role disabled tokens_valid_after revoked",
 )
 
 

@@ -88,7 +88,8 @@ def record_of(session: Session, person_id: int, limit: int = 100) -> Record:
 _TUTORIAL_PROGRESS = statement(
     "SELECT (SELECT COUNT(DISTINCT known_answer_id) FROM known_answer_responses"
     "  WHERE person_id = :person_id AND context = 'tutorial'),"
-    " (SELECT COUNT(*) FROM known_answers WHERE purpose = 'practice')"
+    " (SELECT COUNT(*) FROM known_answers WHERE purpose = 'practice')",
+    columns="answered practice",
 )
 
 

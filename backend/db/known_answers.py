@@ -337,7 +337,8 @@ def plan_known_answers(session: Session, assignment: Assignment) -> list[KnownAn
 
 _QUALITY_FRAMES_OF = statement(
     "SELECT k.id, f.t FROM known_answers k JOIN frames f ON f.id = k.frame_id"
-    " WHERE f.rollout_id = :rollout_id AND k.purpose = 'quality' ORDER BY f.t"
+    " WHERE f.rollout_id = :rollout_id AND k.purpose = 'quality' ORDER BY f.t",
+    columns="id t",
 )
 _INSERT_PENDING = statement(
     "INSERT INTO known_answer_responses (known_answer_id, person_id, assignment_id, context,"
@@ -376,7 +377,8 @@ _MIXED_FRAME_POSITIONS = statement(
     " JOIN known_answers k ON k.id = r.known_answer_id"
     " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
     " WHERE r.assignment_id = :assignment_id"
-    " AND (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id) ORDER BY r.position"
+    " AND (f.rollout_id IS NULL OR f.rollout_id != a.rollout_id) ORDER BY r.position",
+    columns="position frame_id",
 )
 
 
@@ -407,7 +409,8 @@ _PENDING_ANSWERS = statement(
     " FROM known_answer_responses r JOIN known_answers k ON k.id = r.known_answer_id"
     " JOIN frames f ON f.id = k.frame_id JOIN assignments a ON a.id = r.assignment_id"
     " WHERE r.assignment_id = :assignment_id AND r.person_id = :person_id",
-    columns={"expert_control": JSON},
+    columns="id frame_id expert_control answered foreign",
+    types={"expert_control": JSON},
 )
 _RECORD_ANSWER = statement(
     "UPDATE known_answer_responses SET control = :control, distance = :distance,"

@@ -90,13 +90,19 @@ def _claim_statement(postgres: bool, by_run: bool, skipping: bool):
         + " ORDER BY t.id LIMIT 1"
         + (" FOR UPDATE OF t SKIP LOCKED" if postgres else "")
     )
-    clause = statement(sql, now=UTCDateTime())
+    clause = statement(sql, columns="id run_id rollout_id leased_before budget", now=UTCDateTime())
     return clause.bindparams(bindparam("skipped", expanding=True)) if skipping else clause
 
 
-_RUN_TIERS = statement("SELECT tiers FROM runs WHERE id = :id", columns={"tiers": JSON})
-_FRAME_COUNT = statement("SELECT count(*) FROM frames WHERE rollout_id = :rollout_id")
-_COMMITTED = statement("SELECT " + _COMMITTED_SQL.format(run=":run_id"), now=UTCDateTime())
+_RUN_TIERS = statement(
+    "SELECT tiers FROM runs WHERE id = :id", columns="tiers", types={"tiers": JSON}
+)
+_FRAME_COUNT = statement(
+    "SELECT count(*) FROM frames WHERE rollout_id = :rollout_id", columns="count"
+)
+_COMMITTED = statement(
+    "SELECT " + _COMMITTED_SQL.format(run=":run_id"), columns="committed", now=UTCDateTime()
+)
 _ADVISORY_LOCK = statement("SELECT pg_advisory_xact_lock(:kind, :key)")
 _EXPIRE_TASK_LEASES = statement(
     "UPDATE assignments SET status = 'expired' WHERE task_id = :task_id AND status = 'active'"
@@ -212,16 +218,18 @@ def claim_assignment(
 _PERSON_LOCK_CLASS = 0x1ADE
 
 
+_ASSIGNMENT_COLUMNS = " ".join(Assignment.__table__.columns.keys())
 _ASSIGNMENT_TIMES = {name: UTCDateTime() for name in ("created_at", "expires_at", "submitted_at")}
 # [by tier]: a select() built per call cost 0.6 ms more than this (and the claim's others).
 _OPEN_ASSIGNMENT = {
     by_tier: statement(
-        f"SELECT {', '.join(Assignment.__table__.columns.keys())} FROM assignments"
+        f"SELECT {_ASSIGNMENT_COLUMNS.replace(' ', ', ')} FROM assignments"
         " WHERE person_id = :person_id AND status = 'active'"
         " AND expires_at > :now"
         + (" AND tier = :tier" if by_tier else "")
         + " ORDER BY created_at LIMIT 1",
-        columns=_ASSIGNMENT_TIMES,
+        columns=_ASSIGNMENT_COLUMNS,
+        types=_ASSIGNMENT_TIMES,
         now=UTCDateTime(),
     )
     for by_tier in (False, True)
@@ -295,6 +303,7 @@ def _release_statements(lock: bool) -> tuple:
         statement(
             "SELECT person_id, status, expires_at <= :now, task_id, tier FROM assignments"
             " WHERE id = :id" + (" FOR UPDATE" if lock else ""),
+            columns="person_id status lapsed task_id tier",
             now=UTCDateTime(),
         ),
         statement(
@@ -483,16 +492,17 @@ _SUBMISSION_COLUMNS = (
     " a.expires_at <= :now AS lapsed, a.expires_at, a.task_id, a.run_id, a.rollout_id, a.tier,"
     " r.tiers FROM assignments a JOIN runs r ON r.id = a.run_id WHERE a.id = :id"
 )
-_SUBMISSION_TYPES = {"expires_at": UTCDateTime(), "tiers": JSON}
 _SUBMISSION_ROW = {
     lock: statement(
         _SUBMISSION_COLUMNS + (" FOR UPDATE OF a" if lock else ""),
-        columns=_SUBMISSION_TYPES,
+        columns="person_id status submission_hash labels_count cost lapsed expires_at task_id"
+        " run_id rollout_id tier tiers",
+        types={"expires_at": UTCDateTime(), "tiers": JSON},
         now=UTCDateTime(),
     )
     for lock in (False, True)
 }
-_ROLLOUT_FRAME_IDS = statement("SELECT id FROM frames WHERE rollout_id = :rollout_id")
+_ROLLOUT_FRAME_IDS = statement("SELECT id FROM frames WHERE rollout_id = :rollout_id", columns="id")
 _MARK_SUBMITTED = statement(
     "UPDATE assignments SET status = 'submitted', submitted_at = :now, submission_hash = :digest,"
     " labels_count = :labels, cost = :cost WHERE id = :id",

@@ -152,10 +152,13 @@ FrameRow = tuple[int, int, list[float], list[float]]
 # The JSON columns read as text and decoded in one orjson call per request (SQLAlchemy's JSON
 # type decodes each value on its own, about 3 us each: 200 per roll-out).
 _FRAME_COLUMNS = "SELECT id, t, CAST(state AS TEXT), CAST(policy_control AS TEXT) FROM frames"
-_FRAMES_OF_ROLLOUT = statement(f"{_FRAME_COLUMNS} WHERE rollout_id = :rollout_id ORDER BY t")
-_FRAMES_BY_ID = statement(f"{_FRAME_COLUMNS} WHERE id IN :ids").bindparams(
-    bindparam("ids", expanding=True)
+_FRAMES_OF_ROLLOUT = statement(
+    f"{_FRAME_COLUMNS} WHERE rollout_id = :rollout_id ORDER BY t",
+    columns="id t state policy_control",
 )
+_FRAMES_BY_ID = statement(
+    f"{_FRAME_COLUMNS} WHERE id IN :ids", columns="id t state policy_control"
+).bindparams(bindparam("ids", expanding=True))
 
 
 def _decoded(rows: Sequence[Any]) -> list[FrameRow]:

@@ -14,11 +14,20 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager, nullcontext
 from typing import Any, TypeVar
 
-from sqlalchemy import Connection, Engine, TextClause, bindparam, create_engine, event, text
+from sqlalchemy import (
+    Connection,
+    Engine,
+    TextClause,
+    bindparam,
+    column,
+    create_engine,
+    event,
+    text,
+)
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -72,7 +81,9 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int, autocheckpoint: bool
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
         mode = connection.get_execution_options().get(_BEGIN_OPTION, "DEFERRED")
-        connection.exec_driver_sql(f"BEGIN {mode}")
+        # On the driver's connection, like the pragmas: through exec_driver_sql it cost 40 us,
+        # and every transaction (each request's token check among them) begins here.
+        connection.connection.driver_connection.execute(f"BEGIN {mode}")
 
 
 class Database:
@@ -221,14 +232,23 @@ class Database:
 # more; so the hot paths use these on a Connection and no ORM.
 
 
-def statement(sql: str, *, columns: dict[str, Any] | None = None, **types: Any) -> TextClause:
-    """text(sql) with the bound parameters named in `types` typed (name=UTCDateTime(), ...)
-    and, given `columns` (name -> type), its result columns typed, e.g. {"tiers": JSON}."""
+def statement(
+    sql: str, *, columns: str = "", types: Mapping[str, Any] | None = None, **params: Any
+) -> TextClause:
+    """text(sql) with the bound parameters named in `params` typed (name=UTCDateTime(), ...).
+
+    A SELECT names its result columns in `columns` (all of them, in order, space-separated; any
+    of them typed in `types`, e.g. {"tiers": JSON}): SQLAlchemy then keeps the result's
+    metadata with the compiled statement instead of rebuilding it from the cursor on every
+    execution (20 us a query).
+    """
     clause = text(sql)
-    if types:
-        clause = clause.bindparams(*(bindparam(name, type_=t) for name, t in types.items()))
+    if params:
+        clause = clause.bindparams(*(bindparam(name, type_=t) for name, t in params.items()))
     if columns:
-        return clause.columns(**columns)  # type: ignore[return-value]
+        types = types or {}
+        named = [column(name, types.get(name)) for name in columns.split()]
+        return clause.columns(*named)  # type: ignore[return-value]
     return clause
 
 

@@ -271,7 +271,7 @@ def get_one_assignment(assignment_id: AssignmentId, user: CurrentUser, db: Datab
     return Response(body, media_type="application/json")
 
 
-_TIER_OF = statement("SELECT tier FROM assignments WHERE id = :id")
+_TIER_OF = statement("SELECT tier FROM assignments WHERE id = :id", columns="tier")
 
 
 @router.post(
@@ -327,7 +327,7 @@ async def post_labels(
     )
 
 
-_IMAGE_KEY = statement("SELECT image_key FROM frames WHERE id = :id")
+_IMAGE_KEY = statement("SELECT image_key FROM frames WHERE id = :id", columns="image_key")
 
 
 class FrameKeyCache:
