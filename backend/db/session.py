@@ -81,9 +81,9 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int, autocheckpoint: bool
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
         mode = connection.get_execution_options().get(_BEGIN_OPTION, "DEFERRED")
-        # On the driver's connection, like the pragmas: through exec_driver_sql it cost 40 us,
-        # and every transaction (each request's token check among them) begins here.
-        connection.connection.driver_connection.execute(f"BEGIN {mode}")
+        # Through SQLAlchemy, not the driver's connection: a locked database must raise its
+        # OperationalError (try_write_now's WriteLockBusy, the API's 503).
+        connection.exec_driver_sql(f"BEGIN {mode}")
 
 
 class Database:
@@ -227,9 +227,9 @@ class Database:
 # ---- SQL statements for the hot paths -------------------------------------------------------
 # The labelling endpoints run a dozen statements per request, written as SQLAlchemy text()
 # with named bound parameters (portable: SQLAlchemy renders each driver's placeholders) and
-# types where a value needs converting (UTCDateTime, JSON). Executing a text() statement costs
-# 15-35 us of SQLAlchemy per statement, the ORM (building, flushing and expiring objects) far
-# more; so the hot paths use these on a Connection and no ORM.
+# types where a value needs converting (UTCDateTime, JSON). Executing one costs 30-80 us of
+# SQLAlchemy (1-2 us on the DBAPI cursor), the ORM (building, flushing and expiring objects)
+# far more; so the hot paths run these on a Connection, no ORM, and as few as they can.
 
 
 def statement(
