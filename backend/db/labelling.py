@@ -32,7 +32,7 @@ from datetime import datetime, timedelta
 
 import numpy as np
 import orjson
-from sqlalchemy import JSON, Connection, bindparam, func, select, update
+from sqlalchemy import JSON, Connection, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -90,8 +90,12 @@ def _claim_statement(postgres: bool, by_run: bool, skipping: bool):
         + " ORDER BY t.id LIMIT 1"
         + (" FOR UPDATE OF t SKIP LOCKED" if postgres else "")
     )
-    clause = statement(sql, columns="id run_id rollout_id leased_before budget", now=UTCDateTime())
-    return clause.bindparams(bindparam("skipped", expanding=True)) if skipping else clause
+    return statement(
+        sql,
+        columns="id run_id rollout_id leased_before budget",
+        expanding="skipped" if skipping else "",
+        now=UTCDateTime(),
+    )
 
 
 _RUN_TIERS = statement(
@@ -297,23 +301,22 @@ def _lock_task_of(connection: Connection, assignment_id: str) -> bool:
     return True
 
 
-@functools.cache
-def _release_statements(lock: bool) -> tuple:
-    return (
-        statement(
-            "SELECT person_id, status, expires_at <= :now, task_id, tier FROM assignments"
-            " WHERE id = :id" + (" FOR UPDATE" if lock else ""),
-            columns="person_id status lapsed task_id tier",
-            now=UTCDateTime(),
-        ),
-        statement(
-            "UPDATE assignments SET status = 'expired', expires_at = :now WHERE id = :id",
-            now=UTCDateTime(),
-        ),
-        statement(
-            "UPDATE label_tasks SET lease_expires_at = NULL WHERE id = :id AND status = 'open'"
-        ),
+_RELEASE_ROW = {  # [locked]
+    lock: statement(
+        "SELECT person_id, status, expires_at <= :now, task_id, tier FROM assignments"
+        " WHERE id = :id" + (" FOR UPDATE" if lock else ""),
+        columns="person_id status lapsed task_id tier",
+        now=UTCDateTime(),
     )
+    for lock in (False, True)
+}
+_EXPIRE_NOW = statement(
+    "UPDATE assignments SET status = 'expired', expires_at = :now WHERE id = :id",
+    now=UTCDateTime(),
+)
+_UNLEASE_TASK = statement(
+    "UPDATE label_tasks SET lease_expires_at = NULL WHERE id = :id AND status = 'open'"
+)
 
 
 def release_assignment(
@@ -331,8 +334,8 @@ def release_assignment(
     now = now or utcnow()
     check_assignment_id(assignment_id)
     connection = connection_of(session)
-    select_row, expire, unlease = _release_statements(_lock_task_of(connection, assignment_id))
-    row = connection.execute(select_row, {"now": now, "id": assignment_id}).fetchone()
+    lock = _lock_task_of(connection, assignment_id)
+    row = connection.execute(_RELEASE_ROW[lock], {"now": now, "id": assignment_id}).fetchone()
     if row is None:
         raise NotFound(f"no assignment {assignment_id}")
     owner, status, lapsed, task_id, tier = row
@@ -342,8 +345,8 @@ def release_assignment(
         raise Conflict(f"assignment {assignment_id} is already submitted; nothing to release")
     if status != AssignmentStatus.active or lapsed:
         return None  # already back in the queue (perhaps handed to someone else since)
-    connection.execute(expire, {"now": now, "id": assignment_id})
-    connection.execute(unlease, {"id": task_id})
+    connection.execute(_EXPIRE_NOW, {"now": now, "id": assignment_id})
+    connection.execute(_UNLEASE_TASK, {"id": task_id})
     if isinstance(session, Session):  # an Assignment it loaded before is stale now
         loaded = session.identity_map.get(session.identity_key(Assignment, assignment_id))
         if loaded is not None:
@@ -402,20 +405,16 @@ class Submission:
     created: bool  # False: the same body was submitted before; nothing new was stored or charged
 
 
-def _digest(canonical: Sequence[tuple[int, Sequence[float]]], unsure: Collection[int]) -> str:
-    digest = hashlib.sha256(json.dumps(canonical).encode()).hexdigest()
+def submission_digest(
+    checked: Sequence[tuple[int, list[float]]], unsure: Collection[int] = ()
+) -> str:
+    """A digest of a submission's content (its labels as _checked_labels gives them, and the
+    "can't tell" flags), independent of the order of its labels: a repeated submission is the
+    same body if and only if it matches."""
+    digest = hashlib.sha256(json.dumps(sorted(checked)).encode()).hexdigest()
     if unsure:  # part of what was submitted: the same labels with other flags are another body
         digest = hashlib.sha256(f"{digest} unsure {sorted(unsure)}".encode()).hexdigest()
     return digest
-
-
-def submission_digest(
-    labels: Sequence[tuple[int, Sequence[float]]], unsure: Collection[int] = ()
-) -> str:
-    """A digest of a submission's content (labels and "can't tell" flags), independent of the
-    order of its labels: a repeated submission is the same body if and only if it matches."""
-    canonical = sorted((int(f), [float(x) + 0.0 for x in c]) for f, c in labels)
-    return _digest(canonical, {int(f) for f in unsure})
 
 
 def run_cost_per_label(run: Run, tier: str) -> float:
@@ -487,14 +486,14 @@ def insert_labels(
     )
 
 
-_SUBMISSION_COLUMNS = (
+_SUBMISSION_SQL = (
     "SELECT a.person_id, a.status, a.submission_hash, a.labels_count, a.cost,"
     " a.expires_at <= :now AS lapsed, a.expires_at, a.task_id, a.run_id, a.rollout_id, a.tier,"
     " r.tiers FROM assignments a JOIN runs r ON r.id = a.run_id WHERE a.id = :id"
 )
 _SUBMISSION_ROW = {
     lock: statement(
-        _SUBMISSION_COLUMNS + (" FOR UPDATE OF a" if lock else ""),
+        _SUBMISSION_SQL + (" FOR UPDATE OF a" if lock else ""),
         columns="person_id status submission_hash labels_count cost lapsed expires_at task_id"
         " run_id rollout_id tier tiers",
         types={"expires_at": UTCDateTime(), "tiers": JSON},
@@ -550,7 +549,7 @@ def submit_labels(
         raise Conflict(f"assignment {assignment_id} belongs to someone else")
     checked = _checked_labels(labels)
     unsure = {int(f) for f in unsure}
-    digest = _digest(sorted(checked), unsure)  # == submission_digest(labels, unsure)
+    digest = submission_digest(checked, unsure)
     if status == AssignmentStatus.submitted:
         if digest_before == digest:
             return Submission(assignment_id, count_before or 0, cost_before or 0.0, False)

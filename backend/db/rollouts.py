@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import orjson
-from sqlalchemy import Connection, bindparam, func, insert, select
+from sqlalchemy import Connection, func, insert, select
 from sqlalchemy.orm import Session
 
 from backend.db.errors import Conflict, NotFound
@@ -157,8 +157,8 @@ _FRAMES_OF_ROLLOUT = statement(
     columns="id t state policy_control",
 )
 _FRAMES_BY_ID = statement(
-    f"{_FRAME_COLUMNS} WHERE id IN :ids", columns="id t state policy_control"
-).bindparams(bindparam("ids", expanding=True))
+    f"{_FRAME_COLUMNS} WHERE id IN :ids", columns="id t state policy_control", expanding="ids"
+)
 
 
 def _decoded(rows: Sequence[Any]) -> list[FrameRow]:

@@ -233,9 +233,15 @@ class Database:
 
 
 def statement(
-    sql: str, *, columns: str = "", types: Mapping[str, Any] | None = None, **params: Any
+    sql: str,
+    *,
+    columns: str = "",
+    types: Mapping[str, Any] | None = None,
+    expanding: str = "",
+    **params: Any,
 ) -> TextClause:
-    """text(sql) with the bound parameters named in `params` typed (name=UTCDateTime(), ...).
+    """text(sql) with the bound parameters named in `params` typed (name=UTCDateTime(), ...)
+    and those named in `expanding` (space-separated) taking a list (`x IN :name`).
 
     A SELECT names its result columns in `columns` (all of them, in order, space-separated; any
     of them typed in `types`, e.g. {"tiers": JSON}): SQLAlchemy then keeps the result's
@@ -243,8 +249,10 @@ def statement(
     execution (20 us a query).
     """
     clause = text(sql)
-    if params:
-        clause = clause.bindparams(*(bindparam(name, type_=t) for name, t in params.items()))
+    binds = [bindparam(name, type_=t) for name, t in params.items()]
+    binds += [bindparam(name, expanding=True) for name in expanding.split()]
+    if binds:
+        clause = clause.bindparams(*binds)
     if columns:
         types = types or {}
         named = [column(name, types.get(name)) for name in columns.split()]

@@ -11,13 +11,13 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from sqlalchemy import Connection, bindparam
+from sqlalchemy import Connection
 
 from backend.db.session import statement
 
 _LOCKED_UNTIL = statement(
-    "SELECT MAX(locked_until) FROM login_failures WHERE throttle_key IN :keys"
-).bindparams(bindparam("keys", expanding=True))
+    "SELECT MAX(locked_until) FROM login_failures WHERE throttle_key IN :keys", expanding="keys"
+)
 _COUNT_FAILURE = statement(
     "INSERT INTO login_failures (throttle_key, failures, window_started, locked_until)"
     " VALUES (:key, 1, :now, 0) ON CONFLICT (throttle_key) DO UPDATE SET"
@@ -30,9 +30,7 @@ _LOCK_OUT = statement(
     "UPDATE login_failures SET locked_until = :until, failures = 0, window_started = :now"
     " WHERE throttle_key = :key AND failures >= :max_failures"
 )
-_FORGET = statement("DELETE FROM login_failures WHERE throttle_key IN :keys").bindparams(
-    bindparam("keys", expanding=True)
-)
+_FORGET = statement("DELETE FROM login_failures WHERE throttle_key IN :keys", expanding="keys")
 _PRUNE = statement(
     "DELETE FROM login_failures WHERE locked_until < :now AND window_started < :start"
 )
