@@ -66,27 +66,36 @@ def start_server(
     env: Mapping[str, str],
     port: int,
     *,
+    host: str = "127.0.0.1",
     log_level: str = "warning",
     stdout: int | IO[bytes] | None = subprocess.DEVNULL,
     timeout: float = 120.0,
+    start_new_session: bool = False,
 ) -> subprocess.Popen:
-    """`ladder serve` on 127.0.0.1:`port` with `env`, its output (and errors) to `stdout`; the
-    process, once it answers. RuntimeError, the process stopped, if it does not in `timeout`
-    seconds (with its output, where `stdout` is subprocess.PIPE)."""
+    """`ladder serve` on `host`:`port` with `env`, its output (and errors) to `stdout` (None:
+    this process's); the process, once it answers. RuntimeError, the process stopped, if it
+    does not in `timeout` seconds (with its output, where `stdout` is subprocess.PIPE).
+    start_new_session: its own session, so a Ctrl-C in this terminal reaches only this process."""
+    command = [sys.executable, "-m", "backend", "serve", "--host", host, "--port", str(port)]
     process = subprocess.Popen(
-        [sys.executable, "-m", "backend", "serve", "--port", str(port), "--log-level", log_level],
+        [*command, "--log-level", log_level],
         env=dict(env),
         stdout=stdout,
-        stderr=subprocess.STDOUT,
+        stderr=subprocess.STDOUT if stdout is not None else None,
+        start_new_session=start_new_session,
     )
-    if wait_until_healthy(f"http://127.0.0.1:{port}", timeout=timeout, process=process):
+    up = False
+    try:
+        up = wait_until_healthy(f"http://{host}:{port}", timeout=timeout, process=process)
+    finally:
+        exited = process.poll()
+        if not up and exited is None:  # too slow, or interrupted: leave no server behind
+            process.kill()
+            process.wait()
+    if up:
         return process
-    code = process.poll()
-    if code is None:
-        process.kill()
-        process.wait()
     output = process.stdout.read().decode(errors="replace") if process.stdout else ""
     if process.stdout:
         process.stdout.close()
-    why = f"exited with {code}" if code is not None else f"did not answer within {timeout:.0f} s"
+    why = f"exited with {exited}" if exited is not None else f"did not answer in {timeout:.0f} s"
     raise RuntimeError(f"the server on port {port} {why}" + (f":\n{output}" if output else ""))

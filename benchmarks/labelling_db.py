@@ -5,6 +5,8 @@ What `POST /assignments` and `POST /assignments/{id}/labels` run in their write 
 the assignment's JSON built as the POST answers it, on a fresh database of crowd roll-outs of
 100 frames, one thread (no HTTP, no contention): the server's own cost of labelling, the part
 that SQL and serialisation choices change. Medians of `--repeats` batches of `--cycles` cycles.
+Beside it, the token check every authenticated request makes (api.deps.token_principal, in
+its read transaction).
 
     .venv/bin/python benchmarks/labelling_db.py                 # SQLite and PostgreSQL
     .venv/bin/python benchmarks/labelling_db.py --backends sqlite
@@ -30,7 +32,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from api import PG_ADMIN, prepare  # noqa: E402
 
+from backend.api.deps import token_principal  # noqa: E402
 from backend.api.routers.labelling import assignment_json, lease_work  # noqa: E402
+from backend.api.security import TokenSubject  # noqa: E402
 from backend.db import known_answers  # noqa: E402
 from backend.db.labelling import submit_labels  # noqa: E402
 from backend.db.migrate import upgrade  # noqa: E402
@@ -82,8 +86,20 @@ def bench(backend: str, cycles: int, repeats: int) -> dict[str, float]:
             submit += t2 - t1
         take_ms.append(take / cycles * 1e3)
         submit_ms.append(submit / cycles * 1e3)
+    subject = TokenSubject(person, time.time(), time.time() + 3600, "0" * 64)
+    token_us = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(cycles * 10):
+            with db.connection(write=False) as connection:
+                token_principal(connection, subject)
+        token_us.append((time.perf_counter() - t0) / (cycles * 10) * 1e6)
     db.dispose()
-    return {"take": statistics.median(take_ms), "submit": statistics.median(submit_ms)}
+    return {
+        "take": statistics.median(take_ms),
+        "submit": statistics.median(submit_ms),
+        "token": statistics.median(token_us),
+    }
 
 
 def main() -> int:
@@ -92,11 +108,17 @@ def main() -> int:
     parser.add_argument("--cycles", type=int, default=100, help="cycles per batch")
     parser.add_argument("--repeats", type=int, default=5, help="batches (medians over them)")
     args = parser.parse_args()
-    print(f"{'backend':<10}{'take ms':>10}{'submit ms':>11}{'cycle ms':>10}  (median of batches)")
+    print(
+        f"{'backend':<10}{'take ms':>10}{'submit ms':>11}{'cycle ms':>10}"
+        f"{'token check us':>16}  (medians of batches)"
+    )
     for backend in args.backends.split(","):
         result = bench(backend, args.cycles, args.repeats)
         cycle = result["take"] + result["submit"]
-        print(f"{backend:<10}{result['take']:>10.2f}{result['submit']:>11.2f}{cycle:>10.2f}")
+        print(
+            f"{backend:<10}{result['take']:>10.2f}{result['submit']:>11.2f}{cycle:>10.2f}"
+            f"{result['token']:>16.0f}"
+        )
     return 0
 
 

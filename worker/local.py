@@ -20,7 +20,8 @@ from typing import Any
 
 import httpx
 
-from backend.health import free_port, wait_until_healthy
+from backend import health
+from backend.health import free_port
 
 ADMIN = ("admin", "admin-password-1")
 BOT_PASSWORD = "bot-password-1"
@@ -132,13 +133,14 @@ class LocalSystem:
         finally:
             db.dispose()
 
-    def start_server(self, timeout: float = 90.0) -> None:
-        server = self.spawn("server", ["serve", "--port", str(self.port), "--log-level", "warning"])
-        if wait_until_healthy(self.url, timeout=timeout, process=server):
-            return
-        if server.poll() is not None:
-            raise RuntimeError(f"server exited: {self.log_tail('server')}")
-        raise RuntimeError(f"server not up after {timeout}s: {self.log_tail('server')}")
+    def start_server(self, timeout: float = 120.0) -> None:
+        with open(self.logs / "server.log", "ab") as log:
+            try:
+                self.processes["server"] = health.start_server(
+                    self.env, self.port, stdout=log, timeout=timeout, start_new_session=True
+                )
+            except RuntimeError as exc:
+                raise RuntimeError(f"{exc}: {self.log_tail('server')}") from None
 
     def start_worker(self, name: str, **env: str) -> subprocess.Popen:
         return self.spawn(name, ["worker", "--log-level", "info"], **env)

@@ -56,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_migrate(args: argparse.Namespace) -> int:
     from backend.db.migrate import current_revisions, upgrade
-    from backend.db.session import make_engine
+    from backend.db.session import make_engine, shown_url
 
     settings = get_settings()
     settings.ensure_data_dir()
@@ -67,7 +67,7 @@ def cmd_migrate(args: argparse.Namespace) -> int:
         revisions = ", ".join(sorted(current_revisions(engine))) or "empty"
     finally:
         engine.dispose()
-    print(f"database {engine.url.render_as_string(hide_password=True)} is at {revisions}")
+    print(f"database {shown_url(url)} is at {revisions}")
     return 0
 
 

@@ -156,16 +156,6 @@ def prepare(*, seed_demo: bool = True, bots: bool = False) -> dict[str, Any]:
     return out
 
 
-def _wait_healthy(url: str, process: subprocess.Popen, timeout: float = 120.0) -> None:
-    from backend.health import wait_until_healthy
-
-    if wait_until_healthy(url, timeout=timeout, process=process, interval=0.3):
-        return
-    if process.poll() is not None:
-        raise ValueError(f"the server exited with status {process.returncode} while starting")
-    raise ValueError(f"the server did not answer at {url} within {timeout:.0f}s")
-
-
 def _stop(processes: list[tuple[str, subprocess.Popen]], timeout: float = 40.0) -> None:
     """SIGTERM each (bots first, then the worker, then the server), then wait; kill stragglers."""
     for _name, process in processes:
@@ -198,11 +188,6 @@ def cmd_up(args: argparse.Namespace) -> int:
     python = [sys.executable, "-m", "backend"]
     # Own sessions: Ctrl-C reaches only this process, which stops the children in order.
     spawn: dict[str, Any] = {"start_new_session": True}
-    server = subprocess.Popen(
-        [*python, "serve", "--host", args.host, "--port", str(args.port), "--log-level", "warning"],
-        **spawn,
-    )
-    processes: list[tuple[str, subprocess.Popen]] = []
     stopping = False
 
     def on_signal(_signum: int, _frame: object) -> None:
@@ -211,8 +196,20 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    from backend.health import start_server
+
     try:
-        _wait_healthy(url, server)
+        server = start_server(
+            os.environ,
+            args.port,
+            host=args.host,
+            stdout=None,
+            **spawn,  # its output: ours
+        )
+    except RuntimeError as exc:
+        raise ValueError(str(exc)) from None
+    processes: list[tuple[str, subprocess.Popen]] = []
+    try:
         worker = subprocess.Popen(
             [*python, "worker", "--concurrency", str(args.workers), "--log-level", "warning"],
             **spawn,

@@ -60,6 +60,7 @@ def _run_one(args: argparse.Namespace) -> int:
 
     from backend import metrics
     from backend.cli._database import open_database
+    from backend.db.session import shown_url
     from worker.handlers import HANDLERS, Sweep
     from worker.loop import Worker
     from worker.settings import WorkerSettings
@@ -75,7 +76,7 @@ def _run_one(args: argparse.Namespace) -> int:
     log.info(
         "worker %s on %s, lease %.0fs",
         worker.name,
-        db.engine.url.render_as_string(hide_password=True),
+        shown_url(db.url),
         worker_settings.lease_seconds,
     )
     try:

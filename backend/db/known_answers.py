@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import JSON, Connection, case, func, select
+from sqlalchemy import JSON, Connection, Select, case, func, select
 from sqlalchemy.orm import Session
 
 from backend.db.base import UTCDateTime, utcnow
@@ -516,13 +516,12 @@ class Quality:
     practice_agreed: int
 
 
-def quality_scores(session: Session) -> dict[str, Quality]:
-    """Each labeller's agreement with the known answers, by username."""
-    rows = session.execute(
+def _tallies(*by: Any) -> Select:
+    """(*by, answered, agreed, mean distance) of the known-answer frames answered with a
+    control (not "can't tell"), grouped by `by`."""
+    return (
         select(
-            Person.username,
-            Person.role,
-            KnownAnswerResponse.context,
+            *by,
             func.count(),
             # CASE, not CAST: PostgreSQL cannot cast boolean to a float.
             func.sum(case((KnownAnswerResponse.agrees, 1), else_=0)),
@@ -530,8 +529,34 @@ def quality_scores(session: Session) -> dict[str, Quality]:
         )
         .join(Person, Person.id == KnownAnswerResponse.person_id)
         .where(KnownAnswerResponse.control.is_not(None))
-        .group_by(Person.username, Person.role, KnownAnswerResponse.context)
+        .group_by(*by)
     )
+
+
+def answers_by_person(session: Session) -> dict[int, list[dict[str, Any]]]:
+    """Per known answer (by id): each person's and context's answers to it, by username."""
+    rows = session.execute(
+        _tallies(
+            KnownAnswerResponse.known_answer_id, Person.username, KnownAnswerResponse.context
+        ).order_by(Person.username)
+    )
+    by_answer: dict[int, list[dict[str, Any]]] = {}
+    for answer_id, username, context, n, agreed, mean_d in rows:
+        by_answer.setdefault(answer_id, []).append(
+            {
+                "username": username,
+                "context": context,
+                "answered": int(n),
+                "agreed": int(agreed or 0),
+                "mean_distance": None if mean_d is None else float(mean_d),
+            }
+        )
+    return by_answer
+
+
+def quality_scores(session: Session) -> dict[str, Quality]:
+    """Each labeller's agreement with the known answers, by username."""
+    rows = session.execute(_tallies(Person.username, Person.role, KnownAnswerResponse.context))
     acc: dict[str, dict[str, Any]] = {}
     for username, role, context, n, agreed, mean_d in rows:
         entry = acc.setdefault(username, {"role": role})

@@ -10,6 +10,8 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine
 
+from backend.db.session import shown_url
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MIGRATIONS_DIR = REPO_ROOT / "migrations"
 UPGRADE_COMMAND = "ladder migrate"
@@ -52,6 +54,6 @@ def check_schema_current(engine: Engine) -> None:
     if current != heads:
         found = ", ".join(sorted(current)) or "no schema"
         raise SchemaOutOfDate(
-            f"the database ({engine.url.render_as_string(hide_password=True)}) is at {found}; "
+            f"the database ({shown_url(engine)}) is at {found}; "
             f"this code needs {', '.join(sorted(heads))}. Upgrade it with `{UPGRADE_COMMAND}`."
         )

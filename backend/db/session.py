@@ -28,13 +28,13 @@ from sqlalchemy import (
     event,
     text,
 )
+from sqlalchemy.dialects import registry
+from sqlalchemy.dialects.sqlite.pysqlite import SQLiteDialect_pysqlite
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 log = logging.getLogger("ladder.db")
-
-_BEGIN_OPTION = "ladder_sqlite_begin"
 
 T = TypeVar("T")
 
@@ -43,21 +43,60 @@ class WriteLockBusy(Exception):
     """The write lock was taken (try_write_now): nothing was run."""
 
 
+class _SQLiteDeferred(SQLiteDialect_pysqlite):
+    """Python's sqlite3 with the transaction begun by the dialect: `BEGIN DEFERRED` (or
+    IMMEDIATE, below) on the driver's connection, which SQLAlchemy wraps in its own errors like
+    any statement's (a locked database: OperationalError). Not an engine "begin" event: any
+    engine event puts every execution on SQLAlchemy's event-checking path, ~50 us a
+    transaction more (benchmarks/labelling_db.py)."""
+
+    supports_statement_cache = True
+    begin = "BEGIN DEFERRED"
+
+    def do_begin(self, dbapi_connection: Any) -> None:
+        dbapi_connection.execute(self.begin)
+
+
+class _SQLiteImmediate(_SQLiteDeferred):
+    """For writers: the write lock taken up front, so a transaction never fails half-way on a
+    lock upgrade."""
+
+    supports_statement_cache = True  # asked of each class itself
+    begin = "BEGIN IMMEDIATE"
+
+
+registry.register("sqlite.ladder_deferred", __name__, "_SQLiteDeferred")
+registry.register("sqlite.ladder_immediate", __name__, "_SQLiteImmediate")
+
+
+def shown_url(url: str | Engine) -> str:
+    """The database's URL as its user wrote it, password hidden (for logs and messages)."""
+    parsed = url.url if isinstance(url, Engine) else make_url(url)
+    if parsed.drivername.startswith("sqlite+ladder_"):
+        parsed = parsed.set(drivername="sqlite")
+    return parsed.render_as_string(hide_password=True)
+
+
 def make_engine(
     url: str,
     *,
     sqlite_busy_timeout_ms: int = 5000,
     sqlite_autocheckpoint: bool = True,
+    sqlite_immediate: bool = False,
     **kwargs: Any,
 ) -> Engine:
-    """An engine for `url` with Ladder's per-connection settings."""
+    """An engine for `url` with Ladder's per-connection settings; on SQLite its transactions
+    begin DEFERRED, or IMMEDIATE if `sqlite_immediate`."""
     parsed = make_url(url)
     if "poolclass" not in kwargs:
         # Enough for a few threads at once; the server asks for one per request thread.
         kwargs.setdefault("pool_size", 16)
         kwargs.setdefault("max_overflow", 32)
     if parsed.get_backend_name() == "sqlite":
-        engine = create_engine(url, **kwargs)
+        if parsed.get_driver_name() != "pysqlite":
+            raise ValueError(f"SQLite runs through Python's sqlite3 (sqlite:///path), not {url}")
+        driver = "ladder_immediate" if sqlite_immediate else "ladder_deferred"
+        engine = create_engine(parsed.set(drivername=f"sqlite+{driver}"), **kwargs)
         _configure_sqlite(engine, sqlite_busy_timeout_ms, sqlite_autocheckpoint)
         return engine
     kwargs.setdefault("pool_pre_ping", True)
@@ -65,9 +104,9 @@ def make_engine(
 
 
 def _configure_sqlite(engine: Engine, busy_timeout_ms: int, autocheckpoint: bool) -> None:
-    @event.listens_for(engine, "connect")
+    @event.listens_for(engine, "connect")  # a pool event: not on the execution path
     def _on_connect(dbapi_connection: Any, _record: Any) -> None:
-        # Hand transaction control to SQLAlchemy's "begin" event below.
+        # Hand transaction control to the dialect's do_begin.
         dbapi_connection.isolation_level = None
         cursor = dbapi_connection.cursor()
         cursor.execute("PRAGMA journal_mode=WAL")
@@ -77,13 +116,6 @@ def _configure_sqlite(engine: Engine, busy_timeout_ms: int, autocheckpoint: bool
         if not autocheckpoint:
             cursor.execute("PRAGMA wal_autocheckpoint=0")
         cursor.close()
-
-    @event.listens_for(engine, "begin")
-    def _on_begin(connection: Any) -> None:
-        mode = connection.get_execution_options().get(_BEGIN_OPTION, "DEFERRED")
-        # Through SQLAlchemy, not the driver's connection: a locked database must raise its
-        # OperationalError (try_write_now's WriteLockBusy, the API's 503).
-        connection.exec_driver_sql(f"BEGIN {mode}")
 
 
 class Database:
@@ -108,12 +140,18 @@ class Database:
         )
         self.is_sqlite = self.engine.dialect.name == "sqlite"
         self.is_postgres = self.engine.dialect.name == "postgresql"
-        write_bind = (
-            self.engine.execution_options(**{_BEGIN_OPTION: "IMMEDIATE"})
+        # SQLite: writers on their own engine, whose transactions begin IMMEDIATE.
+        self._write_engine = (
+            make_engine(
+                url,
+                sqlite_busy_timeout_ms=sqlite_busy_timeout_ms,
+                sqlite_autocheckpoint=not background_checkpoints,
+                sqlite_immediate=True,
+                **engine_kwargs,
+            )
             if self.is_sqlite
             else self.engine
         )
-        self._write_bind = write_bind
         # try_write_now's own connection, which never waits in SQLite's busy handler (once its
         # BEGIN IMMEDIATE succeeds, no later statement of the transaction waits either). Only
         # the holder of _write_lock uses it, so one connection is all it needs.
@@ -122,18 +160,14 @@ class Database:
                 url,
                 sqlite_busy_timeout_ms=0,
                 sqlite_autocheckpoint=not background_checkpoints,
+                sqlite_immediate=True,
                 pool_size=1,
                 max_overflow=0,
             )
             if self.is_sqlite
             else None
         )
-        self._nowait_bind = (
-            self._nowait_engine.execution_options(**{_BEGIN_OPTION: "IMMEDIATE"})
-            if self._nowait_engine is not None
-            else None
-        )
-        self._write = sessionmaker(bind=write_bind, expire_on_commit=False)
+        self._write = sessionmaker(bind=self._write_engine, expire_on_commit=False)
         self._read = sessionmaker(bind=self.engine, expire_on_commit=False)
         self._write_lock = threading.Lock() if self.is_sqlite else None
         self._stop_checkpoints = threading.Event()
@@ -185,7 +219,7 @@ class Database:
         that run Core statements only (no ORM Session to build, flush and close: about
         150 us less per transaction)."""
         lock = self._write_lock if write and self._write_lock is not None else nullcontext()
-        bind = self._write_bind if write else self.engine
+        bind = self._write_engine if write else self.engine
         with lock, bind.connect() as connection, connection.begin():
             yield connection
 
@@ -193,12 +227,12 @@ class Database:
         """SQLite: `work(connection)` in a write transaction (as connection() gives) if the
         write lock is free this instant, in this process and in the database file; otherwise
         WriteLockBusy, having run nothing. Never waits, so it may run on an event loop."""
-        if self._nowait_bind is None:
+        if self._nowait_engine is None:
             raise WriteLockBusy("only SQLite connections can be tried without waiting")
         if not self._write_lock.acquire(blocking=False):
             raise WriteLockBusy("another thread of this process is writing")
         try:
-            with self._nowait_bind.connect() as connection:
+            with self._nowait_engine.connect() as connection:
                 try:
                     transaction = connection.begin()
                 except OperationalError as exc:
@@ -219,9 +253,14 @@ class Database:
                 self.checkpoint()
             except Exception:  # whatever is left is checkpointed when the file is next opened
                 log.warning("WAL checkpoint at shutdown failed", exc_info=True)
-        if self._nowait_engine is not None:
-            self._nowait_engine.dispose()
-        self.engine.dispose()
+        for engine in self.engines:
+            engine.dispose()
+
+    @property
+    def engines(self) -> list[Engine]:
+        """Every engine of this Database (on SQLite: reads, writes, try_write_now's)."""
+        engines = [self.engine, self._write_engine, self._nowait_engine]
+        return list({id(e): e for e in engines if e is not None}.values())
 
 
 # ---- SQL statements for the hot paths -------------------------------------------------------

@@ -22,7 +22,7 @@ import numpy as np
 
 from backend.sim import camera, limits, robot
 from backend.sim.scenes import GOAL_RADIUS_RANGE
-from backend.supervisors.base import Observation
+from backend.supervisors.base import Observation, check_cost_per_demo
 from backend.supervisors.tiers import COST_PER_DEMO
 
 _LO = limits.BINARY_THRESHOLD + 1  # a channel is "on" above the threshold
@@ -119,8 +119,7 @@ class AnalyticalSupervisor:
             )
         if not self.align_tolerance > 0:
             raise ValueError(f"align_tolerance must be positive, got {self.align_tolerance}")
-        if not self.cost_per_demo >= 0:
-            raise ValueError(f"cost_per_demo must be non-negative, got {self.cost_per_demo}")
+        check_cost_per_demo(self.cost_per_demo)
 
     def control(self, obs: Observation) -> np.ndarray:
         state = np.asarray(obs.state, dtype=np.float64)

@@ -57,3 +57,15 @@ def as_label(supervisor: object, control: np.ndarray, policy_control: np.ndarray
     picked = list(corrected_components(supervisor))
     label[picked] = np.asarray(control, dtype=np.float64)[picked]
     return label
+
+
+def checked_seed(seed: object) -> int:
+    """A simulated tier's seed: a non-negative int (ValueError otherwise)."""
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    return int(seed)
+
+
+def check_cost_per_demo(cost_per_demo: float) -> None:
+    if not cost_per_demo >= 0:  # NaN too
+        raise ValueError(f"cost_per_demo must be non-negative, got {cost_per_demo}")

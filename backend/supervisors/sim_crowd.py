@@ -50,7 +50,7 @@ from backend.sim.outcome import Outcome, is_enclosed
 from backend.sim.shapes import get_shape
 from backend.supervisors.agreement import HUMAN_COMPONENTS
 from backend.supervisors.analytical import AnalyticalSupervisor
-from backend.supervisors.base import Observation
+from backend.supervisors.base import Observation, check_cost_per_demo, checked_seed
 from backend.supervisors.tiers import COST_PER_DEMO
 
 if TYPE_CHECKING:
@@ -398,8 +398,7 @@ class SimCrowdSupervisor:
     _scene: int | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.seed, int | np.integer) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        checked_seed(self.seed)
         for name in ("motor_noise", "judgement_noise"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -410,15 +409,12 @@ class SimCrowdSupervisor:
                 raise ValueError(f"{name} must be in [0, 1), got {value}")
         if not 0.0 < self.depth < robot.FINGER_LENGTH:
             raise ValueError(f"depth must be in (0, {robot.FINGER_LENGTH}) m, got {self.depth}")
-        if not self.cost_per_demo >= 0:
-            raise ValueError(f"cost_per_demo must be non-negative, got {self.cost_per_demo}")
+        check_cost_per_demo(self.cost_per_demo)
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the current episode (the next label starts a fresh one); optionally reseed."""
         if seed is not None:
-            if not isinstance(seed, int | np.integer) or seed < 0:
-                raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-            self.seed = int(seed)
+            self.seed = checked_seed(seed)
         self._rng = self._plan = self._previous = self._last_t = self._scene = None
 
     def _start_episode(self, world: World) -> None:

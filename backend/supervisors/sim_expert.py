@@ -51,7 +51,7 @@ import numpy as np
 from backend.sim import limits, robot
 from backend.sim.outcome import Outcome, is_enclosed
 from backend.supervisors.agreement import HUMAN_COMPONENTS
-from backend.supervisors.base import Observation
+from backend.supervisors.base import Observation, check_cost_per_demo, checked_seed
 from backend.supervisors.sim_crowd import (
     DEFAULT_DEPTH,
     Approach,
@@ -145,23 +145,19 @@ class SimExpertSupervisor:
     last_rollouts: list[Rollout] = field(default_factory=list, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.seed, int | np.integer) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        checked_seed(self.seed)
         for name in ("samples", "iterations", "elites", "horizon", "episode_length"):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if self.elites > self.samples:
             raise ValueError(f"elites ({self.elites}) cannot exceed samples ({self.samples})")
-        if not self.cost_per_demo >= 0:
-            raise ValueError(f"cost_per_demo must be non-negative, got {self.cost_per_demo}")
+        check_cost_per_demo(self.cost_per_demo)
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the warm start (the next label plans from scratch); optionally reseed."""
         if seed is not None:
-            if not isinstance(seed, int | np.integer) or seed < 0:
-                raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-            self.seed = int(seed)
+            self.seed = checked_seed(seed)
         self._incumbent = self._last_t = self._scene = self._held_turn = None
 
     # --- planning -----------------------------------------------------------------------------

@@ -94,8 +94,7 @@ def test_a_full_database_says_storage_full_and_health_reports_it(world, db, back
         pages = dbapi_connection.execute("PRAGMA page_count").fetchone()[0]
         dbapi_connection.execute(f"PRAGMA max_page_count={pages}")
 
-    engines = [e for e in (db.engine, db._nowait_engine) if e is not None]
-    for engine in engines:
+    for engine in db.engines:
         event.listen(engine, "connect", _cap)
         engine.dispose()
     body = labels_body([f["frame_id"] for f in a["frames"]])
@@ -108,7 +107,7 @@ def test_a_full_database_says_storage_full_and_health_reports_it(world, db, back
     assert health.status_code == 503
     assert health.json()["status"] == "storage full"
 
-    for engine in engines:
+    for engine in db.engines:
         event.remove(engine, "connect", _cap)
         engine.dispose()
     with db.session(write=False) as session:

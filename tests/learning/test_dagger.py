@@ -72,20 +72,25 @@ def crowd_labels(done) -> np.ndarray:
     return labels
 
 
+def roll_out(loop: HierarchicalDAgger, plan, *, beta: float = 0.0) -> list:
+    """The plan's roll-outs by the loop's policy (mixed with the supervisor's at `beta`), the
+    analytical supervisor riding along: its labels are each roll-out's supervisor_controls."""
+    controller, analytical = PolicyController(loop.policy), AnalyticalSupervisor()
+    return [
+        rollout(controller, s.config, seed=s.seed, beta=beta, supervisor=analytical)
+        for s in plan.rollouts
+    ]
+
+
 def drive(loop: HierarchicalDAgger, label=None) -> list:
     """A driver like the worker's: roll out what the plan says, get labels, complete the round.
 
     The analytical supervisor rides along in every roll-out (for β and for its labels); a
     `label(plan, rollout)` function stands in for people where the tier is a human one.
     """
-    analytical = AnalyticalSupervisor()
     records = []
     while (plan := loop.plan_round()) is not None:
-        controller = PolicyController(loop.policy)
-        done = [
-            rollout(controller, s.config, seed=s.seed, beta=plan.beta, supervisor=analytical)
-            for s in plan.rollouts
-        ]
+        done = roll_out(loop, plan, beta=plan.beta)
         if plan.tier == "analytical":
             labels = [r.supervisor_controls for r in done]
         else:
@@ -141,11 +146,7 @@ def test_a_tier_hands_over_when_its_demonstrations_run_out():
 def test_the_loss_is_measured_before_retraining_on_this_rounds_states():
     loop = HierarchicalDAgger(config(tiers=[("analytical", 2)]), tiny_policy())
     plan = loop.plan_round()
-    analytical = AnalyticalSupervisor()
-    done = [
-        rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
-        for s in plan.rollouts
-    ]
+    done = roll_out(loop, plan)
     labels = [r.supervisor_controls for r in done]
     frames = np.concatenate([r.frames for r in done])
     stacked = np.concatenate(labels)
@@ -257,11 +258,7 @@ def test_plans_cut_to_a_budget_complete_and_seeds_are_in_the_unsigned_range():
     plan = loop.plan_round(spent=0.0)  # what a driver's ledger says
     assert plan.demos == 2
     assert all(0 <= s.seed < 2**32 for s in plan.rollouts)
-    analytical = AnalyticalSupervisor()
-    done = [
-        rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
-        for s in plan.rollouts
-    ]
+    done = roll_out(loop, plan)
     loop.complete_round(plan, done, [r.supervisor_controls for r in done])
     assert loop.plan_round(spent=0.02) is None and loop.state_dict()["stopped"] == "budget"
 
@@ -288,11 +285,7 @@ def test_a_plan_is_reproducible_and_survives_json():
 def test_a_round_completes_once_and_only_while_current():
     loop = HierarchicalDAgger(config(tiers=[("analytical", 4)]), tiny_policy())
     plan = loop.plan_round()
-    analytical = AnalyticalSupervisor()
-    done = [
-        rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
-        for s in plan.rollouts
-    ]
+    done = roll_out(loop, plan)
     labels = [r.supervisor_controls for r in done]
     loop.complete_round(plan, done, labels)
     with pytest.raises(ValueError, match="not the current one"):
@@ -357,16 +350,8 @@ def test_frames_left_out_keep_their_steps_and_a_round_with_none_kept_does_not_re
     loop = HierarchicalDAgger(
         config(tiers=[("analytical", 1), ("crowd", 2)], strategy="aggregate"), tiny_policy()
     )
-    analytical = AnalyticalSupervisor()
-
-    def roll(plan):
-        return [
-            rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
-            for s in plan.rollouts
-        ]
-
     plan = loop.plan_round()
-    done = roll(plan)
+    done = roll_out(loop, plan)
     keep = np.ones(T, dtype=bool)
     keep[[3, 50]] = False
     with pytest.raises(ValueError, match="must be 100 booleans"):
@@ -378,7 +363,7 @@ def test_frames_left_out_keep_their_steps_and_a_round_with_none_kept_does_not_re
     size, version, spent = len(loop.dataset), loop.policy_version, loop.cumulative_cost
 
     plan = loop.plan_round()  # the crowd's first round: every label rejected
-    done = roll(plan)
+    done = roll_out(loop, plan)
     record = loop.complete_round(
         plan, done, [crowd_labels(r) for r in done], [np.zeros(T, dtype=bool)]
     )
@@ -399,7 +384,7 @@ def test_frames_left_out_keep_their_steps_and_a_round_with_none_kept_does_not_re
 
     plan = loop.plan_round()  # the next round plans from the same policy and trains again
     assert plan.policy_version == version
-    done = roll(plan)
+    done = roll_out(loop, plan)
     record = loop.complete_round(plan, done, [crowd_labels(r) for r in done])
     assert record.trained and record.policy_version == version + 1
     assert record.advance == DEMOS_EXHAUSTED and loop.done
@@ -413,18 +398,8 @@ def test_a_run_persisted_between_rounds_continues_exactly_as_an_uninterrupted_on
     loop = HierarchicalDAgger(settings, tiny_policy())
     while loop.plan_round() is not None:
         # One round per "job": run it, save everything, forget it, restore.
-        analytical = AnalyticalSupervisor()
         plan = loop.plan_round()
-        done = [
-            rollout(
-                PolicyController(loop.policy),
-                s.config,
-                seed=s.seed,
-                beta=plan.beta,
-                supervisor=analytical,
-            )
-            for s in plan.rollouts
-        ]
+        done = roll_out(loop, plan, beta=plan.beta)
         labels = [
             r.supervisor_controls if plan.tier == "analytical" else crowd_labels(r) for r in done
         ]
@@ -505,12 +480,8 @@ def test_a_keypoint_network_runs_the_loop_on_the_robots_states(tmp_path):
     torch.manual_seed(0)
     policy = build_policy("keypoint", channels=8, keypoints=4, hidden=16, pool=4)
     loop = HierarchicalDAgger(config(tiers=[("analytical", 2), ("crowd", 1)]), policy)
-    analytical = AnalyticalSupervisor()
     plan = loop.plan_round()
-    done = [
-        rollout(PolicyController(loop.policy), s.config, seed=s.seed, supervisor=analytical)
-        for s in plan.rollouts
-    ]
+    done = roll_out(loop, plan)
     labels = [r.supervisor_controls for r in done]
     states = np.concatenate([r.states for r in done])
     from backend.learning.training import mean_loss

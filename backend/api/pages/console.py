@@ -22,15 +22,15 @@ import numpy as np
 from fastapi import APIRouter, Form, Path, Query, Request, status
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from pydantic import ValidationError
-from sqlalchemy import case, func, select
+from sqlalchemy import func, select
 
 from backend.api.deps import DatabaseDep, FrameStoreDep, SettingsDep
 from backend.api.pages.rendering import forbidden, page_user, render, secure_headers, to_login
 from backend.api.security import CSRF_FORM_FIELD, Principal, check_csrf
 from backend.db.errors import Conflict, NotFound
-from backend.db.known_answers import quality_scores
+from backend.db.known_answers import answers_by_person, quality_scores
 from backend.db.ledger import costs_by_person, costs_for_run
-from backend.db.models import Frame, KnownAnswer, KnownAnswerResponse, Person, Role, Rollout
+from backend.db.models import Frame, KnownAnswer, Role, Rollout
 from backend.db.online import (
     TERMINAL_RUN_STATUSES,
     cancel_run,
@@ -817,34 +817,8 @@ def known_answers_page(request: Request, db: DatabaseDep) -> Response:
         return user
     with db.session(write=False) as session:
         answers = list(session.scalars(select(KnownAnswer).order_by(KnownAnswer.id)))
-        rows = session.execute(
-            select(
-                KnownAnswerResponse.known_answer_id,
-                Person.username,
-                KnownAnswerResponse.context,
-                func.count(),
-                func.sum(case((KnownAnswerResponse.agrees, 1), else_=0)),
-                func.avg(KnownAnswerResponse.distance),
-            )
-            .join(Person, Person.id == KnownAnswerResponse.person_id)
-            .where(KnownAnswerResponse.control.is_not(None))
-            .group_by(
-                KnownAnswerResponse.known_answer_id, Person.username, KnownAnswerResponse.context
-            )
-            .order_by(Person.username)
-        ).all()
+        by_answer = answers_by_person(session)
         quality = sorted(quality_scores(session).values(), key=lambda q: q.username)
-    by_answer: dict[int, list[dict[str, Any]]] = {}
-    for ka_id, username, context, n, agreed, mean_d in rows:
-        by_answer.setdefault(ka_id, []).append(
-            {
-                "username": username,
-                "context": context,
-                "answered": int(n),
-                "agreed": int(agreed or 0),
-                "mean_distance": None if mean_d is None else float(mean_d),
-            }
-        )
     return render(
         request,
         "console_known_answers.html",
