@@ -36,8 +36,10 @@ from backend.api.routers import (
     world,
     world_snapshots,
 )
+from backend.api.routers.dashboard import SvgCache
 from backend.api.routers.labelling import API_PREFIX, FrameKeyCache
 from backend.api.security import HashLimiter, LoginThrottle
+from backend.api.virtual_robot import VirtualRobots
 from backend.db.frames import FrameStore
 from backend.db.migrate import check_schema_current
 from backend.db.policies import policy_store
@@ -101,6 +103,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.login_throttle = LoginThrottle.from_settings(settings, db)
     app.state.hash_limiter = HashLimiter.from_settings(settings)
     app.state.frame_keys = FrameKeyCache()
+    app.state.svg_cache = SvgCache()
+    app.state.virtual_robots = VirtualRobots()
     app.state.storage_full_until = 0.0  # set by errors.storage_full_response
 
     install_error_handlers(app)

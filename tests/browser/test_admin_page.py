@@ -60,9 +60,15 @@ def test_the_dashboard_shows_costs_and_plots_and_refreshes_itself(page, server, 
     assert cells[1] == "waiting for labels" and cells[2] == "crowd" and cells[3] == "1"
     assert cells[5] == f"{costs['total']:.3f}"
     assert cells[6] == "1.75 / 2"
+    # The tier rows total every run on the server (other tests' too): as the overview says,
+    # and this run's labels among them.
     tier_rows = page.locator("#tiers-body tr").all_inner_texts()
     tiers = {r.split("\t")[0]: r.split("\t")[1:] for r in tier_rows}
-    assert tiers["analytical"][0] == "10" and tiers["crowd"][:2] == ["10", "1"]
+    overview = server.api("GET", "/admin/overview", admin).json()["by_tier"]
+    for total in overview:
+        assert tiers[total["tier"]][:2] == [str(total["labels"]), str(total["demos"])]
+    totals = {total["tier"]: total for total in overview}
+    assert totals["analytical"]["labels"] >= 10 and totals["crowd"]["labels"] >= 10
     # Its labels download from the row, through the same API (the session cookie signs in).
     jsonl = row.get_by_role("link", name="JSON lines").get_attribute("href")
     exported = [

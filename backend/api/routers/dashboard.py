@@ -260,7 +260,7 @@ def overview(user: AdminUser, db: DatabaseDep) -> Overview:
         return build_overview(session)
 
 
-class _SvgCache:
+class SvgCache:
     """A few recent plots by (kind, id, data version): polling never redraws unchanged data."""
 
     def __init__(self, size: int = 64):
@@ -277,19 +277,12 @@ class _SvgCache:
         return svg
 
 
-_cache_lock = threading.Lock()
-
-
-def svg_cache(request: Request) -> _SvgCache:
+async def svg_cache(request: Request) -> SvgCache:
     """This app's plot cache (per app: ids and versions belong to its database)."""
-    with _cache_lock:
-        cache = getattr(request.app.state, "svg_cache", None)
-        if cache is None:
-            cache = request.app.state.svg_cache = _SvgCache()
-        return cache
+    return request.app.state.svg_cache
 
 
-SvgCacheDep = Annotated[_SvgCache, Depends(svg_cache)]
+SvgCacheDep = Annotated[SvgCache, Depends(svg_cache)]
 
 
 def _svg_response(svg: bytes) -> Response:

@@ -25,16 +25,11 @@ from backend.sim.seeds import MAX_SEED
 
 router = APIRouter(prefix="/tutorial", tags=["tutorial"])
 _build_lock = threading.Lock()
-_robots_lock = threading.Lock()
 
 
-def robots_of(request: Request) -> VirtualRobots:
+async def robots_of(request: Request) -> VirtualRobots:
     """This app's virtual robots (per app: person ids belong to its database)."""
-    with _robots_lock:
-        store = getattr(request.app.state, "virtual_robots", None)
-        if store is None:
-            store = request.app.state.virtual_robots = VirtualRobots()
-        return store
+    return request.app.state.virtual_robots
 
 
 RobotsDep = Annotated[VirtualRobots, Depends(robots_of)]
