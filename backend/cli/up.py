@@ -198,14 +198,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     from backend.health import start_server
 
-    try:
-        server = start_server(
-            os.environ,
-            args.port,
-            host=args.host,
-            stdout=None,
-            **spawn,  # its output: ours
-        )
+    try:  # its output to this terminal, as the worker's and the bots'
+        server = start_server(os.environ, args.port, host=args.host, stdout=None, **spawn)
     except RuntimeError as exc:
         raise ValueError(str(exc)) from None
     processes: list[tuple[str, subprocess.Popen]] = []

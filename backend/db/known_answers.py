@@ -534,7 +534,7 @@ def _tallies(*by: Any) -> Select:
 
 
 def answers_by_person(session: Session) -> dict[int, list[dict[str, Any]]]:
-    """Per known answer (by id): each person's and context's answers to it, by username."""
+    """Per known answer (by id): each person's answers to it in each context, by username."""
     rows = session.execute(
         _tallies(
             KnownAnswerResponse.known_answer_id, Person.username, KnownAnswerResponse.context
