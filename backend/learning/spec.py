@@ -17,8 +17,10 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
-from backend.learning.policy import DEFAULT_NETWORK, KeypointArchitecture, Network, build_policy
-from backend.learning.training import DEFAULT_LR, LOSSES, OPTIMIZERS, TrainingConfig
+# Not the networks nor the training (torch): validating a run specification needs neither,
+# and the API, the CLI and the worker's start import this (1.5 s of import saved each).
+from backend.learning.architecture import DEFAULT_NETWORK, KeypointArchitecture, Network
+from backend.learning.training_config import DEFAULT_LR, LOSSES, OPTIMIZERS, TrainingConfig
 from backend.sim.scenes import TEST_P_IN_CORRIDOR, TEST_SET, TRAINING_CLUTTER
 from backend.sim.seeds import MAX_SEED
 from backend.sim.shapes import SHAPE_SETS
@@ -445,6 +447,8 @@ def seeded_policy(network: Any, seed: int, **settings: Any) -> Policy:
     """build_policy(network, **settings) (a preset or an architecture) initialised from `seed`,
     leaving the caller's torch generator as it was."""
     import torch
+
+    from backend.learning.policy import build_policy
 
     with torch.random.fork_rng(devices=[]):  # CPU generator only: the networks start on the CPU
         torch.manual_seed(seed)
