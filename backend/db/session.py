@@ -259,14 +259,15 @@ class Database:
     @property
     def engines(self) -> list[Engine]:
         """Every engine of this Database (on SQLite: reads, writes, try_write_now's)."""
-        engines = [self.engine, self._write_engine, self._nowait_engine]
-        return list({id(e): e for e in engines if e is not None}.values())
+        if not self.is_sqlite:
+            return [self.engine]
+        return [self.engine, self._write_engine, self._nowait_engine]
 
 
 # ---- SQL statements for the hot paths -------------------------------------------------------
 # The labelling endpoints run a dozen statements per request, written as SQLAlchemy text()
 # with named bound parameters (portable: SQLAlchemy renders each driver's placeholders) and
-# types where a value needs converting (UTCDateTime, JSON). Executing one costs 30-80 us of
+# types where a value needs converting (UTCDateTime, JSON). Executing one costs tens of us of
 # SQLAlchemy (1-2 us on the DBAPI cursor), the ORM (building, flushing and expiring objects)
 # far more; so the hot paths run these on a Connection, no ORM, and as few as they can.
 
