@@ -75,8 +75,23 @@ def _json(text: str) -> Any:
         raise ValueError(f"expected JSON, got {text!r}: {exc}") from None
 
 
-PARSERS: dict[str, Any] = {"tiers": parse_tiers, "clutter": parse_clutter, "supervisors": _json}
-METAVARS: dict[str, str] = {"tiers": "TIER:DEMOS,...", "clutter": "LO-HI", "supervisors": "JSON"}
+def parse_routes(spec: str) -> list[str]:
+    """'analytical,sim_crowd' -> ['analytical', 'sim_crowd'] (checked by RunSpec)."""
+    return [part.strip() for part in spec.split(",") if part.strip()]
+
+
+PARSERS: dict[str, Any] = {
+    "tiers": parse_tiers,
+    "clutter": parse_clutter,
+    "supervisors": _json,
+    "routes": parse_routes,
+}
+METAVARS: dict[str, str] = {
+    "tiers": "TIER:DEMOS,...",
+    "clutter": "LO-HI",
+    "supervisors": "JSON",
+    "routes": "TIER,...",
+}
 
 
 def flag(name: str) -> str:
@@ -127,6 +142,8 @@ def _shown_default(info: FieldInfo) -> str | None:
         return str(default.value)
     if isinstance(default, tuple):
         return "-".join(map(str, default))
+    if isinstance(default, list) and not default:
+        return "none"
     return "none" if default is None else str(default)
 
 

@@ -39,10 +39,18 @@ class Condition:
     strategy: str = "transfer_agree"  # RunSpec's default
     network: str | None = None  # None: RunSpec's default network
     about: str = ""
+    # RunSpec settings of its own (per-state labelling: backend.learning.routing); a count of
+    # roll-outs among them (overlap_rollouts) is at the paper's scale, like the demonstrations.
+    settings: tuple[tuple[str, Any], ...] = ()
 
 
 _AE = (("analytical", 100), ("sim_expert", 60))
 _AC = (("analytical", 100), ("sim_crowd", 60))
+_E = (("sim_expert", 160),)
+# The ensemble measures novelty (3 members, acting by their median); a third of the states.
+_GATED = (("members", 3), ("gate_rate", 0.3))
+_ROUTED = (("routes", ("analytical", "sim_crowd")), ("overlap_rollouts", 20), ("audit_rate", 0.1))
+SCALED_SETTINGS = frozenset({"overlap_rollouts"})
 
 CONDITIONS: tuple[Condition, ...] = (
     Condition("analytical_only", (("analytical", 160),), about="the cheapest tier alone"),
@@ -61,6 +69,12 @@ CONDITIONS: tuple[Condition, ...] = (
         about="analytical, crowd, expert",
     ),
     Condition("paper_network", _AE, network="paper", about="the hierarchy, the paper's network"),
+    # Labels per state (issue 15): the expert's 160 roll-outs, each state gated (labelled only
+    # where the policy's ensemble is unsure) and/or routed (to the cheapest tier predicted to
+    # agree with the expert there). Rate and audit share are set a priori, not tuned.
+    Condition("gated", _E, about="the expert on the states the gate picks", settings=_GATED),
+    Condition("routed", _E, about="each state to the cheapest tier", settings=_ROUTED),
+    Condition("routed_gated", _E, about="gated, then routed", settings=_GATED + _ROUTED),
 )
 CONDITION_NAMES: tuple[str, ...] = tuple(c.name for c in CONDITIONS)
 EXPERT_ONLY = "expert_only"  # the reference of the cost-to-reach figure
@@ -152,6 +166,8 @@ def run_spec(c: Condition, p: Preset, seed_index: int) -> RunSpec:
         "eval_configs": p.eval_configs,
         **p.training,
     }
+    for key, value in c.settings:
+        settings[key] = scaled_demos(value, p.scale) if key in SCALED_SETTINGS else value
     if c.network is not None:
         settings["network"] = c.network
         settings.update(p.paper_training)

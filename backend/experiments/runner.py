@@ -138,7 +138,7 @@ def run_seed(task: dict[str, Any]) -> dict[str, Any]:
     # The test set is used for reporting only: nothing here chooses a setting by it.
     configs = TEST_SET[: spec.eval_configs]
     state, rounds = _resume_point(where)
-    policy = dataset = None
+    policy = dataset = saved = None
     if state is not None:
         saved = where / ("checkpoint" if (where / "checkpoint").is_dir() else "checkpoint.old")
         policy = Policy.load(saved / "policy.pt")
@@ -165,6 +165,8 @@ def run_seed(task: dict[str, Any]) -> dict[str, Any]:
         tmp.mkdir()
         loop.policy.save(tmp / "policy.pt", version=loop.policy_version)
         loop.dataset.save(tmp / "dataset.npz")
+        if loop.router is not None:
+            loop.router.save(tmp)
         _write_json(tmp / "state.json", loop.state_dict())
         # The previous one is kept until the new one is in place (_resume_point reads either).
         old = where / "checkpoint.old"
@@ -180,6 +182,7 @@ def run_seed(task: dict[str, Any]) -> dict[str, Any]:
         policy=policy,
         dataset=dataset,
         state=state,
+        routing_sample=saved,
         progress=False,
         processes=1,
         on_round=on_round,

@@ -48,17 +48,28 @@ import pickle
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from backend.learning.dataset import LabelledDataset
+from backend.learning.frame_classifier import error_rates
 from backend.learning.policy import Policy, PolicyController
 from backend.learning.rollouts import Controller, Rollout, check_labels, rollout
+from backend.learning.routing import (
+    NOT_LABELLED,
+    PerStateSupervisor,
+    Router,
+    StepRecord,
+    ensemble_spread,
+    gate_threshold,
+)
 from backend.learning.spec import RunSpec, Strategy, seeded_policy
 from backend.learning.training import TrainingConfig, mean_loss, train
 from backend.sim.config import SceneConfig
+from backend.sim.limits import T
 from backend.sim.scenes import sample_scene
 from backend.sim.seeds import derive_seed
 from backend.supervisors.agreement import (
@@ -67,7 +78,7 @@ from backend.supervisors.agreement import (
     agrees,
     control_distances,
 )
-from backend.supervisors.tiers import HUMAN_TIERS
+from backend.supervisors.tiers import HUMAN_TIERS, SIMULATED_TIERS
 
 # Reasons for moving up a tier, in the order they are checked.
 CONVERGED, DEMOS_EXHAUSTED, MAX_ROUNDS = "converged", "demos_exhausted", "max_rounds"
@@ -155,6 +166,10 @@ class RoundRecord:
     left_out: int = 0
     # False: the round kept no label, so the policy was not retrained (and its version not bumped).
     trained: bool = True
+    # Labels bought per tier (per-state runs: gated out frames buy none, audits buy several);
+    # empty: every frame of every roll-out from the round's tier.
+    bought: dict[str, int] = field(default_factory=dict)
+    routing: dict[str, Any] | None = None  # per-state runs: what the gate and the router did
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -195,6 +210,25 @@ class HierarchicalDAgger:
         self.dataset = dataset if dataset is not None else LabelledDataset()
         self.history: list[RoundRecord] = []
         self._p = _Progress(demos_used=[0] * len(config.tiers))
+        # Per-state runs (backend.learning.routing): the routing's chain and models, and the
+        # gate's spread threshold for the next on-policy round (None: label every state).
+        self.router: Router | None = None
+        if config.routes:
+            chain = [*(t.value for t in config.routes), config.tiers[0].tier.value]
+            self.router = Router(
+                chain,
+                [_compared(upper) for upper in chain[1:]],
+                eps=config.eps_agree,
+                max_miss=config.max_miss,
+                seed=config.seed,
+                # the difference models train by the run's rule for the policy
+                training={
+                    "epochs": config.epochs,
+                    "min_iterations": config.min_iterations,
+                    "max_iterations": config.max_iterations,
+                },
+            )
+        self.gate_threshold: float | None = None
 
     # -- where the run stands -------------------------------------------------------------------
 
@@ -292,6 +326,10 @@ class HierarchicalDAgger:
         rollouts: Sequence[Rollout],
         labels_per_rollout: Sequence[np.ndarray],
         kept: Sequence[np.ndarray] | None = None,
+        *,
+        label_tiers: Sequence[np.ndarray] | None = None,
+        bought: Sequence[Mapping[str, np.ndarray]] | None = None,
+        routing: dict[str, Any] | None = None,
     ) -> RoundRecord:
         """Take a planned round's roll-outs (frames and the policy's own controls are used) and
         the tier's labels for every frame of each, in the plan's order; update the dataset,
@@ -302,6 +340,10 @@ class HierarchicalDAgger:
         neither the ε test nor the dataset; its label's value is ignored. A round that keeps no
         frame at all is still a round (its demonstrations were paid for), but there is nothing
         to measure or learn: the policy is not retrained and its version stays (trained False).
+
+        Per-state runs also pass, per roll-out, `label_tiers` (each frame's label is that tier's)
+        and `bought` (tier -> which frames' labels were bought of it): the round is charged
+        what was bought, at each tier's price per label. `routing` is recorded as given.
         """
         self._check_current(plan)
         if len(rollouts) != plan.demos or len(labels_per_rollout) != plan.demos:
@@ -315,6 +357,11 @@ class HierarchicalDAgger:
             plan, rollouts, labels_per_rollout
         )
         keep = _kept_frames(plan, rollouts, kept)
+        frame_tiers: str | np.ndarray = tier
+        if label_tiers is not None:
+            frame_tiers = np.concatenate([np.asarray(t, dtype=object) for t in label_tiers])
+            if frame_tiers.shape != keep.shape:
+                raise ValueError(f"label_tiers must name {keep.size} frames' tiers")
         # People (and the simulated people) correct rotation, extension and the turntable; their
         # gripper is the policy's own, so only those three are compared for them.
         compared = HUMAN_COMPONENTS if tier in HUMAN_TIERS else ALL_COMPONENTS
@@ -328,6 +375,8 @@ class HierarchicalDAgger:
         if left_out:
             frames, states, labels = frames[keep], states[keep], labels[keep]
             own, rollout_ids, ts = own[keep], rollout_ids[keep], ts[keep]
+            if not isinstance(frame_tiers, str):
+                frame_tiers = frame_tiers[keep]
         trained = bool(keep.any())
 
         # The ε test: the current policy against this tier on the states it visited this round.
@@ -335,7 +384,9 @@ class HierarchicalDAgger:
 
         # Update the dataset. Moving up already restarted it under transfer and transfer_agree.
         if trained:
-            self.dataset.add(frames, labels, states=states, tier=tier, rollout_id=rollout_ids, t=ts)
+            self.dataset.add(
+                frames, labels, states=states, tier=frame_tiers, rollout_id=rollout_ids, t=ts
+            )
         agreed = 0
         if trained and cfg.strategy == Strategy.transfer_agree and plan.tier_index > 0:
             # Where the new tier agrees with the policy (which carries the tiers below), the
@@ -366,8 +417,14 @@ class HierarchicalDAgger:
             )
             p.policy_version += 1
 
-        # Charge the demonstrations.
+        # Charge the demonstrations, or (per state) the labels bought.
         cost = plan.demos * spec.cost
+        counts: dict[str, int] = {}
+        if bought is not None:
+            for per_rollout in bought:
+                for name, mask in per_rollout.items():
+                    counts[name] = counts.get(name, 0) + int(np.count_nonzero(mask))
+            cost = sum(n * cfg.tier_cost(name) / T for name, n in counts.items())
         p.cumulative_cost += cost
         p.demos_used[plan.tier_index] += plan.demos
         p.round += 1
@@ -401,6 +458,8 @@ class HierarchicalDAgger:
             advance=advance,
             left_out=left_out,
             trained=trained,
+            bought=counts,
+            routing=routing,
         )
         self.history.append(record)
         if advance is not None:
@@ -449,6 +508,7 @@ class HierarchicalDAgger:
             "next_rollout_id": p.next_rollout_id,
             "stopped": p.stopped,
             "history": [r.to_dict() for r in self.history],
+            "gate_threshold": self.gate_threshold,
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -473,6 +533,7 @@ class HierarchicalDAgger:
             stopped=state.get("stopped"),
         )
         self.history = [RoundRecord.from_dict(r) for r in state["history"]]
+        self.gate_threshold = state.get("gate_threshold")
 
     @classmethod
     def restore(
@@ -482,6 +543,12 @@ class HierarchicalDAgger:
         loop = cls(RunSpec.model_validate(state["config"]), policy, dataset)
         loop.load_state_dict(state)
         return loop
+
+
+def _compared(tier: str) -> tuple[int, ...]:
+    """What a tier's label is compared on: the components the tier corrects (people and the
+    simulated people leave the gripper as the policy's own)."""
+    return HUMAN_COMPONENTS if tier in HUMAN_TIERS or tier in SIMULATED_TIERS else ALL_COMPONENTS
 
 
 def _kept_frames(
@@ -558,6 +625,7 @@ def run_offline(
     processes: int = 1,
     on_round: Callable[[HierarchicalDAgger, RoundRecord], None] | None = None,
     state: Mapping[str, Any] | None = None,
+    routing_sample: Path | None = None,
 ) -> tuple[Policy, list[RoundRecord]]:
     """Run hierarchical DAgger in-process with programmatic supervisors, start to finish.
 
@@ -569,17 +637,29 @@ def run_offline(
     `dataset`) resumes a stopped run where it stood: its finished rounds are not run again, and
     the rounds after are those an unstopped run would have run. processes > 1 runs a round's
     roll-outs in that many spawned processes (the same roll-outs: each resets the policy's
-    controller and the supervisor from its seed).
+    controller and the supervisor from its seed). A per-state run (RunSpec.per_state) labels
+    state by state in this process; resuming one also needs the folder its Router saved
+    (`routing_sample`).
     """
+    needed = [t.tier.value for t in config.tiers] + [t.value for t in config.routes]
     if supervisors_by_tier is None:
-        supervisors_by_tier = {t.tier.value: config.supervisor(t.tier.value) for t in config.tiers}
-    missing = [t.tier.value for t in config.tiers if t.tier not in supervisors_by_tier]
+        supervisors_by_tier = {t: config.supervisor(t) for t in needed}
+    missing = [t for t in needed if t not in supervisors_by_tier]
     if missing:
         raise ValueError(f"no supervisor given for tier {missing[0]!r}")
     loop = HierarchicalDAgger(config, policy, dataset)
     if state is not None:
         loop.load_state_dict(state)
+        if loop.router is not None and routing_sample is not None:
+            loop.router.load(routing_sample, loop._p.global_round)
     while (plan := loop.plan_round()) is not None:
+        if config.per_state:
+            record = _per_state_round(loop, plan, supervisors_by_tier)
+            if progress:
+                print(_progress_line(record), file=sys.stderr, flush=True)
+            if on_round is not None:
+                on_round(loop, record)
+            continue
         supervisor = supervisors_by_tier[plan.tier]
         bar = tqdm(
             total=plan.demos,
@@ -612,6 +692,114 @@ def run_offline(
         if on_round is not None:
             on_round(loop, record)
     return loop.policy, loop.history
+
+
+def _per_state_round(
+    loop: HierarchicalDAgger, plan: RoundPlan, supervisors_by_tier: Mapping[str, Controller]
+) -> RoundRecord:
+    """One round of a per-state run (backend.learning.routing): roll out with a
+    PerStateSupervisor riding along, buy what it gated and routed, learn from the audits, retrain;
+    then refit the routing and set the gate for the next round."""
+    cfg, router = loop.config, loop.router
+    chain = router.chain if router is not None else (plan.tier,)
+    tiers = [supervisors_by_tier[t] for t in chain]
+    first = plan.global_round == 1
+    threshold = None if first or cfg.gate_rate is None else loop.gate_threshold
+    controller = PolicyController(loop.policy)
+    rollouts, labels, kept, label_tiers, bought = [], [], [], [], []
+    steps_all: list[StepRecord] = []
+    for spec in plan.rollouts:
+        overlap = router is not None and spec.rollout_id < cfg.overlap_rollouts
+        if router is not None and not overlap and not router.ready:
+            router.fit(plan.global_round)  # the overlap roll-outs are in
+        rider = PerStateSupervisor(
+            tiers,
+            loop.policy,
+            router,
+            threshold=threshold,
+            audit_rate=cfg.audit_rate,
+            overlap=overlap,
+        )
+        done = rollout(controller, spec.config, seed=spec.seed, beta=plan.beta, supervisor=rider)
+        steps = rider.episode()
+        chosen = np.array([s.chosen for s in steps])
+        audited = np.array([s.audited for s in steps])
+        rollouts.append(done)
+        labels.append(done.supervisor_controls)
+        kept.append(chosen != NOT_LABELLED)
+        label_tiers.append(np.asarray(chain, dtype=object)[np.maximum(chosen, 0)])
+        bought.append({t: (chosen == c) | audited for c, t in enumerate(chain)})
+        if router is not None and audited.any():
+            at = np.flatnonzero(audited)
+            router.add(
+                done.frames[at],
+                done.states[at],
+                np.stack([steps[i].labels for i in at]),
+                np.full(at.size, spec.rollout_id),
+                at,
+            )
+        steps_all.extend(steps)
+    record = loop.complete_round(
+        plan,
+        rollouts,
+        labels,
+        kept,
+        label_tiers=label_tiers,
+        bought=bought,
+        routing=_routing_summary(router, chain, steps_all, threshold),
+    )
+    if router is not None and not loop.done:
+        router.fit(plan.global_round)
+    if cfg.gate_rate is not None and not loop.done:
+        frames = np.concatenate([r.frames for r in rollouts])
+        states = np.concatenate([r.states for r in rollouts])
+        spread = ensemble_spread(loop.policy, frames, states)
+        loop.gate_threshold = gate_threshold(spread, cfg.gate_rate)
+    return record
+
+
+def _routing_summary(
+    router: Router | None,
+    chain: Sequence[str],
+    steps: Sequence[StepRecord],
+    threshold: float | None,
+) -> dict[str, Any]:
+    """What a per-state round's gate and router did, and the routing's errors measured on the
+    audited states (scored by the models before those states joined their sample)."""
+    chosen = np.array([s.chosen for s in steps])
+    summary: dict[str, Any] = {
+        "visited": len(steps),
+        "labelled": int((chosen != NOT_LABELLED).sum()),
+        "gate_threshold": threshold,
+        "labelled_by": {t: int((chosen == c).sum()) for c, t in enumerate(chain)},
+    }
+    if router is None:
+        return summary
+    routed = np.array([s.routed for s in steps])
+    summary["routed_to"] = {t: int((routed == c).sum()) for c, t in enumerate(chain)}
+    scored = [s for s in steps if s.audited and s.p_differ is not None]
+    summary["audited"] = int(sum(s.audited for s in steps))
+    summary["scored_audits"] = len(scored)
+    if scored:
+        all_labels = np.stack([s.labels for s in scored])
+        p = np.stack([s.p_differ for s in scored])
+        differ = router.differ(all_labels)
+        summary["pairs"] = [
+            {
+                "pair": f"{chain[j]}->{chain[j + 1]}",
+                "threshold": router.thresholds[j],
+                **error_rates(p[:, j], differ[:, j], router.thresholds[j]),
+            }
+            for j in range(router.top)
+        ]
+        cheaper = np.array([s.routed < router.top for s in scored])
+        wrong = router.differs_from_top(all_labels, np.array([s.routed for s in scored]))
+        summary["routed_cheaper"] = int(cheaper.sum())
+        summary["routed_cheaper_wrong"] = int((cheaper & wrong).sum())
+        cheapest = np.zeros(len(scored), dtype=int)
+        summary["cheapest_differs"] = int(router.differs_from_top(all_labels, cheapest).sum())
+    summary["tuned"] = [dict(t) for t in router.tuned]
+    return summary
 
 
 def _rollout_with(

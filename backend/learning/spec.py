@@ -273,6 +273,46 @@ class RunSpec(BaseModel):
         "the squared difference in steps (a full step on one of three components: 0.33)",
     )
 
+    # -- labels per state (backend.learning.routing) -----------------------------------------------
+    routes: list[Tier] = Field(
+        default_factory=list,
+        description="cheaper tiers that label a state in place of the run's tier where a "
+        "difference model predicts they agree with it (per-state routing; a one-tier run, "
+        "programmatic tiers, offline)",
+    )
+    overlap_rollouts: int = Field(
+        default=2,
+        ge=1,
+        le=10_000,
+        description="routing: the run's first roll-outs, labelled by every tier (each paid), "
+        "that the difference models first learn from",
+    )
+    audit_rate: float = Field(
+        default=0.1,
+        ge=0,
+        le=1,
+        allow_inf_nan=False,
+        description="routing: share of the routed states also labelled by every tier (paid), "
+        "to measure the routing's misses and to learn from",
+    )
+    max_miss: float = Field(
+        default=0.1,
+        ge=0,
+        lt=1,
+        allow_inf_nan=False,
+        description="routing: each difference model's threshold misses at most this share of "
+        "the disagreements held out of its training",
+    )
+    gate_rate: float | None = Field(
+        default=None,
+        gt=0,
+        le=1,
+        allow_inf_nan=False,
+        description="on-policy rounds: label only about this share of the visited states, "
+        "where the policy's ensemble members disagree most (needs members >= 2; none: every "
+        "state)",
+    )
+
     # -- online runs -------------------------------------------------------------------------------
     eval_configs: int = Field(
         default=len(TEST_SET),
@@ -385,7 +425,54 @@ class RunSpec(BaseModel):
                 raise ValueError(f"{tier.value}: {exc}") from None
         return settings
 
+    @field_validator("routes")
+    @classmethod
+    def _routes_below_a_single_tier(cls, routes: list[Tier], info: ValidationInfo) -> list[Tier]:
+        if not routes:
+            return routes
+        tiers = info.data.get("tiers") or ()
+        if len(tiers) != 1:
+            raise ValueError("routes need a one-tier run: its tier is the top of the routing")
+        top = tiers[0]
+        for route in routes:
+            if route not in PROGRAMMATIC_TIERS or top.tier not in PROGRAMMATIC_TIERS:
+                raise ValueError(
+                    f"routing runs offline with programmatic tiers; {route.value!r} -> "
+                    f"{top.tier.value!r} is not both"
+                )
+        chain = [*routes, top.tier]
+        if len(set(chain)) != len(chain):
+            raise ValueError("routes must be distinct tiers other than the run's own")
+        costs = [COST_PER_DEMO[t] for t in routes] + [top.cost]
+        if any(a >= b for a, b in zip(costs, costs[1:], strict=False)):
+            raise ValueError("routes must be cheaper than the run's tier, cheapest first")
+        return routes
+
+    @field_validator("gate_rate")
+    @classmethod
+    def _gate_needs_an_ensemble(cls, rate: float | None, info: ValidationInfo) -> float | None:
+        members = info.data.get("members") or KeypointArchitecture.members
+        if rate is not None and (info.data.get("network") != Network.KEYPOINT or members < 2):
+            raise ValueError(
+                "gate_rate measures novelty by the ensemble's spread: it needs the keypoint "
+                "network with members >= 2"
+            )
+        return rate
+
     # -- what the run is made of ---------------------------------------------------------------
+
+    @property
+    def per_state(self) -> bool:
+        """Whether states are gated or routed one by one (backend.learning.routing)."""
+        return bool(self.routes) or self.gate_rate is not None
+
+    def tier_cost(self, tier: str) -> float:
+        """Cost of a demonstration's worth (T labels) of a tier in this run: its setting if it
+        is one of the run's tiers, else the tier's default."""
+        for t in self.tiers:
+            if t.tier == tier:
+                return t.cost
+        return COST_PER_DEMO[Tier(tier)]
 
     @property
     def initial_beta(self) -> float:

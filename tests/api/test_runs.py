@@ -86,6 +86,19 @@ def test_invalid_runs_are_422(world, change):
     assert "detail" in r.json()
 
 
+def test_a_run_labelled_per_state_is_refused_online_and_nothing_is_stored(world):
+    body = {
+        "name": "routed",
+        "tiers": [{"tier": "sim_expert", "demos": 4}],
+        "routes": ["analytical", "sim_crowd"],
+    }
+    before = world.client.get("/api/v1/runs", headers=world.user("admin")).json()
+    r = world.client.post("/api/v1/runs", json=body, headers=world.user("admin"))
+    assert r.status_code == 422, r.text
+    assert "offline only" in r.text
+    assert world.client.get("/api/v1/runs", headers=world.user("admin")).json() == before
+
+
 def detail_fields(response) -> set[str]:
     """The fields a 422 names (FastAPI's detail: [{"loc": ["body", field, ...], ...}])."""
     return {str(e["loc"][1]) for e in response.json()["detail"] if len(e["loc"]) > 1}

@@ -97,6 +97,18 @@ def test_the_smoke_preset_runs_every_condition_and_writes_results_tables_and_plo
     ]
     assert by_name["strategy_aggregate"]["strategy"] == "aggregate"
     assert by_name["expert_only"]["strategy"] is None  # one tier switches nothing
+    # Labels per state: charged what each state bought, the overlap roll-out at every price.
+    for name in ("gated", "routed", "routed_gated"):
+        (record,) = [
+            json.loads(p.read_text())["record"]
+            for p in (out / "runs" / name / "seed-0").glob("round-*.json")
+        ]
+        assert record["routing"]["visited"] == 2 * 100
+        assert record["bought"]["sim_expert"] > 0
+        assert 0 < by_name[name]["cost_mean"] == pytest.approx(record["cumulative_cost"])
+    routed = json.loads((out / "runs" / "routed" / "seed-0" / "round-1.json").read_text())
+    assert set(routed["record"]["bought"]) == {"analytical", "sim_crowd", "sim_expert"}
+    assert routed["record"]["bought"]["analytical"] >= 100  # the overlap roll-out
     reach = {r["name"]: r for r in results["cost_to_reach_expert_only"]}
     assert set(reach) == set(CONDITION_NAMES) - {"expert_only"}
     for r in reach.values():
@@ -112,7 +124,8 @@ def test_the_smoke_preset_runs_every_condition_and_writes_results_tables_and_plo
     # Run again: everything is done, nothing runs, the same numbers come out.
     again = paper("--preset", "smoke", "--jobs", "2", "--out", str(out), timeout=120)
     assert again.returncode == 0, again.stderr
-    assert "resuming: 10 of 10" in again.stderr
+    n = len(CONDITION_NAMES)
+    assert f"resuming: {n} of {n}" in again.stderr
     assert json.loads((out / "results.json").read_text())["conditions"] == results["conditions"]
 
 

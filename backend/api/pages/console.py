@@ -267,7 +267,16 @@ def people_password(
 # The fields shown first; the rest of RunSpec's simple fields follow under "More settings".
 MAIN_FIELDS = ("name", "strategy", "budget", "epsilon", "rollouts_per_round", "max_rounds_per_tier")
 # Fields the form does not offer (a dict of per-tier supervisor settings: the API takes it).
-NOT_IN_FORM = ("tiers", "supervisors")
+# Per-state labelling runs offline only (backend.db.runs.create_run refuses it).
+NOT_IN_FORM = (
+    "tiers",
+    "supervisors",
+    "routes",
+    "overlap_rollouts",
+    "audit_rate",
+    "max_miss",
+    "gate_rate",
+)
 
 
 @dataclass(frozen=True)

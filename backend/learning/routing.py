@@ -1,0 +1,307 @@
+"""Labels per state: which visited states need a label (gating), and which tier gives it (routing).
+
+The paper moves a whole run up the ladder of tiers; tiers disagree only on some states, and many
+states need no label at all. Two settings of a run (RunSpec) act per state instead:
+
+- **Gating** (`gate_rate`): in the on-policy rounds a state is labelled only where the policy is
+  unsure of it, measured by the spread of its ensemble's members (`ensemble_spread`: a keypoint
+  network of `members` >= 2, each initialised apart; novelty as in ThriftyDAgger, Hoque et al.
+  2021). The threshold is set from a target rate: after each round's training, the spread
+  quantile of the round's visited states above which `gate_rate` of them lie. Elsewhere the
+  policy drives and nothing is bought.
+- **Routing** (`routes`): a one-tier run names cheaper tiers beneath its own (the *top* tier).
+  For each pair of neighbouring tiers a difference model (frame_classifier.FrameClassifier)
+  predicts whether the cheaper one's label would differ from the dearer one's by more than ε̃
+  here; a state goes to the cheapest tier from which every pair up to the top is predicted to
+  agree. The models learn from an overlap sample labelled by every tier (bought at every tier's
+  price): the run's first `overlap_rollouts` roll-outs, then a random `audit_rate` of the routed
+  states. Each audited state is first scored by the models as they stand, so the miss rate is
+  measured on states they have not seen; thresholds are tuned on a held-out part of the sample
+  to miss at most `max_miss` of its disagreements.
+
+`PerStateSupervisor` rides along in a roll-out in place of the round's tier and does both, step
+by step, so that β-mixing executes the label of the tier the state was routed to. Every
+simulated tier is asked at every step (their look-ahead and noise then evolve as in a
+demonstration); only the labels a state was routed to (or audited by) are bought and used.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from backend.learning import preprocess
+from backend.learning.dataset import LabelledDataset
+from backend.learning.frame_classifier import FrameClassifier, error_rates, threshold_for_misses
+from backend.learning.policy import KeypointPolicy, Policy
+from backend.learning.rollouts import Controller, checked_control
+from backend.sim.limits import denormalise_action
+from backend.sim.seeds import derive_seed
+from backend.supervisors.agreement import ALL_COMPONENTS, control_distances
+from backend.supervisors.base import Observation, as_label, corrected_components
+from backend.supervisors.evaluate import reset_for_episode
+
+AUDIT_STREAM = 0xA0D17  # the audit draws' random stream, apart from the tiers' own
+HELD_OUT_EVERY = 4  # every 4th roll-out of the sample tunes the thresholds instead of training
+NOT_LABELLED = -1
+
+
+# --- gating ------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def members_controls(policy: KeypointPolicy, frames: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """(N, M, 4) normalised controls of each member of a keypoint ensemble, for uint8 frames."""
+    counts = preprocess.pool_binary(preprocess.binarise(frames), policy.architecture.pool)
+    feats = preprocess.state_features(np.asarray(states, dtype=np.float64).reshape(-1, 4))
+    x = policy.pooled_input(counts)
+    return policy.forward_members(x, feats.to(policy.device)).double().cpu().numpy()
+
+
+def spread_of(members: np.ndarray) -> np.ndarray:
+    """(N,) novelty: the members' variance about their mean, averaged over the components."""
+    return members.var(axis=1).mean(axis=1)
+
+
+def ensemble_spread(
+    policy: KeypointPolicy, frames: np.ndarray, states: np.ndarray, batch: int = 200
+) -> np.ndarray:
+    """(N,) novelty of each state to the policy: how far its members disagree there."""
+    out = [
+        spread_of(members_controls(policy, frames[s : s + batch], states[s : s + batch]))
+        for s in range(0, len(frames), batch)
+    ]
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def gate_threshold(spread: np.ndarray, rate: float) -> float:
+    """The spread above which `rate` of these states lie (the target rate's threshold)."""
+    if spread.size == 0:
+        return 0.0
+    return float(np.quantile(spread, 1.0 - rate))
+
+
+# --- routing ------------------------------------------------------------------------------------
+
+
+class Router:
+    """Difference models for a chain of tiers (cheapest first, the top tier last) and the overlap
+    sample they learn from: frames labelled by every tier of the chain."""
+
+    def __init__(
+        self,
+        chain: Sequence[str],
+        compared: Sequence[Sequence[int]],
+        *,
+        eps: float,
+        max_miss: float,
+        seed: int,
+        training: dict[str, Any] | None = None,
+    ) -> None:
+        """training: FrameClassifier.fit's epochs and iteration bounds (default its own)."""
+        if len(chain) < 2 or len(compared) != len(chain) - 1:
+            raise ValueError("a router needs two tiers or more and one comparison per pair")
+        self.chain = tuple(chain)
+        self.compared = tuple(tuple(c) for c in compared)
+        self.eps, self.max_miss, self.seed = eps, max_miss, seed
+        self.training = dict(training or {})
+        self.sample = LabelledDataset()  # the frames; its labels are the top tier's
+        self.labels = np.zeros((0, len(chain), 4))  # every chain tier's label, physical
+        self.models: list[FrameClassifier | None] = [None] * (len(chain) - 1)
+        self.thresholds = [0.0] * (len(chain) - 1)
+        self.tuned: list[dict[str, Any]] = [{} for _ in self.models]  # held-out error rates
+
+    @property
+    def top(self) -> int:
+        return len(self.chain) - 1
+
+    def differ(self, labels: np.ndarray) -> np.ndarray:
+        """(N, pairs) bool: does each pair's cheaper label differ from the dearer one's by > ε̃?"""
+        return np.stack(
+            [
+                control_distances(labels[:, j], labels[:, j + 1], self.compared[j]) > self.eps
+                for j in range(self.top)
+            ],
+            axis=1,
+        )
+
+    def differs_from_top(self, labels: np.ndarray, tier: np.ndarray) -> np.ndarray:
+        """(N,) bool: does tier[k]'s label of state k differ from the top tier's by > ε̃? (The
+        top tier's comparison: the components it corrects.)"""
+        rows = np.arange(len(labels))
+        return control_distances(labels[rows, tier], labels[:, -1], self.compared[-1]) > self.eps
+
+    def add(
+        self,
+        frames: np.ndarray,
+        states: np.ndarray,
+        labels: np.ndarray,
+        rollout_ids: np.ndarray,
+        ts: np.ndarray,
+    ) -> None:
+        """States labelled by every tier of the chain: (N, chain, 4) physical labels."""
+        if len(frames) == 0:
+            return
+        self.sample.add(
+            frames, labels[:, -1], states=states, tier=self.chain[-1], rollout_id=rollout_ids, t=ts
+        )
+        self.labels = np.concatenate([self.labels, labels])
+
+    def fit(self, round_seed: int) -> None:
+        """(Re)train every pair's model on the sample; thresholds from its held-out roll-outs."""
+        if len(self.sample) == 0:
+            return
+        differ = self.differ(self.labels)
+        held = self.sample.rollout_ids % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
+        if held.all() or not held.any():  # too few roll-outs to hold some out: tune on all
+            held = np.ones(len(held), dtype=bool)
+            train_rows = held
+        else:
+            train_rows = ~held
+        for j in range(self.top):
+            model = FrameClassifier(derive_seed(self.seed, round_seed, j))
+            model.fit(self.sample.subset(train_rows), differ[train_rows, j], **self.training)
+            p = model.probabilities(self.sample.subset(held))
+            self.thresholds[j] = threshold_for_misses(p, differ[held, j], self.max_miss)
+            self.tuned[j] = {
+                "pair": f"{self.chain[j]}->{self.chain[j + 1]}",
+                "sample": int(len(self.sample)),
+                "disagreement": float(differ[:, j].mean()),
+                "threshold": self.thresholds[j],
+                **error_rates(p, differ[held, j], self.thresholds[j]),
+            }
+            self.models[j] = model
+
+    @property
+    def ready(self) -> bool:
+        return all(m is not None for m in self.models)
+
+    def disagreement_probabilities(self, frames: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """(N, pairs) each pair's predicted probability of differing."""
+        return np.stack(
+            [m.probabilities(frames, states) for m in self.models],
+            axis=1,  # type: ignore[union-attr]
+        )
+
+    def route(self, p_differ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per state, the cheapest chain index from which every pair up to the top is predicted
+        to agree, and the predicted probability that its label agrees with the top's."""
+        n = p_differ.shape[0]
+        tier = np.full(n, self.top)
+        confidence = np.ones(n)
+        open_ = np.ones(n, dtype=bool)  # still agreeing on every pair above
+        for j in range(self.top - 1, -1, -1):
+            open_ &= p_differ[:, j] < self.thresholds[j]
+            tier[open_] = j
+            confidence[open_] *= 1.0 - p_differ[open_, j]
+        return tier, confidence
+
+    # -- persistence (the overlap sample; the models are refitted from it) -----------------------
+
+    def save(self, folder: Path) -> None:
+        self.sample.save(folder / "routing-sample.npz")
+        np.save(folder / "routing-labels.npy", self.labels)
+
+    def load(self, folder: Path, round_seed: int) -> None:
+        self.sample = LabelledDataset.load(folder / "routing-sample.npz")
+        self.labels = np.load(folder / "routing-labels.npy")
+        self.fit(round_seed)
+
+
+# --- riding along -------------------------------------------------------------------------------
+
+
+@dataclass
+class StepRecord:
+    chosen: int  # chain index whose label the state got; NOT_LABELLED where the gate said no
+    routed: int  # where the router sent it (NOT_LABELLED: not gated; the top before a model)
+    audited: bool  # labelled by every tier (the overlap roll-outs, the audit draws)
+    confidence: float
+    spread: float
+    labels: np.ndarray  # (chain, 4) every tier's label (each asked; only `chosen`'s is used)
+    p_differ: np.ndarray | None = None  # each pair's predicted P(differ), where a model was asked
+
+
+class PerStateSupervisor:
+    """A roll-out's supervisor that labels per state: gated by the policy's spread, routed to
+    the cheapest tier predicted to agree with the top one (module doc). `episode()` gives the
+    last roll-out's per-step records."""
+
+    corrects = ALL_COMPONENTS  # its labels are already each tier's as_label
+
+    def __init__(
+        self,
+        tiers: Sequence[Controller],
+        policy: Policy,
+        router: Router | None,
+        *,
+        threshold: float | None,
+        audit_rate: float,
+        overlap: bool,
+    ) -> None:
+        self.tiers = list(tiers)
+        self.policy = policy
+        self.router = router
+        self.threshold = threshold  # None: every state is labelled
+        self.audit_rate = audit_rate
+        self.overlap = overlap  # every state labelled by every tier
+        self.tier = getattr(self.tiers[-1], "tier", "supervisor")
+        corrected = corrected_components(self.tiers[-1])
+        self._left_alone = [c for c in ALL_COMPONENTS if c not in corrected]
+        self.cost_per_demo = 0.0
+        self._steps: list[StepRecord] = []
+        self._rng = np.random.default_rng(AUDIT_STREAM)
+
+    def reset(self, seed: int) -> None:
+        for tier in self.tiers:
+            reset_for_episode(tier, seed)
+        self._rng = np.random.default_rng([int(seed), AUDIT_STREAM])
+        self._steps = []
+
+    def control(self, obs: Observation) -> np.ndarray:
+        frame, state = obs.frame, np.asarray(obs.state, dtype=np.float64)
+        if self.threshold is not None:
+            members = members_controls(self.policy, frame[None], state[None])  # (1, M, 4)
+            spread = float(spread_of(members)[0])
+            own = denormalise_action(np.median(members[0], axis=0))
+        else:
+            spread, own = 0.0, self.policy.act(frame, state)
+        labels = np.stack(
+            [
+                as_label(
+                    tier,
+                    checked_control(
+                        tier.control(Observation(state.copy(), frame, world=obs.world)),
+                        f"tier {getattr(tier, 'tier', '?')}",
+                    ),
+                    own,
+                )
+                for tier in self.tiers
+            ]
+        )
+        # A cheaper tier's label stands in for the top tier's: on what the top tier leaves as
+        # the policy's own (the people's gripper), it is the policy's own too.
+        labels[:-1, self._left_alone] = own[self._left_alone]
+        top = len(self.tiers) - 1
+        if self.threshold is not None and spread <= self.threshold:
+            self._steps.append(StepRecord(NOT_LABELLED, NOT_LABELLED, False, 1.0, spread, labels))
+            return own
+        routed, confidence, p = top, 1.0, None
+        if self.router is not None and self.router.ready:
+            p = self.router.disagreement_probabilities(frame[None], state[None])
+            tiers, confidences = self.router.route(p)
+            routed, confidence, p = int(tiers[0]), float(confidences[0]), p[0]
+        audited = self.router is not None and (
+            self.overlap or bool(self._rng.random() < self.audit_rate)
+        )
+        chosen = top if audited or self.overlap else routed
+        self._steps.append(StepRecord(chosen, routed, audited, confidence, spread, labels, p))
+        return labels[chosen]
+
+    def episode(self) -> list[StepRecord]:
+        return list(self._steps)
