@@ -165,8 +165,9 @@ def run_seed(task: dict[str, Any]) -> dict[str, Any]:
         tmp.mkdir()
         loop.policy.save(tmp / "policy.pt", version=loop.policy_version)
         loop.dataset.save(tmp / "dataset.npz")
-        if loop.router is not None:
-            loop.router.save(tmp)
+        for part in (loop.router, loop.risk):  # per-state runs' samples
+            if part is not None:
+                part.save(tmp)
         _write_json(tmp / "state.json", loop.state_dict())
         # The previous one is kept until the new one is in place (_resume_point reads either).
         old = where / "checkpoint.old"

@@ -60,7 +60,9 @@ from backend.learning.policy import Policy, PolicyController
 from backend.learning.rollouts import Controller, Rollout, check_labels, rollout
 from backend.learning.routing import (
     NOT_LABELLED,
+    Gate,
     PerStateSupervisor,
+    RiskModel,
     Router,
     StepRecord,
     ensemble_spread,
@@ -213,6 +215,11 @@ class HierarchicalDAgger:
         # Per-state runs (backend.learning.routing): the routing's chain and models, and the
         # gate's spread threshold for the next on-policy round (None: label every state).
         self.router: Router | None = None
+        training = {
+            "epochs": config.epochs,
+            "min_iterations": config.min_iterations,
+            "max_iterations": config.max_iterations,
+        }
         if config.routes:
             chain = [*(t.value for t in config.routes), config.tiers[0].tier.value]
             self.router = Router(
@@ -221,14 +228,11 @@ class HierarchicalDAgger:
                 eps=config.eps_agree,
                 max_miss=config.max_miss,
                 seed=config.seed,
-                # the difference models train by the run's rule for the policy
-                training={
-                    "epochs": config.epochs,
-                    "min_iterations": config.min_iterations,
-                    "max_iterations": config.max_iterations,
-                },
+                training=training,  # the difference models train by the policy's rule
             )
         self.gate_threshold: float | None = None
+        self.risk = RiskModel(config.seed, training) if config.risk_rate is not None else None
+        self.risk_threshold: float | None = None
 
     # -- where the run stands -------------------------------------------------------------------
 
@@ -509,6 +513,7 @@ class HierarchicalDAgger:
             "stopped": p.stopped,
             "history": [r.to_dict() for r in self.history],
             "gate_threshold": self.gate_threshold,
+            "risk_threshold": self.risk_threshold,
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -534,6 +539,7 @@ class HierarchicalDAgger:
         )
         self.history = [RoundRecord.from_dict(r) for r in state["history"]]
         self.gate_threshold = state.get("gate_threshold")
+        self.risk_threshold = state.get("risk_threshold")
 
     @classmethod
     def restore(
@@ -650,8 +656,10 @@ def run_offline(
     loop = HierarchicalDAgger(config, policy, dataset)
     if state is not None:
         loop.load_state_dict(state)
-        if loop.router is not None and routing_sample is not None:
-            loop.router.load(routing_sample, loop._p.global_round)
+        if routing_sample is not None:
+            for part in (loop.router, loop.risk):
+                if part is not None:
+                    part.load(routing_sample, loop._p.global_round)
     while (plan := loop.plan_round()) is not None:
         if config.per_state:
             record = _per_state_round(loop, plan, supervisors_by_tier)
@@ -703,8 +711,13 @@ def _per_state_round(
     cfg, router = loop.config, loop.router
     chain = router.chain if router is not None else (plan.tier,)
     tiers = [supervisors_by_tier[t] for t in chain]
-    first = plan.global_round == 1
-    threshold = None if first or cfg.gate_rate is None else loop.gate_threshold
+    gate = None
+    if plan.global_round > 1:  # the first round demonstrates: every state labelled
+        gate = Gate(
+            novelty=loop.gate_threshold if cfg.gate_rate is not None else None,
+            risk=loop.risk_threshold,
+            risk_model=loop.risk.model if loop.risk is not None else None,
+        )
     controller = PolicyController(loop.policy)
     rollouts, labels, kept, label_tiers, bought = [], [], [], [], []
     steps_all: list[StepRecord] = []
@@ -716,7 +729,7 @@ def _per_state_round(
             tiers,
             loop.policy,
             router,
-            threshold=threshold,
+            gate=gate,
             audit_rate=cfg.audit_rate,
             overlap=overlap,
         )
@@ -746,15 +759,27 @@ def _per_state_round(
         kept,
         label_tiers=label_tiers,
         bought=bought,
-        routing=_routing_summary(router, chain, steps_all, threshold),
+        routing=_routing_summary(router, chain, steps_all, gate),
     )
-    if router is not None and not loop.done:
+    if loop.done:
+        return record
+    if router is not None:
         router.fit(plan.global_round)
-    if cfg.gate_rate is not None and not loop.done:
-        frames = np.concatenate([r.frames for r in rollouts])
-        states = np.concatenate([r.states for r in rollouts])
+    frames = np.concatenate([r.frames for r in rollouts])
+    states = np.concatenate([r.states for r in rollouts])
+    if cfg.gate_rate is not None:
         spread = ensemble_spread(loop.policy, frames, states)
         loop.gate_threshold = gate_threshold(spread, cfg.gate_rate)
+    if loop.risk is not None and cfg.risk_rate is not None:
+        for spec, done in zip(plan.rollouts, rollouts, strict=True):
+            loop.risk.add(spec.rollout_id, done.frames, done.states, done.outcome)
+        loop.risk.fit(plan.global_round)
+        model = loop.risk.model
+        loop.risk_threshold = (
+            None
+            if model is None
+            else gate_threshold(model.probabilities(frames, states), cfg.risk_rate)
+        )
     return record
 
 
@@ -762,7 +787,7 @@ def _routing_summary(
     router: Router | None,
     chain: Sequence[str],
     steps: Sequence[StepRecord],
-    threshold: float | None,
+    gate: Gate | None,
 ) -> dict[str, Any]:
     """What a per-state round's gate and router did, and the routing's errors measured on the
     audited states (scored by the models before those states joined their sample)."""
@@ -770,7 +795,8 @@ def _routing_summary(
     summary: dict[str, Any] = {
         "visited": len(steps),
         "labelled": int((chosen != NOT_LABELLED).sum()),
-        "gate_threshold": threshold,
+        "gate_threshold": gate.novelty if gate is not None else None,
+        "risk_threshold": gate.risk if gate is not None else None,
         "labelled_by": {t: int((chosen == c).sum()) for c, t in enumerate(chain)},
     }
     if router is None:

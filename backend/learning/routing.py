@@ -7,8 +7,11 @@ states need no label at all. Two settings of a run (RunSpec) act per state inste
   unsure of it, measured by the spread of its ensemble's members (`ensemble_spread`: a keypoint
   network of `members` >= 2, each initialised apart; novelty as in ThriftyDAgger, Hoque et al.
   2021). The threshold is set from a target rate: after each round's training, the spread
-  quantile of the round's visited states above which `gate_rate` of them lie. Elsewhere the
-  policy drives and nothing is bought.
+  quantile of the round's visited states above which `gate_rate` of them lie. `risk_rate` adds
+  the second signal: a RiskModel, learnt from the run's own roll-outs and how each ended,
+  estimates P(this episode ends in outcome 0) from the frame, its threshold set alike. A state
+  is labelled where either signal is above its threshold; elsewhere the policy drives and
+  nothing is bought.
 - **Routing** (`routes`): a one-tier run names cheaper tiers beneath its own (the *top* tier).
   For each pair of neighbouring tiers a difference model (frame_classifier.FrameClassifier)
   predicts whether the cheaper one's label would differ from the dearer one's by more than ε̃
@@ -48,6 +51,8 @@ from backend.supervisors.evaluate import reset_for_episode
 
 AUDIT_STREAM = 0xA0D17  # the audit draws' random stream, apart from the tiers' own
 HELD_OUT_EVERY = 4  # every 4th roll-out of the sample tunes the thresholds instead of training
+RISK_EVERY = 4  # the risk model learns from every 4th frame of each roll-out
+RISK_STREAM = 0x815C
 NOT_LABELLED = -1
 
 
@@ -79,11 +84,68 @@ def ensemble_spread(
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def gate_threshold(spread: np.ndarray, rate: float) -> float:
-    """The spread above which `rate` of these states lie (the target rate's threshold)."""
-    if spread.size == 0:
+def gate_threshold(values: np.ndarray, rate: float) -> float:
+    """The value (spread, risk) above which `rate` of these states lie: a target rate's
+    threshold."""
+    if values.size == 0:
         return 0.0
-    return float(np.quantile(spread, 1.0 - rate))
+    return float(np.quantile(values, 1.0 - rate))
+
+
+class RiskModel:
+    """P(this roll-out ends in outcome 0 | frame, state), learnt from the run's own roll-outs:
+    every RISK_EVERY-th frame of each, answered by how its roll-out ended. The risk signal of the
+    gate (ThriftyDAgger's second one, there a learned Q-value)."""
+
+    def __init__(self, seed: int, training: dict[str, Any] | None = None) -> None:
+        self.seed = seed
+        self.training = dict(training or {})
+        self.sample = LabelledDataset()
+        self.failed = np.zeros(0, dtype=bool)
+        self.model: FrameClassifier | None = None
+
+    def add(self, rollout_id: int, frames: np.ndarray, states: np.ndarray, outcome: int) -> None:
+        at = np.arange(0, len(frames), RISK_EVERY)
+        self.sample.add(
+            frames[at],
+            np.zeros((at.size, 4)),
+            states=states[at],
+            tier="sim_expert",  # a required column; these rows carry no label
+            rollout_id=np.full(at.size, rollout_id),
+            t=at,
+        )
+        self.failed = np.concatenate([self.failed, np.full(at.size, outcome == 0)])
+
+    def fit(self, round_seed: int) -> None:
+        """Refit on the sample; no model (no risk signal) until it holds both endings."""
+        self.model = None
+        if self.failed.any() and not self.failed.all():
+            self.model = FrameClassifier(derive_seed(self.seed, round_seed, RISK_STREAM))
+            self.model.fit(self.sample, self.failed, **self.training)
+
+    def save(self, folder: Path) -> None:
+        self.sample.save(folder / "risk-sample.npz")
+        np.save(folder / "risk-failed.npy", self.failed)
+
+    def load(self, folder: Path, round_seed: int) -> None:
+        self.sample = LabelledDataset.load(folder / "risk-sample.npz")
+        self.failed = np.load(folder / "risk-failed.npy")
+        self.fit(round_seed)
+
+
+@dataclass(frozen=True)
+class Gate:
+    """Which states of an on-policy roll-out get a label: novel ones (the ensemble's spread
+    above `novelty`) or risky ones (the risk model's P(outcome 0) above `risk`). A signal whose
+    threshold is None does not gate; with neither, every state is labelled."""
+
+    novelty: float | None = None
+    risk: float | None = None
+    risk_model: FrameClassifier | None = None
+
+    @property
+    def active(self) -> bool:
+        return self.novelty is not None or (self.risk is not None and self.risk_model is not None)
 
 
 # --- routing ------------------------------------------------------------------------------------
@@ -224,6 +286,7 @@ class StepRecord:
     confidence: float
     spread: float
     labels: np.ndarray  # (chain, 4) every tier's label (each asked; only `chosen`'s is used)
+    risk: float | None = None  # the risk model's P(outcome 0), where it was asked
     p_differ: np.ndarray | None = None  # each pair's predicted P(differ), where a model was asked
 
 
@@ -240,14 +303,14 @@ class PerStateSupervisor:
         policy: Policy,
         router: Router | None,
         *,
-        threshold: float | None,
+        gate: Gate | None,
         audit_rate: float,
         overlap: bool,
     ) -> None:
         self.tiers = list(tiers)
         self.policy = policy
         self.router = router
-        self.threshold = threshold  # None: every state is labelled
+        self.gate = gate if gate is not None and gate.active else None  # None: label all
         self.audit_rate = audit_rate
         self.overlap = overlap  # every state labelled by every tier
         self.tier = getattr(self.tiers[-1], "tier", "supervisor")
@@ -265,12 +328,15 @@ class PerStateSupervisor:
 
     def control(self, obs: Observation) -> np.ndarray:
         frame, state = obs.frame, np.asarray(obs.state, dtype=np.float64)
-        if self.threshold is not None:
+        gate, spread, risk = self.gate, 0.0, None
+        if gate is not None and gate.novelty is not None:
             members = members_controls(self.policy, frame[None], state[None])  # (1, M, 4)
             spread = float(spread_of(members)[0])
             own = denormalise_action(np.median(members[0], axis=0))
         else:
-            spread, own = 0.0, self.policy.act(frame, state)
+            own = self.policy.act(frame, state)
+        if gate is not None and gate.risk is not None and gate.risk_model is not None:
+            risk = float(gate.risk_model.probabilities(frame[None], state[None])[0])
         labels = np.stack(
             [
                 as_label(
@@ -288,9 +354,14 @@ class PerStateSupervisor:
         # the policy's own (the people's gripper), it is the policy's own too.
         labels[:-1, self._left_alone] = own[self._left_alone]
         top = len(self.tiers) - 1
-        if self.threshold is not None and spread <= self.threshold:
-            self._steps.append(StepRecord(NOT_LABELLED, NOT_LABELLED, False, 1.0, spread, labels))
-            return own
+        if gate is not None:
+            novel = gate.novelty is not None and spread > gate.novelty
+            risky = risk is not None and gate.risk is not None and risk > gate.risk
+            if not (novel or risky):
+                self._steps.append(
+                    StepRecord(NOT_LABELLED, NOT_LABELLED, False, 1.0, spread, labels, risk)
+                )
+                return own
         routed, confidence, p = top, 1.0, None
         if self.router is not None and self.router.ready:
             p = self.router.disagreement_probabilities(frame[None], state[None])
@@ -300,7 +371,7 @@ class PerStateSupervisor:
             self.overlap or bool(self._rng.random() < self.audit_rate)
         )
         chosen = top if audited or self.overlap else routed
-        self._steps.append(StepRecord(chosen, routed, audited, confidence, spread, labels, p))
+        self._steps.append(StepRecord(chosen, routed, audited, confidence, spread, labels, risk, p))
         return labels[chosen]
 
     def episode(self) -> list[StepRecord]:

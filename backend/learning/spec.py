@@ -313,6 +313,16 @@ class RunSpec(BaseModel):
         "state)",
     )
 
+    risk_rate: float | None = Field(
+        default=None,
+        gt=0,
+        le=1,
+        allow_inf_nan=False,
+        description="on-policy rounds: also label about this share of the visited states, "
+        "where a model learnt from the run's roll-outs says the episode is heading for outcome "
+        "0 (none: no risk signal)",
+    )
+
     # -- online runs -------------------------------------------------------------------------------
     eval_configs: int = Field(
         default=len(TEST_SET),
@@ -464,7 +474,7 @@ class RunSpec(BaseModel):
     @property
     def per_state(self) -> bool:
         """Whether states are gated or routed one by one (backend.learning.routing)."""
-        return bool(self.routes) or self.gate_rate is not None
+        return bool(self.routes) or self.gate_rate is not None or self.risk_rate is not None
 
     def tier_cost(self, tier: str) -> float:
         """Cost of a demonstration's worth (T labels) of a tier in this run: its setting if it

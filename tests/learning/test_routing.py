@@ -19,7 +19,15 @@ from backend.learning.frame_classifier import (
     threshold_for_misses,
 )
 from backend.learning.policy import Policy
-from backend.learning.routing import Router, ensemble_spread, gate_threshold
+from backend.learning.routing import (
+    NOT_LABELLED,
+    Gate,
+    PerStateSupervisor,
+    RiskModel,
+    Router,
+    ensemble_spread,
+    gate_threshold,
+)
 from backend.learning.spec import RunSpec
 from backend.sim.limits import T
 from backend.supervisors.agreement import HUMAN_COMPONENTS
@@ -155,7 +163,7 @@ def test_per_state_settings_that_cannot_run_are_refused_naming_the_field(overrid
 
 
 def test_a_routed_gated_run_buys_the_overlap_from_every_tier_then_only_what_it_routes():
-    run = spec(gate_rate=0.4, members=2)
+    run = spec(gate_rate=0.4, members=2, risk_rate=0.2)
     policy, history = run_offline(run, progress=False)
     first, second = history
     price = {t: COST_PER_DEMO[t] / T for t in ("analytical", "sim_crowd")}
@@ -163,6 +171,7 @@ def test_a_routed_gated_run_buys_the_overlap_from_every_tier_then_only_what_it_r
         assert record.cost == pytest.approx(sum(n * price[t] for t, n in record.bought.items()))
     # Round 1: demonstrations (no gate); its first roll-out, the overlap, bought from both.
     assert first.labels == 2 * T and first.routing["gate_threshold"] is None
+    assert first.routing["risk_threshold"] is None
     assert first.bought["analytical"] >= T and first.bought["sim_crowd"] >= T
     assert first.routing["labelled"] == 2 * T
     # Round 2 is gated: about 40% of the states it visits get a label, the rest none at all.
@@ -178,7 +187,7 @@ def test_a_routed_gated_run_buys_the_overlap_from_every_tier_then_only_what_it_r
 
 def test_a_routed_run_keeps_each_label_with_the_tier_that_gave_it(tmp_path):
     checkpoints = tmp_path / "checkpoints"
-    run = spec()
+    run = spec(risk_rate=0.3)
     seen = {}
 
     def on_round(loop, record):
@@ -188,6 +197,7 @@ def test_a_routed_run_keeps_each_label_with_the_tier_that_gave_it(tmp_path):
         loop.policy.save(folder / "policy.pt", version=loop.policy_version)
         loop.dataset.save(folder / "dataset.npz")
         loop.router.save(folder)
+        loop.risk.save(folder)
         (folder / "state.json").write_text(json.dumps(loop.state_dict()))
 
     _, history = run_offline(run, progress=False, on_round=on_round)
@@ -220,3 +230,51 @@ def test_the_gate_reads_novelty_from_the_ensemble_members(frames_and_states):
     assert spread.shape == (len(frames),) and np.all(spread >= 0)
     one = RunSpec(name="g", tiers=[{"tier": "sim_expert", "demos": 1}]).initial_policy()
     assert np.all(ensemble_spread(one, frames, states) == 0)  # one member: no spread
+
+
+class _Fixed:
+    """A risk model that says the same of every state."""
+
+    def __init__(self, p: float) -> None:
+        self.p = p
+
+    def probabilities(self, frames, states):
+        return np.full(len(frames), self.p)
+
+
+@pytest.mark.parametrize(("risk", "labelled"), [(0.7, T), (0.3, 0)])
+def test_the_risk_signal_labels_the_states_it_rates_above_its_threshold(risk, labelled):
+    from backend.learning.policy import PolicyController
+    from backend.learning.rollouts import rollout
+    from backend.sim.scenes import TEST_SET
+    from backend.supervisors.sim_crowd import SimCrowdSupervisor
+
+    policy = spec().initial_policy()
+    rider = PerStateSupervisor(
+        [SimCrowdSupervisor()],
+        policy,
+        None,
+        gate=Gate(risk=0.5, risk_model=_Fixed(risk)),
+        audit_rate=0.0,
+        overlap=False,
+    )
+    rollout(PolicyController(policy), TEST_SET[1], seed=2, supervisor=rider)
+    steps = rider.episode()
+    assert sum(s.chosen != NOT_LABELLED for s in steps) == labelled
+    assert all(s.risk == risk for s in steps)
+
+
+def test_the_risk_model_learns_only_once_it_has_seen_both_endings(frames_and_states):
+    frames, states = frames_and_states
+    risk = RiskModel(seed=0, training={"min_iterations": 3, "max_iterations": 3})
+    risk.add(0, frames, states, outcome=2)
+    risk.fit(1)
+    assert risk.model is None  # no failure yet: no risk signal, the gate labels by novelty
+    risk.add(1, frames[::-1], states[::-1], outcome=0)
+    risk.fit(1)
+    assert risk.model is not None
+    assert len(risk.sample) == 2 * len(range(0, len(frames), 4)) == len(risk.failed)
+    p = risk.model.probabilities(frames, states)
+    assert p.shape == (len(frames),) and np.all((p >= 0) & (p <= 1))
+    assert not Gate().active and Gate(novelty=0.1).active
+    assert not Gate(risk=0.5).active  # a threshold without its model gates nothing

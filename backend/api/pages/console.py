@@ -276,6 +276,7 @@ NOT_IN_FORM = (
     "audit_rate",
     "max_miss",
     "gate_rate",
+    "risk_rate",
 )
 
 
