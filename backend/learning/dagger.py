@@ -721,7 +721,11 @@ def _per_state_round(
     controller = PolicyController(loop.policy)
     rollouts, labels, kept, label_tiers, bought = [], [], [], [], []
     steps_all: list[StepRecord] = []
+    gates: list[Gate | None] = []
     for spec in plan.rollouts:
+        if gate is not None and steps_all:
+            gate = _retuned(gate, steps_all, cfg.gate_rate, cfg.risk_rate)
+        gates.append(gate)
         overlap = router is not None and spec.rollout_id < cfg.overlap_rollouts
         if router is not None and not overlap and not router.ready:
             router.fit(plan.global_round)  # the overlap roll-outs are in
@@ -759,7 +763,7 @@ def _per_state_round(
         kept,
         label_tiers=label_tiers,
         bought=bought,
-        routing=_routing_summary(router, chain, steps_all, gate),
+        routing=_routing_summary(router, chain, steps_all, gates),
     )
     if loop.done:
         return record
@@ -783,11 +787,26 @@ def _per_state_round(
     return record
 
 
+def _retuned(
+    gate: Gate, steps: Sequence[StepRecord], gate_rate: float | None, risk_rate: float | None
+) -> Gate:
+    """The gate with its thresholds set from the states this round has visited so far (the
+    round's policy, the round's kind of states), so its rate keeps near the target whatever the
+    last round's states were like (demonstrations, say: far less novel to the new policy)."""
+    novelty, risk = gate.novelty, gate.risk
+    if novelty is not None and gate_rate is not None:
+        novelty = gate_threshold(np.array([s.spread for s in steps]), gate_rate)
+    risks = np.array([s.risk for s in steps if s.risk is not None])
+    if risk is not None and risk_rate is not None and risks.size:
+        risk = gate_threshold(risks, risk_rate)
+    return Gate(novelty=novelty, risk=risk, risk_model=gate.risk_model)
+
+
 def _routing_summary(
     router: Router | None,
     chain: Sequence[str],
     steps: Sequence[StepRecord],
-    gate: Gate | None,
+    gates: Sequence[Gate | None],
 ) -> dict[str, Any]:
     """What a per-state round's gate and router did, and the routing's errors measured on the
     audited states (scored by the models before those states joined their sample)."""
@@ -795,8 +814,9 @@ def _routing_summary(
     summary: dict[str, Any] = {
         "visited": len(steps),
         "labelled": int((chosen != NOT_LABELLED).sum()),
-        "gate_threshold": gate.novelty if gate is not None else None,
-        "risk_threshold": gate.risk if gate is not None else None,
+        # each roll-out's thresholds (the first from the last round, the rest from this one's)
+        "gate_threshold": [g.novelty if g is not None else None for g in gates],
+        "risk_threshold": [g.risk if g is not None else None for g in gates],
         "labelled_by": {t: int((chosen == c).sum()) for c, t in enumerate(chain)},
     }
     if router is None:

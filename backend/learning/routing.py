@@ -6,8 +6,9 @@ states need no label at all. Two settings of a run (RunSpec) act per state inste
 - **Gating** (`gate_rate`): in the on-policy rounds a state is labelled only where the policy is
   unsure of it, measured by the spread of its ensemble's members (`ensemble_spread`: a keypoint
   network of `members` >= 2, each initialised apart; novelty as in ThriftyDAgger, Hoque et al.
-  2021). The threshold is set from a target rate: after each round's training, the spread
-  quantile of the round's visited states above which `gate_rate` of them lie. `risk_rate` adds
+  2021). The threshold is set from a target rate: the spread above which `gate_rate` of the
+  states lie — at a round's start those of the last round (under the newly trained policy),
+  after each roll-out those this round has visited so far. `risk_rate` adds
   the second signal: a RiskModel, learnt from the run's own roll-outs and how each ended,
   estimates P(this episode ends in outcome 0) from the frame, its threshold set alike. A state
   is labelled where either signal is above its threshold; elsewhere the policy drives and

@@ -170,8 +170,8 @@ def test_a_routed_gated_run_buys_the_overlap_from_every_tier_then_only_what_it_r
     for record in history:
         assert record.cost == pytest.approx(sum(n * price[t] for t, n in record.bought.items()))
     # Round 1: demonstrations (no gate); its first roll-out, the overlap, bought from both.
-    assert first.labels == 2 * T and first.routing["gate_threshold"] is None
-    assert first.routing["risk_threshold"] is None
+    assert first.labels == 2 * T and first.routing["gate_threshold"] == [None, None]
+    assert first.routing["risk_threshold"] == [None, None]
     assert first.bought["analytical"] >= T and first.bought["sim_crowd"] >= T
     assert first.routing["labelled"] == 2 * T
     # Round 2 is gated: about 40% of the states it visits get a label, the rest none at all.
