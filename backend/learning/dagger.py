@@ -55,7 +55,6 @@ import numpy as np
 from tqdm import tqdm
 
 from backend.learning.dataset import LabelledDataset
-from backend.learning.frame_classifier import error_rates
 from backend.learning.policy import Policy, PolicyController
 from backend.learning.rollouts import Controller, Rollout, check_labels, rollout
 from backend.learning.routing import (
@@ -67,6 +66,7 @@ from backend.learning.routing import (
     StepRecord,
     ensemble_spread,
     gate_threshold,
+    round_summary,
 )
 from backend.learning.spec import RunSpec, Strategy, seeded_policy
 from backend.learning.training import TrainingConfig, mean_loss, train
@@ -724,7 +724,7 @@ def _per_state_round(
     gates: list[Gate | None] = []
     for spec in plan.rollouts:
         if gate is not None and steps_all:
-            gate = _retuned(gate, steps_all, cfg.gate_rate, cfg.risk_rate)
+            gate = gate.retuned(steps_all, cfg.gate_rate, cfg.risk_rate)
         gates.append(gate)
         overlap = router is not None and spec.rollout_id < cfg.overlap_rollouts
         if router is not None and not overlap and not router.ready:
@@ -763,7 +763,7 @@ def _per_state_round(
         kept,
         label_tiers=label_tiers,
         bought=bought,
-        routing=_routing_summary(router, chain, steps_all, gates),
+        routing=round_summary(router, chain, steps_all, gates),
     )
     if loop.done:
         return record
@@ -785,67 +785,6 @@ def _per_state_round(
             else gate_threshold(model.probabilities(frames, states), cfg.risk_rate)
         )
     return record
-
-
-def _retuned(
-    gate: Gate, steps: Sequence[StepRecord], gate_rate: float | None, risk_rate: float | None
-) -> Gate:
-    """The gate with its thresholds set from the states this round has visited so far (the
-    round's policy, the round's kind of states), so its rate keeps near the target whatever the
-    last round's states were like (demonstrations, say: far less novel to the new policy)."""
-    novelty, risk = gate.novelty, gate.risk
-    if novelty is not None and gate_rate is not None:
-        novelty = gate_threshold(np.array([s.spread for s in steps]), gate_rate)
-    risks = np.array([s.risk for s in steps if s.risk is not None])
-    if risk is not None and risk_rate is not None and risks.size:
-        risk = gate_threshold(risks, risk_rate)
-    return Gate(novelty=novelty, risk=risk, risk_model=gate.risk_model)
-
-
-def _routing_summary(
-    router: Router | None,
-    chain: Sequence[str],
-    steps: Sequence[StepRecord],
-    gates: Sequence[Gate | None],
-) -> dict[str, Any]:
-    """What a per-state round's gate and router did, and the routing's errors measured on the
-    audited states (scored by the models before those states joined their sample)."""
-    chosen = np.array([s.chosen for s in steps])
-    summary: dict[str, Any] = {
-        "visited": len(steps),
-        "labelled": int((chosen != NOT_LABELLED).sum()),
-        # each roll-out's thresholds (the first from the last round, the rest from this one's)
-        "gate_threshold": [g.novelty if g is not None else None for g in gates],
-        "risk_threshold": [g.risk if g is not None else None for g in gates],
-        "labelled_by": {t: int((chosen == c).sum()) for c, t in enumerate(chain)},
-    }
-    if router is None:
-        return summary
-    routed = np.array([s.routed for s in steps])
-    summary["routed_to"] = {t: int((routed == c).sum()) for c, t in enumerate(chain)}
-    scored = [s for s in steps if s.audited and s.p_differ is not None]
-    summary["audited"] = int(sum(s.audited for s in steps))
-    summary["scored_audits"] = len(scored)
-    if scored:
-        all_labels = np.stack([s.labels for s in scored])
-        p = np.stack([s.p_differ for s in scored])
-        differ = router.differ(all_labels)
-        summary["pairs"] = [
-            {
-                "pair": f"{chain[j]}->{chain[j + 1]}",
-                "threshold": router.thresholds[j],
-                **error_rates(p[:, j], differ[:, j], router.thresholds[j]),
-            }
-            for j in range(router.top)
-        ]
-        cheaper = np.array([s.routed < router.top for s in scored])
-        wrong = router.differs_from_top(all_labels, np.array([s.routed for s in scored]))
-        summary["routed_cheaper"] = int(cheaper.sum())
-        summary["routed_cheaper_wrong"] = int((cheaper & wrong).sum())
-        cheapest = np.zeros(len(scored), dtype=int)
-        summary["cheapest_differs"] = int(router.differs_from_top(all_labels, cheapest).sum())
-    summary["tuned"] = [dict(t) for t in router.tuned]
-    return summary
 
 
 def _rollout_with(
