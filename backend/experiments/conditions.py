@@ -47,8 +47,9 @@ class Condition:
 _AE = (("analytical", 100), ("sim_expert", 60))
 _AC = (("analytical", 100), ("sim_crowd", 60))
 _E = (("sim_expert", 160),)
-# The ensemble measures novelty (3 members, acting by their median); a third of the states.
-_GATED = (("members", 3), ("gate_rate", 0.3))
+# Novelty (the spread of 3 members, acting by their median) picks a fifth of the states, risk
+# (a model of P(outcome 0) learnt from the run's roll-outs) a tenth: at most 30% labelled.
+_GATED = (("members", 3), ("gate_rate", 0.2), ("risk_rate", 0.1))
 _ROUTED = (("routes", ("analytical", "sim_crowd")), ("overlap_rollouts", 20), ("audit_rate", 0.1))
 SCALED_SETTINGS = frozenset({"overlap_rollouts"})
 
@@ -70,7 +71,7 @@ CONDITIONS: tuple[Condition, ...] = (
     ),
     Condition("paper_network", _AE, network="paper", about="the hierarchy, the paper's network"),
     # Labels per state (issue 15): the expert's 160 roll-outs, each state gated (labelled only
-    # where the policy's ensemble is unsure) and/or routed (to the cheapest tier predicted to
+    # where the policy's ensemble is unsure or the episode looks headed for failure) and/or routed (to the cheapest tier predicted to
     # agree with the expert there). Rate and audit share are set a priori, not tuned.
     Condition("gated", _E, about="the expert on the states the gate picks", settings=_GATED),
     Condition("routed", _E, about="each state to the cheapest tier", settings=_ROUTED),
