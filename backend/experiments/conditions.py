@@ -71,8 +71,9 @@ CONDITIONS: tuple[Condition, ...] = (
     ),
     Condition("paper_network", _AE, network="paper", about="the hierarchy, the paper's network"),
     # Labels per state (issue 15): the expert's 160 roll-outs, each state gated (labelled only
-    # where the policy's ensemble is unsure or the episode looks headed for failure) and/or routed (to the cheapest tier predicted to
-    # agree with the expert there). Rate and audit share are set a priori, not tuned.
+    # where the policy's ensemble is unsure or the episode looks headed for failure) and/or
+    # routed (to the cheapest tier predicted to agree with the expert there). Rates and audit
+    # share are set a priori, not tuned.
     Condition("gated", _E, about="the expert on the states the gate picks", settings=_GATED),
     Condition("routed", _E, about="each state to the cheapest tier", settings=_ROUTED),
     Condition("routed_gated", _E, about="gated, then routed", settings=_GATED + _ROUTED),

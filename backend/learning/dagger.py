@@ -64,8 +64,6 @@ from backend.learning.routing import (
     RiskModel,
     Router,
     StepRecord,
-    ensemble_spread,
-    gate_threshold,
     round_summary,
 )
 from backend.learning.spec import RunSpec, Strategy, seeded_policy
@@ -230,9 +228,7 @@ class HierarchicalDAgger:
                 seed=config.seed,
                 training=training,  # the difference models train by the policy's rule
             )
-        self.gate_threshold: float | None = None
         self.risk = RiskModel(config.seed, training) if config.risk_rate is not None else None
-        self.risk_threshold: float | None = None
 
     # -- where the run stands -------------------------------------------------------------------
 
@@ -512,8 +508,6 @@ class HierarchicalDAgger:
             "next_rollout_id": p.next_rollout_id,
             "stopped": p.stopped,
             "history": [r.to_dict() for r in self.history],
-            "gate_threshold": self.gate_threshold,
-            "risk_threshold": self.risk_threshold,
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -538,8 +532,6 @@ class HierarchicalDAgger:
             stopped=state.get("stopped"),
         )
         self.history = [RoundRecord.from_dict(r) for r in state["history"]]
-        self.gate_threshold = state.get("gate_threshold")
-        self.risk_threshold = state.get("risk_threshold")
 
     @classmethod
     def restore(
@@ -711,21 +703,14 @@ def _per_state_round(
     cfg, router = loop.config, loop.router
     chain = router.chain if router is not None else (plan.tier,)
     tiers = [supervisors_by_tier[t] for t in chain]
-    gate = None
-    if plan.global_round > 1:  # the first round demonstrates: every state labelled
-        gate = Gate(
-            novelty=loop.gate_threshold if cfg.gate_rate is not None else None,
-            risk=loop.risk_threshold,
-            risk_model=loop.risk.model if loop.risk is not None else None,
-        )
+    on_policy = plan.global_round > 1  # the first round demonstrates: every state labelled
+    risk_model = loop.risk.model if on_policy and loop.risk is not None else None
+    novelty = on_policy and cfg.gate_rate is not None
     controller = PolicyController(loop.policy)
     rollouts, labels, kept, label_tiers, bought = [], [], [], [], []
     steps_all: list[StepRecord] = []
     gates: list[Gate | None] = []
     for spec in plan.rollouts:
-        if gate is not None and steps_all:
-            gate = gate.retuned(steps_all, cfg.gate_rate, cfg.risk_rate)
-        gates.append(gate)
         overlap = router is not None and spec.rollout_id < cfg.overlap_rollouts
         if router is not None and not overlap and not router.ready:
             router.fit(plan.global_round)  # the overlap roll-outs are in
@@ -733,12 +718,18 @@ def _per_state_round(
             tiers,
             loop.policy,
             router,
-            gate=gate,
+            novelty=novelty,
+            risk_model=risk_model,
             audit_rate=cfg.audit_rate,
             overlap=overlap,
         )
         done = rollout(controller, spec.config, seed=spec.seed, beta=plan.beta, supervisor=rider)
         steps = rider.episode()
+        gate = None
+        if novelty or risk_model is not None:
+            gate = Gate.from_rates([*steps_all, *steps], cfg.gate_rate, cfg.risk_rate)
+            steps = gate.applied(steps)
+        gates.append(gate)
         chosen = np.array([s.chosen for s in steps])
         audited = np.array([s.audited for s in steps])
         rollouts.append(done)
@@ -769,21 +760,10 @@ def _per_state_round(
         return record
     if router is not None:
         router.fit(plan.global_round)
-    frames = np.concatenate([r.frames for r in rollouts])
-    states = np.concatenate([r.states for r in rollouts])
-    if cfg.gate_rate is not None:
-        spread = ensemble_spread(loop.policy, frames, states)
-        loop.gate_threshold = gate_threshold(spread, cfg.gate_rate)
-    if loop.risk is not None and cfg.risk_rate is not None:
+    if loop.risk is not None:
         for spec, done in zip(plan.rollouts, rollouts, strict=True):
             loop.risk.add(spec.rollout_id, done.frames, done.states, done.outcome)
         loop.risk.fit(plan.global_round)
-        model = loop.risk.model
-        loop.risk_threshold = (
-            None
-            if model is None
-            else gate_threshold(model.probabilities(frames, states), cfg.risk_rate)
-        )
     return record
 
 

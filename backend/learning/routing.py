@@ -6,13 +6,14 @@ states need no label at all. Two settings of a run (RunSpec) act per state inste
 - **Gating** (`gate_rate`): in the on-policy rounds a state is labelled only where the policy is
   unsure of it, measured by the spread of its ensemble's members (`ensemble_spread`: a keypoint
   network of `members` >= 2, each initialised apart; novelty as in ThriftyDAgger, Hoque et al.
-  2021). The threshold is set from a target rate: the spread above which `gate_rate` of the
-  states lie — at a round's start those of the last round (under the newly trained policy),
-  after each roll-out those this round has visited so far. `risk_rate` adds
-  the second signal: a RiskModel, learnt from the run's own roll-outs and how each ended,
-  estimates P(this episode ends in outcome 0) from the frame, its threshold set alike. A state
-  is labelled where either signal is above its threshold; elsewhere the policy drives and
-  nothing is bought.
+  2021). `risk_rate` adds the second signal: a RiskModel, learnt from the run's own roll-outs and
+  how each ended, estimates P(this episode ends in outcome 0) from the frame. A state is labelled
+  where either signal is above its threshold, and each threshold is set from a target rate: the
+  value above which that share of the states the round has visited lie. The gate chooses once a
+  roll-out is over, as a person labels a recorded roll-out, so its thresholds count the
+  roll-out's own states and a round's rate keeps near its target from its first roll-out on
+  (thresholds carried over from the last round's states, under the policy newly trained on them,
+  labelled most of a round's first roll-out).
 - **Routing** (`routes`): a one-tier run names cheaper tiers beneath its own (the *top* tier).
   For each pair of neighbouring tiers a difference model (frame_classifier.FrameClassifier)
   predicts whether the cheaper one's label would differ from the dearer one's by more than ε̃
@@ -23,8 +24,9 @@ states need no label at all. Two settings of a run (RunSpec) act per state inste
   measured on states they have not seen; thresholds are tuned on a held-out part of the sample
   to miss at most `max_miss` of its disagreements.
 
-`PerStateSupervisor` rides along in a roll-out in place of the round's tier and does both, step
-by step, so that β-mixing executes the label of the tier the state was routed to. Every
+`PerStateSupervisor` rides along in a roll-out in place of the round's tier: it measures the
+gate's signals and routes step by step, so that β-mixing executes the label of the tier the state
+was routed to; `Gate.applied` then drops the labels the gate does not buy. Every
 simulated tier is asked at every step (their look-ahead and noise then evolve as in a
 demonstration); only the labels a state was routed to (or audited by) are bought and used.
 """
@@ -32,7 +34,7 @@ demonstration); only the labels a state was routed to (or audited by) are bought
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -142,26 +144,38 @@ class Gate:
 
     novelty: float | None = None
     risk: float | None = None
-    risk_model: FrameClassifier | None = None
+
+    @classmethod
+    def from_rates(
+        cls, steps: Sequence[StepRecord], gate_rate: float | None, risk_rate: float | None
+    ) -> Gate:
+        """Thresholds above which about these shares of `steps` lie (those measured: a rate
+        without its signal gates nothing)."""
+        spreads = np.array([s.spread for s in steps if s.spread is not None])
+        risks = np.array([s.risk for s in steps if s.risk is not None])
+        return cls(
+            novelty=gate_threshold(spreads, gate_rate) if gate_rate and spreads.size else None,
+            risk=gate_threshold(risks, risk_rate) if risk_rate and risks.size else None,
+        )
 
     @property
     def active(self) -> bool:
-        return self.novelty is not None or (self.risk is not None and self.risk_model is not None)
+        return self.novelty is not None or self.risk is not None
 
-    def retuned(
-        self, steps: Sequence[StepRecord], gate_rate: float | None, risk_rate: float | None
-    ) -> Gate:
-        """This gate with its thresholds set from the states a round has visited so far (the
-        round's policy, the round's kind of states), so its rate keeps near the target whatever
-        the last round's states were like (demonstrations, say: far less novel to the new
-        policy)."""
-        novelty, risk = self.novelty, self.risk
-        if novelty is not None and gate_rate is not None:
-            novelty = gate_threshold(np.array([s.spread for s in steps]), gate_rate)
-        risks = np.array([s.risk for s in steps if s.risk is not None])
-        if risk is not None and risk_rate is not None and risks.size:
-            risk = gate_threshold(risks, risk_rate)
-        return Gate(novelty=novelty, risk=risk, risk_model=self.risk_model)
+    def passes(self, step: StepRecord) -> bool:
+        novel = self.novelty is not None and step.spread is not None and step.spread > self.novelty
+        risky = self.risk is not None and step.risk is not None and step.risk > self.risk
+        return novel or risky or not self.active
+
+    def applied(self, steps: Sequence[StepRecord]) -> list[StepRecord]:
+        """The roll-out's records with the states the gate leaves out unlabelled (nor audited:
+        nothing is bought for them)."""
+        return [
+            s
+            if self.passes(s)
+            else replace(s, chosen=NOT_LABELLED, routed=NOT_LABELLED, audited=False)
+            for s in steps
+        ]
 
 
 # --- routing ------------------------------------------------------------------------------------
@@ -297,19 +311,19 @@ class Router:
 @dataclass
 class StepRecord:
     chosen: int  # chain index whose label the state got; NOT_LABELLED where the gate said no
-    routed: int  # where the router sent it (NOT_LABELLED: not gated; the top before a model)
+    routed: int  # where the router sent it (NOT_LABELLED: gated out; the top before a model)
     audited: bool  # labelled by every tier (the overlap roll-outs, the audit draws)
     confidence: float
-    spread: float
     labels: np.ndarray  # (chain, 4) every tier's label (each asked; only `chosen`'s is used)
+    spread: float | None = None  # the ensemble's spread, where the gate measures novelty
     risk: float | None = None  # the risk model's P(outcome 0), where it was asked
     p_differ: np.ndarray | None = None  # each pair's predicted P(differ), where a model was asked
 
 
 class PerStateSupervisor:
-    """A roll-out's supervisor that labels per state: gated by the policy's spread, routed to
-    the cheapest tier predicted to agree with the top one (module doc). `episode()` gives the
-    last roll-out's per-step records."""
+    """A roll-out's supervisor that labels per state: it measures the gate's signals and routes
+    each state to the cheapest tier predicted to agree with the top one (module doc).
+    `episode()` gives the last roll-out's per-step records, for a Gate to choose from."""
 
     corrects = ALL_COMPONENTS  # its labels are already each tier's as_label
 
@@ -319,14 +333,16 @@ class PerStateSupervisor:
         policy: Policy,
         router: Router | None,
         *,
-        gate: Gate | None,
+        novelty: bool = False,
+        risk_model: FrameClassifier | None = None,
         audit_rate: float,
         overlap: bool,
     ) -> None:
         self.tiers = list(tiers)
         self.policy = policy
         self.router = router
-        self.gate = gate if gate is not None and gate.active else None  # None: label all
+        self.novelty = novelty  # measure the ensemble's spread (the policy acts by its median)
+        self.risk_model = risk_model
         self.audit_rate = audit_rate
         self.overlap = overlap  # every state labelled by every tier
         self.tier = getattr(self.tiers[-1], "tier", "supervisor")
@@ -344,15 +360,15 @@ class PerStateSupervisor:
 
     def control(self, obs: Observation) -> np.ndarray:
         frame, state = obs.frame, np.asarray(obs.state, dtype=np.float64)
-        gate, spread, risk = self.gate, 0.0, None
-        if gate is not None and gate.novelty is not None:
+        spread, risk = None, None
+        if self.novelty:
             members = members_controls(self.policy, frame[None], state[None])  # (1, M, 4)
             spread = float(spread_of(members)[0])
             own = denormalise_action(np.median(members[0], axis=0))
         else:
             own = self.policy.act(frame, state)
-        if gate is not None and gate.risk is not None and gate.risk_model is not None:
-            risk = float(gate.risk_model.probabilities(frame[None], state[None])[0])
+        if self.risk_model is not None:
+            risk = float(self.risk_model.probabilities(frame[None], state[None])[0])
         labels = np.stack(
             [
                 as_label(
@@ -370,14 +386,6 @@ class PerStateSupervisor:
         # the policy's own (the people's gripper), it is the policy's own too.
         labels[:-1, self._left_alone] = own[self._left_alone]
         top = len(self.tiers) - 1
-        if gate is not None:
-            novel = gate.novelty is not None and spread > gate.novelty
-            risky = risk is not None and gate.risk is not None and risk > gate.risk
-            if not (novel or risky):
-                self._steps.append(
-                    StepRecord(NOT_LABELLED, NOT_LABELLED, False, 1.0, spread, labels, risk)
-                )
-                return own
         routed, confidence, p = top, 1.0, None
         if self.router is not None and self.router.ready:
             p = self.router.disagreement_probabilities(frame[None], state[None])
@@ -387,7 +395,7 @@ class PerStateSupervisor:
             self.overlap or bool(self._rng.random() < self.audit_rate)
         )
         chosen = top if audited or self.overlap else routed
-        self._steps.append(StepRecord(chosen, routed, audited, confidence, spread, labels, risk, p))
+        self._steps.append(StepRecord(chosen, routed, audited, confidence, labels, spread, risk, p))
         return labels[chosen]
 
     def episode(self) -> list[StepRecord]:
@@ -409,7 +417,7 @@ def round_summary(
     summary: dict[str, Any] = {
         "visited": len(steps),
         "labelled": int((chosen != NOT_LABELLED).sum()),
-        # each roll-out's thresholds (the first from the last round, the rest from this one's)
+        # each roll-out's thresholds (from the round's states up to and with its own)
         "gate_threshold": [g.novelty if g is not None else None for g in gates],
         "risk_threshold": [g.risk if g is not None else None for g in gates],
         "labelled_by": {t: int((chosen == c).sum()) for c, t in enumerate(chain)},

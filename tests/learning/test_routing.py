@@ -25,6 +25,7 @@ from backend.learning.routing import (
     PerStateSupervisor,
     RiskModel,
     Router,
+    StepRecord,
     ensemble_spread,
     gate_threshold,
 )
@@ -251,17 +252,33 @@ def test_the_risk_signal_labels_the_states_it_rates_above_its_threshold(risk, la
 
     policy = spec().initial_policy()
     rider = PerStateSupervisor(
-        [SimCrowdSupervisor()],
-        policy,
-        None,
-        gate=Gate(risk=0.5, risk_model=_Fixed(risk)),
-        audit_rate=0.0,
-        overlap=False,
+        [SimCrowdSupervisor()], policy, None, risk_model=_Fixed(risk), audit_rate=0.0, overlap=False
     )
     rollout(PolicyController(policy), TEST_SET[1], seed=2, supervisor=rider)
-    steps = rider.episode()
+    steps = Gate(risk=0.5).applied(rider.episode())
     assert sum(s.chosen != NOT_LABELLED for s in steps) == labelled
-    assert all(s.risk == risk for s in steps)
+    assert all(s.risk == risk and s.spread is None for s in steps)
+
+
+def test_the_gate_sets_its_thresholds_from_target_rates_over_the_states_given():
+    rng = np.random.default_rng(0)
+    labels = np.zeros((1, 4))
+    steps = [
+        StepRecord(0, 0, True, 1.0, labels, spread=float(a), risk=float(b))
+        for a, b in rng.random((1000, 2))
+    ]
+    gate = Gate.from_rates(steps, gate_rate=0.2, risk_rate=0.1)
+    kept = gate.applied(steps)
+    novel = sum(s.spread > gate.novelty for s in steps)
+    risky = sum(s.risk > gate.risk for s in steps)
+    assert (novel, risky) == (200, 100)
+    out = [s for s in kept if s.chosen == NOT_LABELLED]
+    assert max(novel, risky) <= len(steps) - len(out) <= novel + risky
+    assert all(s.routed == NOT_LABELLED and not s.audited for s in out)
+    # a rate whose signal was not measured gates nothing; with neither, every state is labelled
+    unmeasured = [StepRecord(0, 0, False, 1.0, labels)] * 3
+    assert Gate.from_rates(unmeasured, 0.2, 0.1) == Gate()
+    assert all(a is b for a, b in zip(Gate().applied(unmeasured), unmeasured, strict=True))
 
 
 def test_the_risk_model_learns_only_once_it_has_seen_both_endings(frames_and_states):
@@ -276,5 +293,3 @@ def test_the_risk_model_learns_only_once_it_has_seen_both_endings(frames_and_sta
     assert len(risk.sample) == 2 * len(range(0, len(frames), 4)) == len(risk.failed)
     p = risk.model.probabilities(frames, states)
     assert p.shape == (len(frames),) and np.all((p >= 0) & (p <= 1))
-    assert not Gate().active and Gate(novelty=0.1).active
-    assert not Gate(risk=0.5).active  # a threshold without its model gates nothing
