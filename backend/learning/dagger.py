@@ -747,6 +747,13 @@ def _per_state_round(
                 at,
             )
         steps_all.extend(steps)
+        if router is not None and router.ready:  # the round's audits: its states as they are
+            scored = [s for s in steps_all if s.audited and s.p_differ is not None]
+            if scored:
+                router.retune(
+                    np.stack([s.p_differ for s in scored]),
+                    router.differ(np.stack([s.labels for s in scored])),
+                )
     record = loop.complete_round(
         plan,
         rollouts,

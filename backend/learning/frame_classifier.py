@@ -94,10 +94,11 @@ class FrameClassifier:
 
 def threshold_for_misses(p_yes: np.ndarray, yes: np.ndarray, max_miss: float) -> float:
     """The decision threshold (say yes when p >= it) that misses at most `max_miss` of the
-    positives among these held-out examples: their max_miss quantile, taken low. With no
-    positive to go by, 0: every frame is a yes (the safe answer, not a guess)."""
+    positives among these held-out examples: their max_miss quantile, taken low. With fewer
+    positives than 1 / max_miss to go by (too few to show a miss rate that low), 0: every frame
+    is a yes (the safe answer, not a guess)."""
     positives = np.sort(np.asarray(p_yes, dtype=np.float64)[np.asarray(yes, dtype=bool)])
-    if positives.size == 0:
+    if positives.size == 0 or (max_miss > 0 and positives.size * max_miss < 1.0 - 1e-9):
         return 0.0
     missed = int(np.floor(max_miss * positives.size))  # this many may fall below
     return float(positives[missed])
@@ -105,7 +106,12 @@ def threshold_for_misses(p_yes: np.ndarray, yes: np.ndarray, max_miss: float) ->
 
 def error_rates(p_yes: np.ndarray, yes: np.ndarray, threshold: float) -> dict[str, float | int]:
     """Miss rate (positives below the threshold) and false-alarm rate (negatives at or above)."""
-    said = np.asarray(p_yes) >= threshold
+    return decision_errors(np.asarray(p_yes) >= threshold, yes)
+
+
+def decision_errors(said: np.ndarray, yes: np.ndarray) -> dict[str, float | int]:
+    """Miss rate (positives said no) and false-alarm rate (negatives said yes) of decisions."""
+    said = np.asarray(said, dtype=bool)
     yes = np.asarray(yes, dtype=bool)
     pos, neg = int(yes.sum()), int((~yes).sum())
     return {

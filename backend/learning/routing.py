@@ -21,8 +21,10 @@ states need no label at all. Two settings of a run (RunSpec) act per state inste
   agree. The models learn from an overlap sample labelled by every tier (bought at every tier's
   price): the run's first `overlap_rollouts` roll-outs, then a random `audit_rate` of the routed
   states. Each audited state is first scored by the models as they stand, so the miss rate is
-  measured on states they have not seen; thresholds are tuned on a held-out part of the sample
-  to miss at most `max_miss` of its disagreements.
+  measured on states they have not seen; thresholds are tuned to miss at most `max_miss` of the
+  disagreements on held-out roll-outs of the sample and, after each roll-out, on the round's
+  audits so far too (the states the policy visits now, which the sample's older ones may not
+  resemble). Fewer than 1 / `max_miss` disagreements to tune on send every state to the top.
 
 `PerStateSupervisor` rides along in a roll-out in place of the round's tier: it measures the
 gate's signals and routes step by step, so that β-mixing executes the label of the tier the state
@@ -43,7 +45,12 @@ import torch
 
 from backend.learning import preprocess
 from backend.learning.dataset import LabelledDataset
-from backend.learning.frame_classifier import FrameClassifier, error_rates, threshold_for_misses
+from backend.learning.frame_classifier import (
+    FrameClassifier,
+    decision_errors,
+    error_rates,
+    threshold_for_misses,
+)
 from backend.learning.policy import KeypointPolicy, Policy
 from backend.learning.rollouts import Controller, checked_control
 from backend.sim.limits import denormalise_action
@@ -206,6 +213,10 @@ class Router:
         self.labels = np.zeros((0, len(chain), 4))  # every chain tier's label, physical
         self.models: list[FrameClassifier | None] = [None] * (len(chain) - 1)
         self.thresholds = [0.0] * (len(chain) - 1)
+        # each pair's held-out predictions and answers, which its threshold is tuned on
+        self._held: list[tuple[np.ndarray, np.ndarray]] = [
+            (np.zeros(0), np.zeros(0, dtype=bool)) for _ in self.models
+        ]
         self.tuned: list[dict[str, Any]] = [{} for _ in self.models]  # held-out error rates
 
     @property
@@ -245,29 +256,51 @@ class Router:
         self.labels = np.concatenate([self.labels, labels])
 
     def fit(self, round_seed: int) -> None:
-        """(Re)train every pair's model on the sample; thresholds from its held-out roll-outs."""
+        """(Re)train every pair's model on the sample; thresholds from its held-out roll-outs
+        (every HELD_OUT_EVERY-th, else the newest). From one roll-out alone nothing can be
+        held out: the models learn from it, and every state still goes to the top tier."""
         if len(self.sample) == 0:
             return
         differ = self.differ(self.labels)
-        held = self.sample.rollout_ids % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
-        if held.all() or not held.any():  # too few roll-outs to hold some out: tune on all
-            held = np.ones(len(held), dtype=bool)
-            train_rows = held
-        else:
-            train_rows = ~held
+        ids = self.sample.rollout_ids
+        held = ids % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
+        if held.all() or not held.any():
+            held = ids == ids.max()
+        train_rows = ~held if not held.all() else held
         for j in range(self.top):
             model = FrameClassifier(derive_seed(self.seed, round_seed, j))
             model.fit(self.sample.subset(train_rows), differ[train_rows, j], **self.training)
-            p = model.probabilities(self.sample.subset(held))
-            self.thresholds[j] = threshold_for_misses(p, differ[held, j], self.max_miss)
-            self.tuned[j] = {
-                "pair": f"{self.chain[j]}->{self.chain[j + 1]}",
-                "sample": int(len(self.sample)),
-                "disagreement": float(differ[:, j].mean()),
-                "threshold": self.thresholds[j],
-                **error_rates(p, differ[held, j], self.thresholds[j]),
-            }
             self.models[j] = model
+            if held.all():
+                self._held[j] = (np.zeros(0), np.zeros(0, dtype=bool))
+            else:
+                self._held[j] = (model.probabilities(self.sample.subset(held)), differ[held, j])
+            self._tune(j)
+
+    def retune(self, p_differ: np.ndarray, differ: np.ndarray) -> None:
+        """Thresholds from the held-out roll-outs and these states besides: (N, pairs) the
+        models' predictions made before the states were learnt from, and whether each pair
+        differed there (a round's audits: the states the policy visits now)."""
+        for j in range(self.top):
+            self._tune(j, p_differ[:, j], differ[:, j])
+
+    def _tune(
+        self, j: int, p_more: np.ndarray | None = None, yes_more: np.ndarray | None = None
+    ) -> None:
+        p, yes = self._held[j]
+        if p_more is not None and yes_more is not None:
+            p, yes = np.concatenate([p, p_more]), np.concatenate([yes, yes_more])
+        self.thresholds[j] = threshold_for_misses(p, yes, self.max_miss)
+        self.tuned[j] = {
+            "pair": f"{self.chain[j]}->{self.chain[j + 1]}",
+            "sample": int(len(self.sample)),
+            "disagreement": float(self.differ(self.labels)[:, j].mean())
+            if len(self.labels)
+            else 0.0,
+            "tuned_on": int(len(p)),
+            "threshold": self.thresholds[j],
+            **error_rates(p, yes, self.thresholds[j]),
+        }
 
     @property
     def ready(self) -> bool:
@@ -318,6 +351,7 @@ class StepRecord:
     spread: float | None = None  # the ensemble's spread, where the gate measures novelty
     risk: float | None = None  # the risk model's P(outcome 0), where it was asked
     p_differ: np.ndarray | None = None  # each pair's predicted P(differ), where a model was asked
+    said_differ: np.ndarray | None = None  # each pair's decision then (p_differ >= threshold)
 
 
 class PerStateSupervisor:
@@ -386,16 +420,19 @@ class PerStateSupervisor:
         # the policy's own (the people's gripper), it is the policy's own too.
         labels[:-1, self._left_alone] = own[self._left_alone]
         top = len(self.tiers) - 1
-        routed, confidence, p = top, 1.0, None
+        routed, confidence, p, said = top, 1.0, None, None
         if self.router is not None and self.router.ready:
             p = self.router.disagreement_probabilities(frame[None], state[None])
             tiers, confidences = self.router.route(p)
             routed, confidence, p = int(tiers[0]), float(confidences[0]), p[0]
+            said = p >= np.array(self.router.thresholds)
         audited = self.router is not None and (
             self.overlap or bool(self._rng.random() < self.audit_rate)
         )
         chosen = top if audited or self.overlap else routed
-        self._steps.append(StepRecord(chosen, routed, audited, confidence, labels, spread, risk, p))
+        self._steps.append(
+            StepRecord(chosen, routed, audited, confidence, labels, spread, risk, p, said)
+        )
         return labels[chosen]
 
     def episode(self) -> list[StepRecord]:
@@ -431,14 +468,10 @@ def round_summary(
     summary["scored_audits"] = len(scored)
     if scored:
         all_labels = np.stack([s.labels for s in scored])
-        p = np.stack([s.p_differ for s in scored])
+        said = np.stack([s.said_differ for s in scored])
         differ = router.differ(all_labels)
-        summary["pairs"] = [
-            {
-                "pair": f"{chain[j]}->{chain[j + 1]}",
-                "threshold": router.thresholds[j],
-                **error_rates(p[:, j], differ[:, j], router.thresholds[j]),
-            }
+        summary["pairs"] = [  # the decisions as made, under the thresholds of their time
+            {"pair": f"{chain[j]}->{chain[j + 1]}", **decision_errors(said[:, j], differ[:, j])}
             for j in range(router.top)
         ]
         cheaper = np.array([s.routed < router.top for s in scored])

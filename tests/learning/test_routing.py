@@ -69,6 +69,22 @@ def test_the_threshold_misses_at_most_the_allowed_share_of_held_out_disagreement
     assert threshold_for_misses(p, yes, 0.0) == pytest.approx(0.05)  # miss none
     # Nothing to go by: every state counts as a disagreement (routed up, never guessed down).
     assert threshold_for_misses(p, np.zeros(12, dtype=bool), 0.1) == 0.0
+    # Nine positives cannot show a 10% miss rate: the same.
+    assert threshold_for_misses(p[1:], yes[1:], 0.1) == 0.0
+
+
+def test_the_round_s_audits_retune_the_thresholds_toward_few_misses_on_its_states():
+    router = Router(["analytical", "sim_crowd"], [HUMAN_COMPONENTS], eps=0.01, max_miss=0.1, seed=0)
+    # Disagreements the models rate low (the policy's states moved away from the sample's):
+    p = np.concatenate([np.linspace(0.05, 0.3, 20), np.full(20, 0.5)])[:, None]
+    differ = np.concatenate([np.ones(20, dtype=bool), np.zeros(20, dtype=bool)])[:, None]
+    router.thresholds = [0.6]
+    router.retune(p, differ)
+    assert router.thresholds[0] == pytest.approx(p[2, 0])  # 2 of the 20 may be missed
+    tuned = router.tuned[0]
+    assert tuned["tuned_on"] == 40 and tuned["misses"] == 2 and tuned["false_alarms"] == 20
+    router.retune(p[:5], differ[:5])  # five disagreements: too few to trust, all go up
+    assert router.thresholds[0] == 0.0
 
 
 def test_the_gate_threshold_leaves_the_target_share_of_states_above_it():
