@@ -32,12 +32,14 @@ def scores_vs_cost(results: dict[str, Any], out: Path) -> list[Path]:
     """Score against cumulative cost for every condition, 95% bands (the paper's headline)."""
     plt = _figure()
     fig, ax = plt.subplots(figsize=(8, 5))
-    for c in results["conditions"]:
+    for i, c in enumerate(results["conditions"]):
         costs = [p["cost"] for p in c["curve"]]
         mean = [p["score_mean"] for p in c["curve"]]
         lo = [p["score_ci95"][0] for p in c["curve"]]
         hi = [p["score_ci95"][1] for p in c["curve"]]
-        (line,) = ax.plot(costs, mean, marker="o", markersize=3, label=c["name"])
+        # ten colours, then the same ten dashed: no two conditions drawn alike
+        style = {"linestyle": ("-", "--", ":")[i // 10 % 3], "color": f"C{i % 10}"}
+        (line,) = ax.plot(costs, mean, marker="o", markersize=3, label=c["name"], **style)
         ax.fill_between(costs, lo, hi, color=line.get_color(), alpha=0.12, linewidth=0)
     ax.set_xscale("symlog", linthresh=0.1)
     ax.set_xlabel("cumulative supervision cost (paper units; symlog)")
@@ -64,7 +66,7 @@ def final_scores(results: dict[str, Any], out: Path) -> list[Path]:
     ax.bar(range(len(conditions)), means, yerr=errors, capsize=4, color="#4c72b0")
     ax.set_xticks(range(len(conditions)))
     ax.set_xticklabels(
-        [f"{c['name']}\n(cost {c['cost_mean']:g})" for c in conditions],
+        [f"{c['name']}\n(cost {c['cost_mean']:.3g})" for c in conditions],
         rotation=35,
         ha="right",
         fontsize=7,

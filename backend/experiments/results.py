@@ -218,7 +218,7 @@ def markdown(results: dict[str, Any]) -> str:
         lines.append(
             f"| {c['name']} | {tiers} | {strategy} | {c['network']} | {len(c['seeds'])} | "
             + ", ".join(f"{s:.2f}" for s in c["scores"])
-            + f" | {c['score_mean']:.2f} | [{lo:.2f}, {hi:.2f}] | {c['cost_mean']:g} | "
+            + f" | {c['score_mean']:.2f} | [{lo:.2f}, {hi:.2f}] | {c['cost_mean']:.3g} | "
             f"{c['seconds_mean']:.0f} |"
         )
     if results["cost_to_reach_expert_only"]:
@@ -226,7 +226,7 @@ def markdown(results: dict[str, Any]) -> str:
         reference = results["cost_to_reach_expert_only"][0]["expert_only_cost"]
         lines += [
             "",
-            f"## Cost to reach expert-only's score ({target:.2f} at cost {reference:g})",
+            f"## Cost to reach expert-only's score ({target:.2f} at cost {reference:.3g})",
             "",
             "The cumulative cost at which a condition's mean curve first reaches expert-only's "
             "final mean score, as a ratio of expert-only's cost (below 1: cheaper). 95% CI: "
@@ -236,7 +236,7 @@ def markdown(results: dict[str, Any]) -> str:
             "|---|---|---|---|---|",
         ]
         for r in results["cost_to_reach_expert_only"]:
-            cost = "not reached" if r["cost"] is None else f"{r['cost']:g}"
+            cost = "not reached" if r["cost"] is None else f"{r['cost']:.3g}"
             ratio = "—" if r["ratio"] is None else f"{r['ratio']:.2f}"
             lines.append(
                 f"| {r['name']} | {cost} | {ratio} | {_interval(r['ratio_ci95'])} | "

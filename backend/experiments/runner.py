@@ -375,7 +375,7 @@ def run_tasks(
                 task = handles[handle]
                 say(
                     f"{task['condition']} seed {task['seed_index']}: score "
-                    f"{result['score']:.2f} at cost {result['cost']:g} "
+                    f"{result['score']:.2f} at cost {result['cost']:.3g} "
                     f"({result['seconds']:.0f} s)"
                 )
             bar.n = sum(rounds_done(t) for t in tasks)
