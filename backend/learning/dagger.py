@@ -211,7 +211,7 @@ class HierarchicalDAgger:
         self.history: list[RoundRecord] = []
         self._p = _Progress(demos_used=[0] * len(config.tiers))
         # Per-state runs (backend.learning.routing): the routing's chain and models, and the
-        # gate's spread threshold for the next on-policy round (None: label every state).
+        # risk model of the gate's second signal.
         self.router: Router | None = None
         training = {
             "epochs": config.epochs,
@@ -698,8 +698,9 @@ def _per_state_round(
     loop: HierarchicalDAgger, plan: RoundPlan, supervisors_by_tier: Mapping[str, Controller]
 ) -> RoundRecord:
     """One round of a per-state run (backend.learning.routing): roll out with a
-    PerStateSupervisor riding along, buy what it gated and routed, learn from the audits, retrain;
-    then refit the routing and set the gate for the next round."""
+    PerStateSupervisor riding along, gate each roll-out once it is over, buy what passed and
+    where it was routed, learn from the audits, retrain; then refit the routing and the risk
+    model for the next round."""
     cfg, router = loop.config, loop.router
     chain = router.chain if router is not None else (plan.tier,)
     tiers = [supervisors_by_tier[t] for t in chain]
