@@ -49,7 +49,8 @@ _AC = (("analytical", 100), ("sim_crowd", 60))
 _E = (("sim_expert", 160),)
 # Novelty (the spread of 3 members, acting by their median) picks a fifth of the states, risk
 # (a model of P(outcome 0) learnt from the run's roll-outs) a tenth: at most 30% labelled.
-_GATED = (("members", 3), ("gate_rate", 0.2), ("risk_rate", 0.1))
+_ENSEMBLE = (("members", 3),)
+_GATED = (*_ENSEMBLE, ("gate_rate", 0.2), ("risk_rate", 0.1))
 _ROUTED = (("routes", ("analytical", "sim_crowd")), ("overlap_rollouts", 20), ("audit_rate", 0.1))
 SCALED_SETTINGS = frozenset({"overlap_rollouts"})
 
@@ -77,6 +78,8 @@ CONDITIONS: tuple[Condition, ...] = (
     Condition("gated", _E, about="the expert on the states the gate picks", settings=_GATED),
     Condition("routed", _E, about="each state to the cheapest tier", settings=_ROUTED),
     Condition("routed_gated", _E, about="gated, then routed", settings=_GATED + _ROUTED),
+    # gated's control: its ensemble, every state labelled
+    Condition("expert_ensemble", _E, about="expert_only, 3 members", settings=_ENSEMBLE),
 )
 CONDITION_NAMES: tuple[str, ...] = tuple(c.name for c in CONDITIONS)
 EXPERT_ONLY = "expert_only"  # the reference of the cost-to-reach figure
