@@ -69,7 +69,6 @@ from backend.learning.routing import (
 from backend.learning.spec import RunSpec, Strategy, seeded_policy
 from backend.learning.training import TrainingConfig, mean_loss, train
 from backend.sim.config import SceneConfig
-from backend.sim.limits import T
 from backend.sim.scenes import sample_scene
 from backend.sim.seeds import derive_seed
 from backend.supervisors.agreement import (
@@ -78,7 +77,7 @@ from backend.supervisors.agreement import (
     agrees,
     control_distances,
 )
-from backend.supervisors.tiers import HUMAN_TIERS, SIMULATED_TIERS
+from backend.supervisors.tiers import HUMAN_TIERS, SIMULATED_TIERS, cost_per_label
 
 # Reasons for moving up a tier, in the order they are checked.
 CONVERGED, DEMOS_EXHAUSTED, MAX_ROUNDS = "converged", "demos_exhausted", "max_rounds"
@@ -424,7 +423,7 @@ class HierarchicalDAgger:
             for per_rollout in bought:
                 for name, mask in per_rollout.items():
                     counts[name] = counts.get(name, 0) + int(np.count_nonzero(mask))
-            cost = sum(n * cfg.tier_cost(name) / T for name, n in counts.items())
+            cost = sum(n * cost_per_label(name, cfg.tier_cost(name)) for name, n in counts.items())
         p.cumulative_cost += cost
         p.demos_used[plan.tier_index] += plan.demos
         p.round += 1

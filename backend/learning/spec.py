@@ -312,7 +312,6 @@ class RunSpec(BaseModel):
         "where the policy's ensemble members disagree most (needs members >= 2; none: every "
         "state)",
     )
-
     risk_rate: float | None = Field(
         default=None,
         gt=0,
