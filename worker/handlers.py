@@ -33,6 +33,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.db import known_answers
+from backend.db.frame_routes import add_frame_routes, labelling_complete, steps_for, tiers_to_ask
 from backend.db.frames import FrameStore
 from backend.db.jobs import JobKind, enqueue_job, failed_jobs, job_with_key
 from backend.db.labelling import expire_leases, record_programmatic_labels
@@ -69,6 +70,7 @@ from backend.learning.policy import PolicyController
 from backend.learning.rollouts import label_rollout, rollout
 from backend.learning.spec import InvalidRunSpec
 from backend.supervisors.tiers import HUMAN_TIERS
+from worker import per_state
 from worker.loop import Deferred, FinalFailure, Handler, JobContext, Worker, fail_run
 from worker.runstate import (
     dataset_bytes,
@@ -318,8 +320,13 @@ def handle_rollout(ctx: JobContext) -> None:
             return
         spec = next(s for s in plan.rollouts if s.rollout_id == index)
         policy = load_policy(session, ctx.settings, run.id, plan.policy_version)
+        run_settings = run_spec(run)
         # β > 0 only with programmatic tiers (RunSpec refuses it with people).
-        supervisor = run_spec(run).supervisor(plan.tier, spec.seed) if plan.beta > 0 else None
+        supervisor = run_settings.supervisor(plan.tier, spec.seed) if plan.beta > 0 else None
+        routing = None
+        if run_settings.per_state:
+            routing = HierarchicalDAgger(run_settings, policy)
+            per_state.load_routing(ctx.settings, routing, run.id, g - 1)
     done = rollout(
         PolicyController(policy),
         spec.config,
@@ -341,9 +348,13 @@ def handle_rollout(ctx: JobContext) -> None:
     # planner, outside the transaction): unannounced, they measure each person's quality.
     quality = (
         known_answers.answer_rollout_frames(done.snapshots, spec.seed)
-        if plan.tier in HUMAN_TIERS
+        if plan.tier in HUMAN_TIERS and routing is None
         else []
     )
+    decisions = None
+    if routing is not None:
+        with ctx.db.session(write=False) as session:
+            decisions = per_state.decide(session, routing, plan, spec, done, ctx.run_id)
     store = frame_store(ctx.settings)
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
@@ -363,7 +374,23 @@ def handle_rollout(ctx: JobContext) -> None:
             OnlineRollout(run_id=run.id, global_round=g, plan_index=index, rollout_id=stored.id)
         )
         session.flush()
-        if plan.tier in HUMAN_TIERS:
+        if routing is not None:
+            add_frame_routes(session, run.id, stored.id, decisions)
+            asked = tiers_to_ask(session, stored.id, per_state.chain_of(run_settings, plan.tier))
+            for tier in asked:
+                _enqueue(
+                    ctx,
+                    session,
+                    JobKind.label,
+                    run.id,
+                    label_key(run.id, index, tier),
+                    {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": tier},
+                )
+            if not asked:  # the gate left every frame unlabelled: nothing to wait for
+                stored.status = RolloutStatus.labelled
+                session.flush()
+                maybe_enqueue_train(ctx, session, run)
+        elif plan.tier in HUMAN_TIERS:
             queue_for_labelling(session, stored.id, plan.tier)
             known_answers.add_rollout_known_answers(session, stored.id, quality, spec.seed)
             if len(round_rollouts(session, run.id, g)) >= plan.demos:
@@ -397,13 +424,27 @@ def handle_label(ctx: JobContext) -> None:
         stored = stored_rollout(
             frame_store(ctx.settings), row.config, row.seed, row.outcome, frames
         )
-        supervisor = run_spec(run).supervisor(tier)
+        run_settings = run_spec(run)
+        supervisor = run_settings.supervisor(tier)
+        # A per-state run buys only the frames routed to (or audited by) this tier.
+        only = steps_for(session, rollout_id, tier) if run_settings.per_state else None
     labels = label_rollout(supervisor, stored)  # reseeds it with the roll-out's own seed
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
         entry = record_programmatic_labels(
-            session, run.id, rollout_id, tier, labels.tolist(), idempotency_key=key
+            session,
+            run.id,
+            rollout_id,
+            tier,
+            labels.tolist(),
+            idempotency_key=key,
+            only=only,
+            completes=only is None,
         )
+        chain = per_state.chain_of(run_settings, tier)
+        if only is not None and labelling_complete(session, rollout_id, chain):
+            session.get(Rollout, rollout_id).status = RolloutStatus.labelled
+            session.flush()
         maybe_enqueue_train(ctx, session, run)
         ctx.result = {"rollout_id": rollout_id, "labels": entry.labels, "cost": entry.amount}
 
@@ -508,8 +549,16 @@ def handle_train(ctx: JobContext) -> None:
         loop = HierarchicalDAgger(run_spec(run), policy, dataset)
         loop.load_state_dict(loop_row.dagger_state)
         old_dataset_key = loop_row.dataset_key
-        rollouts, labels, kept = _round_inputs(session, frame_store(ctx.settings), run.id, plan)
-    record = loop.complete_round(plan, rollouts, labels, kept)
+        if loop.config.per_state:
+            inputs = per_state.round_inputs(
+                session, frame_store(ctx.settings), loop, plan, run.id, ctx.settings
+            )
+        else:
+            rollouts, labels, kept = _round_inputs(session, frame_store(ctx.settings), run.id, plan)
+    if loop.config.per_state:
+        record = per_state.complete_round(loop, plan, inputs, run.id, ctx.settings)
+    else:
+        record = loop.complete_round(plan, rollouts, labels, kept)
     data_key = dataset_store(ctx.settings).put(dataset_bytes(loop.dataset))
     store = policy_store(ctx.settings.policies_dir)
     with ctx.commit() as session:

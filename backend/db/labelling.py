@@ -418,7 +418,10 @@ def submission_digest(
 
 
 def run_cost_per_label(run: Run, tier: str) -> float:
-    """One label's cost for this run: the run's cost_per_demo for the tier, else the default."""
+    """One label's cost for this run: the run's cost_per_demo for the tier, else the default
+    (a tier the run routes states to, beneath its own, is priced at its default)."""
+    if tier in (run.options or {}).get("routes", ()):
+        return cost_per_label(tier)
     return cost_per_label(tier, run.tier_settings(tier).get("cost_per_demo"))
 
 
@@ -685,10 +688,17 @@ def record_programmatic_labels(
     tier: str,
     controls: Sequence[Sequence[float]],
     idempotency_key: str,
+    *,
+    only: Collection[int] | None = None,
+    completes: bool = True,
 ) -> CostEntry:
     """A programmatic tier's labels for a whole roll-out (one control per frame, in t order),
     charged once: calling again with the same idempotency_key stores and charges nothing and
     returns the first charge.
+
+    `only`: the steps t whose labels are stored and charged (a per-state run's frames routed to
+    this tier); the rest are not bought. `completes` False leaves the roll-out's status alone
+    (other tiers still have frames of it to label).
     """
     if tier not in PROGRAMMATIC_TIERS:
         raise ValueError(
@@ -717,14 +727,21 @@ def record_programmatic_labels(
             checked.append(check_control(control))
         except ValueError as exc:
             raise ValueError(f"control for frame t={t}: {exc}") from None
-    cap = int(run.tier_settings(tier)["demos"])
-    demos_so_far = session.scalar(
-        select(func.coalesce(func.sum(CostEntry.demos), 0)).where(
-            CostEntry.run_id == run.id, CostEntry.tier == tier
+    bought = [
+        (frame_id, control)
+        for (frame_id, t), control in zip(frames, checked, strict=True)
+        if only is None or t in only
+    ]
+    routed_only = tier in (run.options or {}).get("routes", ())
+    if not routed_only:  # a tier routed to has no demonstrations of its own to cap
+        cap = int(run.tier_settings(tier)["demos"])
+        demos_so_far = session.scalar(
+            select(func.coalesce(func.sum(CostEntry.demos), 0)).where(
+                CostEntry.run_id == run.id, CostEntry.tier == tier
+            )
         )
-    )
-    if demos_so_far >= cap:
-        raise Conflict(f"run {run.id} has used its cap of {cap} {tier} demonstrations")
+        if demos_so_far >= cap:
+            raise Conflict(f"run {run.id} has used its cap of {cap} {tier} demonstrations")
     now = utcnow()
     try:
         with session.begin_nested():
@@ -732,19 +749,18 @@ def record_programmatic_labels(
                 session,
                 run_id=run.id,
                 tier=tier,
-                labels=len(checked),
-                demos=1,
-                amount=per_label * len(checked),
-                reason=f"{len(checked)} {tier} labels of roll-out {rollout_id}",
+                labels=len(bought),
+                # A per-state run's roll-outs are demonstrations of its own tier, whoever
+                # labels some of their frames.
+                demos=0 if routed_only else 1,
+                amount=per_label * len(bought),
+                reason=f"{len(bought)} {tier} labels of roll-out {rollout_id}",
                 idempotency_key=idempotency_key,
                 rollout_id=rollout_id,
             )
             insert_labels(
                 session,
-                [
-                    (frame_id, control)
-                    for (frame_id, _t), control in zip(frames, checked, strict=True)
-                ],
+                bought,
                 rollout_id=rollout_id,
                 run_id=run.id,
                 tier=tier,
@@ -752,8 +768,9 @@ def record_programmatic_labels(
                 cost=per_label,
                 created_at=now,
             )
-            labelled = update(Rollout).where(Rollout.id == rollout_id)
-            session.execute(labelled.values(status=RolloutStatus.labelled))
+            if completes:
+                labelled = update(Rollout).where(Rollout.id == rollout_id)
+                session.execute(labelled.values(status=RolloutStatus.labelled))
     except IntegrityError:
         # Another process charged the same key between our lookup and insert: theirs stands.
         existing = session.scalars(

@@ -441,6 +441,27 @@ class OnlineRollout(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class FrameRoute(Base):
+    """What a per-state run's worker decided for one frame (backend/db/frame_routes.py): which
+    tier labels it (None: the gate left it unlabelled), where the router sent it, whether every
+    tier labels it (an audit or an overlap roll-out), and the signals the decision rested on."""
+
+    __tablename__ = "frame_routes"
+    __table_args__ = (Index("ix_frame_routes_run_id", "run_id"),)
+
+    frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id"), primary_key=True)
+    rollout_id: Mapped[int] = mapped_column(ForeignKey("rollouts.id"), index=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    chosen: Mapped[Tier | None] = mapped_column(_enum(Tier, 16))
+    routed: Mapped[Tier | None] = mapped_column(_enum(Tier, 16))
+    audited: Mapped[bool] = mapped_column(Boolean)
+    confidence: Mapped[float] = mapped_column(Float)
+    spread: Mapped[float | None] = mapped_column(Float)  # the ensemble's, where gated by novelty
+    risk: Mapped[float | None] = mapped_column(Float)  # P(outcome 0), where the risk model asked
+    p_differ: Mapped[list[float] | None] = mapped_column(JSON)  # per pair, where a model asked
+    said_differ: Mapped[list[bool] | None] = mapped_column(JSON)  # per pair: p >= its threshold
+
+
 # --- label reviews (db/reviews.py) ----------------------------------------------------------------
 
 

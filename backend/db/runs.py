@@ -29,13 +29,7 @@ def create_run(session: Session, spec: RunSpec) -> Run:
     """A new run in status `pending`, at the first tier of its hierarchy, round 0.
 
     Every setting is stored as validated, defaults included, so a later change of a default
-    does not change a run that exists. Per-state labelling (routes, gate_rate, risk_rate)
-    runs offline only: the worker does not gate or route yet, so such a run is refused."""
-    if spec.per_state:
-        raise InvalidRunSpec(
-            "routes, gate_rate and risk_rate run offline only (ladder train, ladder "
-            "experiment paper); the worker does not label per state yet"
-        )
+    does not change a run that exists."""
     settings = spec.model_dump(mode="json")
     run = Run(
         **{name: settings.pop(name) for name in RUN_COLUMNS},

@@ -218,10 +218,9 @@ class HierarchicalDAgger:
             "max_iterations": config.max_iterations,
         }
         if config.routes:
-            chain = [*(t.value for t in config.routes), config.tiers[0].tier.value]
             self.router = Router(
-                chain,
-                [_compared(upper) for upper in chain[1:]],
+                config.chain,
+                [_compared(upper) for upper in config.chain[1:]],
                 eps=config.eps_agree,
                 max_miss=config.max_miss,
                 seed=config.seed,

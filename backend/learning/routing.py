@@ -160,6 +160,17 @@ class Gate:
         without its signal gates nothing)."""
         spreads = np.array([s.spread for s in steps if s.spread is not None])
         risks = np.array([s.risk for s in steps if s.risk is not None])
+        return cls.from_values(spreads, risks, gate_rate, risk_rate)
+
+    @classmethod
+    def from_values(
+        cls,
+        spreads: np.ndarray,
+        risks: np.ndarray,
+        gate_rate: float | None,
+        risk_rate: float | None,
+    ) -> Gate:
+        """The same from the measured signals themselves."""
         return cls(
             novelty=gate_threshold(spreads, gate_rate) if gate_rate and spreads.size else None,
             risk=gate_threshold(risks, risk_rate) if risk_rate and risks.size else None,
@@ -347,7 +358,9 @@ class StepRecord:
     routed: int  # where the router sent it (NOT_LABELLED: gated out; the top before a model)
     audited: bool  # labelled by every tier (the overlap roll-outs, the audit draws)
     confidence: float
-    labels: np.ndarray  # (chain, 4) every tier's label (each asked; only `chosen`'s is used)
+    # (chain, 4) every tier's label (each asked; only `chosen`'s is used); None where the
+    # labels come later (a recorded roll-out routed in the worker: decide_recorded)
+    labels: np.ndarray | None = None
     spread: float | None = None  # the ensemble's spread, where the gate measures novelty
     risk: float | None = None  # the risk model's P(outcome 0), where it was asked
     p_differ: np.ndarray | None = None  # each pair's predicted P(differ), where a model was asked
@@ -437,6 +450,51 @@ class PerStateSupervisor:
 
     def episode(self) -> list[StepRecord]:
         return list(self._steps)
+
+
+def decide_recorded(
+    policy: Policy,
+    router: Router | None,
+    frames: np.ndarray,
+    states: np.ndarray,
+    *,
+    seed: int,
+    novelty: bool,
+    risk_model: FrameClassifier | None,
+    audit_rate: float,
+    overlap: bool,
+) -> list[StepRecord]:
+    """A recorded roll-out's states measured and routed at once, as PerStateSupervisor does step
+    by step (the same audit draws for the same seed), without asking any tier: the worker routes
+    a stored roll-out, and the tiers label what they were sent afterwards (people in a browser).
+    The records' labels are None; a Gate then chooses from them."""
+    n = len(frames)
+    spread = ensemble_spread(policy, frames, states) if novelty else None  # type: ignore[arg-type]
+    risk = risk_model.probabilities(frames, states) if risk_model is not None else None
+    top = len(router.chain) - 1 if router is not None else 0
+    routed, confidence = np.full(n, top), np.ones(n)
+    p = said = None
+    if router is not None and router.ready and n:
+        p = router.disagreement_probabilities(frames, states)
+        routed, confidence = router.route(p)
+        said = p >= np.array(router.thresholds)
+    rng = np.random.default_rng([int(seed), AUDIT_STREAM])
+    audited = np.zeros(n, dtype=bool)
+    if router is not None:
+        audited = np.ones(n, dtype=bool) if overlap else rng.random(n) < audit_rate
+    return [
+        StepRecord(
+            chosen=top if audited[t] or overlap else int(routed[t]),
+            routed=int(routed[t]),
+            audited=bool(audited[t]),
+            confidence=float(confidence[t]),
+            spread=None if spread is None else float(spread[t]),
+            risk=None if risk is None else float(risk[t]),
+            p_differ=None if p is None else p[t],
+            said_differ=None if said is None else said[t],
+        )
+        for t in range(n)
+    ]
 
 
 # --- what a round did ---------------------------------------------------------------------------

@@ -278,7 +278,7 @@ class RunSpec(BaseModel):
         default_factory=list,
         description="cheaper tiers that label a state in place of the run's tier where a "
         "difference model predicts they agree with it (per-state routing; a one-tier run, "
-        "programmatic tiers, offline)",
+        "programmatic tiers)",
     )
     overlap_rollouts: int = Field(
         default=2,
@@ -446,8 +446,8 @@ class RunSpec(BaseModel):
         for route in routes:
             if route not in PROGRAMMATIC_TIERS or top.tier not in PROGRAMMATIC_TIERS:
                 raise ValueError(
-                    f"routing runs offline with programmatic tiers; {route.value!r} -> "
-                    f"{top.tier.value!r} is not both"
+                    f"routing needs programmatic tiers (a person's assignment is a whole "
+                    f"roll-out); {route.value!r} -> {top.tier.value!r} is not both"
                 )
         chain = [*routes, top.tier]
         if len(set(chain)) != len(chain):
@@ -474,6 +474,12 @@ class RunSpec(BaseModel):
     def per_state(self) -> bool:
         """Whether states are gated or routed one by one (backend.learning.routing)."""
         return bool(self.routes) or self.gate_rate is not None or self.risk_rate is not None
+
+    @property
+    def chain(self) -> tuple[str, ...]:
+        """The tiers a state may be labelled by, cheapest first: the routes beneath the run's
+        first tier, then that tier."""
+        return (*(t.value for t in self.routes), self.tiers[0].tier.value)
 
     def tier_cost(self, tier: str) -> float:
         """Cost of a demonstration's worth (T labels) of a tier in this run: its setting if it

@@ -86,16 +86,31 @@ def test_invalid_runs_are_422(world, change):
     assert "detail" in r.json()
 
 
-def test_a_run_labelled_per_state_is_refused_online_and_nothing_is_stored(world):
+def test_a_run_labelled_per_state_is_created_with_its_routing_settings(world):
     body = {
         "name": "routed",
         "tiers": [{"tier": "sim_expert", "demos": 4}],
         "routes": ["analytical", "sim_crowd"],
+        "members": 3,
+        "gate_rate": 0.2,
+        "audit_rate": 0.1,
+    }
+    r = world.client.post("/api/v1/runs", json=body, headers=world.user("admin"))
+    assert r.status_code == 201, r.text
+    run = world.client.get(f"/api/v1/runs/{r.json()['id']}", headers=world.user("admin")).json()
+    assert run["tiers"][0]["tier"] == "sim_expert"
+
+
+def test_a_route_to_people_is_refused_and_nothing_is_stored(world):
+    body = {
+        "name": "routed to people",
+        "tiers": [{"tier": "expert", "demos": 4}],
+        "routes": ["crowd"],
     }
     before = world.client.get("/api/v1/runs", headers=world.user("admin")).json()
     r = world.client.post("/api/v1/runs", json=body, headers=world.user("admin"))
     assert r.status_code == 422, r.text
-    assert "offline only" in r.text
+    assert "programmatic tiers" in r.text
     assert world.client.get("/api/v1/runs", headers=world.user("admin")).json() == before
 
 

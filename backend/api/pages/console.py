@@ -28,6 +28,7 @@ from backend.api.deps import DatabaseDep, FrameStoreDep, SettingsDep
 from backend.api.pages.rendering import forbidden, page_user, render, secure_headers, to_login
 from backend.api.security import CSRF_FORM_FIELD, Principal, check_csrf
 from backend.db.errors import Conflict, NotFound
+from backend.db.frame_routes import route_counts
 from backend.db.known_answers import answers_by_person, quality_scores
 from backend.db.ledger import costs_by_person, costs_for_run
 from backend.db.models import Frame, KnownAnswer, Role, Rollout
@@ -267,7 +268,7 @@ def people_password(
 # The fields shown first; the rest of RunSpec's simple fields follow under "More settings".
 MAIN_FIELDS = ("name", "strategy", "budget", "epsilon", "rollouts_per_round", "max_rounds_per_tier")
 # Fields the form does not offer (a dict of per-tier supervisor settings: the API takes it).
-# Per-state labelling runs offline only (backend.db.runs.create_run refuses it).
+# Per-state labelling is set through the API (POST /runs: routes is a list of tiers).
 NOT_IN_FORM = (
     "tiers",
     "supervisors",
@@ -515,6 +516,7 @@ def _run_page(
             finished=run.status in TERMINAL_RUN_STATUSES,
             tiers_in_run=[t["tier"] for t in run.tiers],
             simulated=SIMULATED_TIERS,
+            per_state=_per_state(session, run, state.get("history", [])),
         )
     return render(
         request,
@@ -530,6 +532,25 @@ def _run_page(
         else ("" if context["run"].budget is None else f"{context['run'].budget:g}"),
         **context,
     )
+
+
+def _per_state(session: Any, run: Any, rounds: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """A per-state run's states per tier (frame_routes) and its routing's errors, pooled over
+    the rounds' audited states (each scored before the models learnt from it)."""
+    counts = route_counts(session, run.id)
+    if counts is None:
+        return None
+    pairs: dict[str, dict[str, int]] = {}
+    for r in rounds:
+        for pair in (r.get("routing") or {}).get("pairs") or []:
+            pooled = pairs.setdefault(pair["pair"], dict.fromkeys(_PAIR_COUNTS, 0))
+            for key in _PAIR_COUNTS:
+                pooled[key] += int(pair[key])
+    tiers = [*(run.options or {}).get("routes", []), *(t["tier"] for t in run.tiers)]
+    return {**counts, "tiers": tiers, "pairs": pairs}
+
+
+_PAIR_COUNTS = ("positives", "negatives", "misses", "false_alarms")
 
 
 def _charge_span(session: Any, run_id: int) -> tuple[Any, Any]:

@@ -1,0 +1,105 @@
+"""A per-state run's decision for each frame of its roll-outs (backend.learning.routing).
+
+The worker routes a roll-out once it is stored (worker/per_state.py): one frame_routes row per
+frame says which tier labels it (`chosen`; NULL where the gate left it unlabelled), where the
+router sent it (`routed`), whether every tier of the chain labels it (`audited`: an overlap
+roll-out or an audit draw), and the signals behind it. A tier is sent the frames it was chosen
+for and the audited ones; its labels are bought for those frames only. Written once, in the
+roll-out job's transaction; read by the label and train jobs and the run page.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from backend.db.models import Frame, FrameRoute, Label
+
+
+def add_frame_routes(
+    session: Session, run_id: int, rollout_id: int, decisions: Sequence[dict[str, Any]]
+) -> None:
+    """One row per frame of the stored roll-out, from its decisions in t order (each a dict of
+    FrameRoute's columns: chosen, routed, audited, confidence, spread, risk, p_differ,
+    said_differ)."""
+    frame_ids = list(
+        session.scalars(select(Frame.id).where(Frame.rollout_id == rollout_id).order_by(Frame.t))
+    )
+    if len(frame_ids) != len(decisions):
+        raise ValueError(
+            f"roll-out {rollout_id} has {len(frame_ids)} frames, {len(decisions)} decisions"
+        )
+    session.add_all(
+        FrameRoute(frame_id=frame_id, rollout_id=rollout_id, run_id=run_id, **decision)
+        for frame_id, decision in zip(frame_ids, decisions, strict=True)
+    )
+    session.flush()
+
+
+def routes_of(session: Session, rollout_id: int) -> list[tuple[int, FrameRoute]]:
+    """(t, route) for each frame of the roll-out, in t order."""
+    rows = session.execute(
+        select(Frame.t, FrameRoute)
+        .join(FrameRoute, FrameRoute.frame_id == Frame.id)
+        .where(Frame.rollout_id == rollout_id)
+        .order_by(Frame.t)
+    )
+    return [(t, route) for t, route in rows]
+
+
+def steps_for(session: Session, rollout_id: int, tier: str) -> set[int]:
+    """The steps t of the roll-out whose labels this tier is to give (chosen or audited)."""
+    return {
+        t for t, route in routes_of(session, rollout_id) if route.audited or route.chosen == tier
+    }
+
+
+def tiers_to_ask(session: Session, rollout_id: int, chain: Sequence[str]) -> list[str]:
+    """The chain's tiers that have at least one frame of the roll-out to label, cheapest first."""
+    routes = [route for _, route in routes_of(session, rollout_id)]
+    audited = any(r.audited for r in routes)
+    chosen = {r.chosen for r in routes}
+    return [t for t in chain if audited or t in chosen]
+
+
+def labelling_complete(session: Session, rollout_id: int, chain: Sequence[str]) -> bool:
+    """Whether every tier sent frames of the roll-out has labelled them."""
+    given = set(
+        session.scalars(select(Label.tier).where(Label.rollout_id == rollout_id).distinct())
+    )
+    return all(t in given for t in tiers_to_ask(session, rollout_id, chain))
+
+
+def route_counts(session: Session, run_id: int) -> dict[str, Any] | None:
+    """A per-state run's states so far: how many were visited, labelled, labelled by each tier,
+    routed to each tier and audited (None: the run routes nothing)."""
+    visited = session.scalar(
+        select(func.count()).select_from(FrameRoute).where(FrameRoute.run_id == run_id)
+    )
+    if not visited:
+        return None
+
+    def by(column: Any) -> dict[str, int]:
+        rows = session.execute(
+            select(column, func.count())
+            .where(FrameRoute.run_id == run_id, column.is_not(None))
+            .group_by(column)
+        ).all()
+        return {str(tier): int(n) for tier, n in rows}
+
+    labelled_by = by(FrameRoute.chosen)
+    audited = session.scalar(
+        select(func.count())
+        .select_from(FrameRoute)
+        .where(FrameRoute.run_id == run_id, FrameRoute.audited.is_(True))
+    )
+    return {
+        "visited": int(visited),
+        "labelled": sum(labelled_by.values()),
+        "labelled_by": labelled_by,
+        "routed_to": by(FrameRoute.routed),
+        "audited": int(audited or 0),
+    }
