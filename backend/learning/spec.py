@@ -468,6 +468,19 @@ class RunSpec(BaseModel):
             )
         return rate
 
+    @field_validator("gate_rate", "risk_rate")
+    @classmethod
+    def _gate_needs_programmatic_tiers(
+        cls, rate: float | None, info: ValidationInfo
+    ) -> float | None:
+        people = [t.tier.value for t in info.data.get("tiers") or () if t.tier in HUMAN_TIERS]
+        if rate is not None and people:
+            raise ValueError(
+                f"gating needs programmatic tiers (a person's assignment is a whole roll-out); "
+                f"{people[0]!r} is people"
+            )
+        return rate
+
     # -- what the run is made of ---------------------------------------------------------------
 
     @property

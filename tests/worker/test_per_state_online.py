@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from backend.db.frame_routes import route_counts
 from backend.db.ledger import costs_for_run
 from backend.db.models import FrameRoute, Label, Rollout
-from backend.db.online import get_run_loop
+from backend.db.online import get_run_loop, round_rollouts
 from backend.db.runs import get_run
 from backend.sim.limits import T
 from backend.supervisors.tiers import cost_per_label
@@ -70,13 +70,9 @@ def test_a_routed_gated_run_labels_per_state_and_charges_what_it_bought(db, make
         assert counts["visited"] == frames
         assert counts["labelled"] == sum(r.chosen is not None for r in routes)
         assert all(r["routing"]["visited"] == 2 * T for r in history)
-        assert session.scalar(
-            select(func.count()).select_from(Rollout).where(Rollout.status != "labelled")
-        ) == 0
+        unlabelled = select(func.count()).select_from(Rollout).where(Rollout.run_id == run_id)
+        assert session.scalar(unlabelled.where(Rollout.status != "labelled")) == 0
 
 
 def _round_rollouts(session, run_id: int, g: int) -> set[int]:
-    from backend.db.online import round_rollouts
-
     return {r.rollout_id for r in round_rollouts(session, run_id, g)}
-
