@@ -36,7 +36,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.db.frame_routes import routes_of
-from backend.db.models import FrameRoute, Label, OnlineRollout, Rollout, UnsureFrame
+from backend.db.models import Frame, FrameRoute, Label, OnlineRollout, Rollout, UnsureFrame
 from backend.db.online import round_rollouts
 from backend.db.reviews import not_rejected
 from backend.db.rollouts import frames_of
@@ -104,9 +104,7 @@ def decide(
 ) -> list[dict[str, Any]]:
     """frame_routes rows (FrameRoute's columns, in t order) for a roll-out just done."""
     cfg, router = loop.config, loop.router
-    on_policy = plan.global_round > 1  # the first round demonstrates: every state labelled
-    risk_model = loop.risk.model if on_policy and loop.risk is not None else None
-    novelty = on_policy and cfg.gate_rate is not None
+    novelty, risk_model = loop.gate_signals(plan)
     steps = decide_recorded(
         loop.policy,
         router,
@@ -221,41 +219,22 @@ def round_inputs(
         labels = np.array(done.policy_controls, dtype=np.float64)
         kept = np.zeros(len(frames), dtype=bool)
         for t, (frame, route) in enumerate(zip(frames, routes, strict=True)):
-            if route.chosen is None:
-                continue
-            key = (frame.id, str(route.chosen))
-            if key not in given and frame.id not in unsure:
-                raise RuntimeError(f"roll-out {row.id} frame t={t} has no {route.chosen} label yet")
-            if key in given:
-                labels[t] = _standing_in(
-                    given[key], frame.policy_control, route.chosen, top, left_alone
-                )
-                kept[t] = key in counted and frame.id not in unsure
-        chosen_tiers = np.array([r.chosen or top for r in routes], dtype=object)
-        out["rollouts"].append(done)
-        out["labels"].append(labels)
-        out["kept"].append(kept)
-        out["tiers"].append(chosen_tiers)
-        out["bought"].append(
-            {tier: np.array([r.audited or r.chosen == tier for r in routes]) for tier in chain}
-        )
-        for t, (frame, route) in enumerate(zip(frames, routes, strict=True)):
+            if route.chosen is not None:
+                key = (frame.id, str(route.chosen))
+                if key in given:
+                    labels[t] = _standing_in(given, frame, route.chosen, top, left_alone)
+                    kept[t] = key in counted and frame.id not in unsure
+                elif frame.id not in unsure:
+                    raise RuntimeError(f"roll-out {row.id} frame t={t} has no {route.chosen} label")
             every = None
             if route.audited and all((frame.id, tier) in given for tier in chain):
-                every = np.stack(
-                    [
-                        _standing_in(
-                            given[(frame.id, tier)], frame.policy_control, tier, top, left_alone
-                        )
-                        for tier in chain
-                    ]
-                )
+                every = np.stack([_standing_in(given, frame, c, top, left_alone) for c in chain])
                 audits.append((done.frames[t], done.states[t], every, spec.rollout_id, t))
             out["steps"].append(
                 StepRecord(
                     chosen=NOT_LABELLED if route.chosen is None else chain.index(route.chosen),
                     routed=NOT_LABELLED if route.routed is None else chain.index(route.routed),
-                    audited=route.audited and every is not None,
+                    audited=every is not None,
                     confidence=route.confidence,
                     labels=every,
                     spread=route.spread,
@@ -264,6 +243,13 @@ def round_inputs(
                     said_differ=None if route.said_differ is None else np.array(route.said_differ),
                 )
             )
+        out["rollouts"].append(done)
+        out["labels"].append(labels)
+        out["kept"].append(kept)
+        out["tiers"].append(np.array([r.chosen or top for r in routes], dtype=object))
+        out["bought"].append(
+            {tier: np.array([r.audited or r.chosen == tier for r in routes]) for tier in chain}
+        )
     if loop.router is not None and audits:
         frames_, states, every_, ids, ts = (np.stack(x) for x in zip(*audits, strict=True))
         loop.router.add(frames_, states, every_, ids, ts)
@@ -271,13 +257,18 @@ def round_inputs(
 
 
 def _standing_in(
-    control: list[float], own: list[float], tier: str, top: str, left_alone: list[int]
+    given: dict[tuple[int, str], list[float]],
+    frame: Frame,
+    tier: str,
+    top: str,
+    left_alone: list[int],
 ) -> np.ndarray:
-    """A tier's label as the round learns it: a cheaper tier's label stands in for the top
-    tier's, so on what the top tier leaves as the policy's own it is the policy's own too."""
-    label = np.asarray(control, dtype=np.float64).copy()
+    """The tier's label of the frame as the round learns it: a cheaper tier's label stands in
+    for the top tier's, so on what the top tier leaves as the policy's own it is the policy's
+    own too."""
+    label = np.asarray(given[(frame.id, tier)], dtype=np.float64).copy()
     if tier != top:
-        label[left_alone] = np.asarray(own, dtype=np.float64)[left_alone]
+        label[left_alone] = np.asarray(frame.policy_control, dtype=np.float64)[left_alone]
     return label
 
 

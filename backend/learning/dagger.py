@@ -55,6 +55,7 @@ import numpy as np
 from tqdm import tqdm
 
 from backend.learning.dataset import LabelledDataset
+from backend.learning.frame_classifier import FrameClassifier
 from backend.learning.policy import Policy, PolicyController
 from backend.learning.rollouts import Controller, Rollout, check_labels, rollout
 from backend.learning.routing import (
@@ -489,6 +490,13 @@ class HierarchicalDAgger:
         # A fresh, reproducible shuffle per round.
         return self.config.training(seed=derive_seed(self.config.seed, global_round))
 
+    def gate_signals(self, plan: RoundPlan) -> tuple[bool, FrameClassifier | None]:
+        """A per-state round's gate: whether it measures novelty, and its risk model (None: no
+        risk signal). The first round demonstrates, so every state of it is labelled."""
+        on_policy = plan.global_round > 1
+        risk_model = self.risk.model if on_policy and self.risk is not None else None
+        return on_policy and self.config.gate_rate is not None, risk_model
+
     # -- persistence ----------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
@@ -702,9 +710,7 @@ def _per_state_round(
     cfg, router = loop.config, loop.router
     chain = router.chain if router is not None else (plan.tier,)
     tiers = [supervisors_by_tier[t] for t in chain]
-    on_policy = plan.global_round > 1  # the first round demonstrates: every state labelled
-    risk_model = loop.risk.model if on_policy and loop.risk is not None else None
-    novelty = on_policy and cfg.gate_rate is not None
+    novelty, risk_model = loop.gate_signals(plan)
     controller = PolicyController(loop.policy)
     rollouts, labels, kept, label_tiers, bought = [], [], [], [], []
     steps_all: list[StepRecord] = []
