@@ -618,6 +618,8 @@ def handle_train(ctx: JobContext) -> None:
     if old_dataset_key and old_dataset_key != data_key:
         # The previous round's dataset is referenced by nothing now (content-addressed).
         dataset_store(ctx.settings).path(old_dataset_key).unlink(missing_ok=True)
+    if loop.config.per_state:  # the round before's routing: no job of this run reads it now
+        per_state.forget_routing(ctx.settings, ctx.run_id, g - 1)
 
 
 def handle_evaluate(ctx: JobContext) -> None:

@@ -91,6 +91,10 @@ def save_routing(
     partial.replace(path)
 
 
+def forget_routing(settings: Settings, run_id: int, after_round: int) -> None:
+    _routing_file(settings, run_id, after_round).unlink(missing_ok=True)
+
+
 # --- a stored roll-out, routed ------------------------------------------------------------------
 
 

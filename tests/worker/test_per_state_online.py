@@ -32,9 +32,14 @@ PER_STATE = {
 }
 
 
-def test_a_routed_gated_run_labels_per_state_and_charges_what_it_bought(db, make_worker, make_run):
+def test_a_routed_gated_run_labels_per_state_and_charges_what_it_bought(
+    db, make_worker, make_run, settings
+):
     run_id = make_run(**PER_STATE)
     make_worker().run(idle_exit_seconds=1.0)
+    # The routing saved after each round is kept only while the next round may read it: after
+    # the last round, none.
+    assert list((settings.data_dir / "routing" / f"run-{run_id}").iterdir()) == []
     with db.session(write=False) as session:
         run = get_run(session, run_id)
         assert (run.status, run.error) == ("done", None)
