@@ -344,17 +344,19 @@ def handle_rollout(ctx: JobContext) -> None:
         )
         for t in range(len(done))
     ]
-    # A few frames of a roll-out people will label get the simulated expert's answers (the
-    # planner, outside the transaction): unannounced, they measure each person's quality.
-    quality = (
-        known_answers.answer_rollout_frames(done.snapshots, spec.seed)
-        if plan.tier in HUMAN_TIERS and routing is None
-        else []
-    )
-    decisions = None
+    decisions, for_people = None, range(len(done)) if plan.tier in HUMAN_TIERS else ()
     if routing is not None:
         with ctx.db.session(write=False) as session:
             decisions = per_state.decide(session, routing, plan, spec, done, ctx.run_id)
+        for_people = per_state.shown_to_people(
+            decisions, per_state.chain_of(run_settings, plan.tier)
+        )
+    # A few frames of a roll-out people will label get the simulated expert's answers (the
+    # planner, outside the transaction): unannounced, they measure each person's quality.
+    quality = []
+    if for_people:
+        snapshots = [s if t in for_people else None for t, s in enumerate(done.snapshots)]
+        quality = known_answers.answer_rollout_frames(snapshots, spec.seed)
     store = frame_store(ctx.settings)
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
@@ -378,23 +380,23 @@ def handle_rollout(ctx: JobContext) -> None:
             add_frame_routes(session, run.id, stored.id, decisions)
             asked = tiers_to_ask(session, stored.id, per_state.chain_of(run_settings, plan.tier))
             for tier in asked:
-                _enqueue(
-                    ctx,
-                    session,
-                    JobKind.label,
-                    run.id,
-                    label_key(run.id, index, tier),
-                    {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": tier},
-                )
+                if tier in HUMAN_TIERS:  # an assignment of only the frames sent to the tier
+                    queue_for_labelling(session, stored.id, tier)
+                else:
+                    _enqueue(
+                        ctx,
+                        session,
+                        JobKind.label,
+                        run.id,
+                        label_key(run.id, index, tier),
+                        {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": tier},
+                    )
             if not asked:  # the gate left every frame unlabelled: nothing to wait for
                 stored.status = RolloutStatus.labelled
                 session.flush()
                 maybe_enqueue_train(ctx, session, run)
         elif plan.tier in HUMAN_TIERS:
             queue_for_labelling(session, stored.id, plan.tier)
-            known_answers.add_rollout_known_answers(session, stored.id, quality, spec.seed)
-            if len(round_rollouts(session, run.id, g)) >= plan.demos:
-                _set_status(run, RunStatus.waiting_for_labels)
         else:
             _enqueue(
                 ctx,
@@ -404,6 +406,10 @@ def handle_rollout(ctx: JobContext) -> None:
                 label_key(run.id, index, plan.tier),
                 {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": plan.tier},
             )
+        if for_people:
+            known_answers.add_rollout_known_answers(session, stored.id, quality, spec.seed)
+            if len(round_rollouts(session, run.id, g)) >= plan.demos:
+                _set_status(run, RunStatus.waiting_for_labels)
         ctx.result = {"rollout_id": stored.id, "outcome": done.outcome, "frames": len(frames)}
 
 

@@ -35,12 +35,19 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from backend.db import frame_routes
 from backend.db.frame_routes import routes_of
 from backend.db.models import Frame, FrameRoute, Label, OnlineRollout, Rollout, UnsureFrame
 from backend.db.online import round_rollouts
 from backend.db.reviews import not_rejected
 from backend.db.rollouts import frames_of
-from backend.learning.dagger import HierarchicalDAgger, RolloutSpec, RoundPlan, RoundRecord
+from backend.learning.dagger import (
+    HierarchicalDAgger,
+    RolloutSpec,
+    RoundPlan,
+    RoundRecord,
+    corrected_by,
+)
 from backend.learning.rollouts import Rollout as DoneRollout
 from backend.learning.routing import (
     NOT_LABELLED,
@@ -52,14 +59,13 @@ from backend.learning.routing import (
 from backend.learning.spec import RunSpec
 from backend.settings import Settings
 from backend.supervisors.agreement import ALL_COMPONENTS
-from backend.supervisors.base import corrected_components
+from backend.supervisors.tiers import HUMAN_TIERS
 from worker.runstate import stored_rollout
 
 
 def chain_of(spec: RunSpec, tier: str) -> tuple[str, ...]:
-    """The tiers a state of a round of this tier may go to, cheapest first (that tier alone
-    where the run gates without routing)."""
-    return spec.chain if spec.routes else (tier,)
+    """The tiers a state of a round of this tier may go to, cheapest first (frame_routes)."""
+    return frame_routes.chain_of([t.value for t in spec.routes], spec.tiers[0].tier.value, tier)
 
 
 # --- the router and the risk model between rounds -------------------------------------------------
@@ -151,6 +157,19 @@ def decide(
     ]
 
 
+def shown_to_people(decisions: list[dict[str, Any]], chain: tuple[str, ...]) -> set[int]:
+    """The steps every human tier of the chain is sent (its assignments' frames): where the
+    quality frames are picked, so each person sent the roll-out meets them."""
+    people = [t for t in chain if t in HUMAN_TIERS]
+    if not people:
+        return set()
+    return {
+        t
+        for t, d in enumerate(decisions)
+        if d["audited"] or (len(people) == 1 and d["chosen"] == people[0])
+    }
+
+
 def _round_signals(session: Session, run_id: int, global_round: int) -> tuple[np.ndarray, ...]:
     """The spreads and risks measured on the round's roll-outs stored so far."""
     rows = session.execute(
@@ -183,9 +202,7 @@ def round_inputs(
     load_routing(settings, loop, run_id, plan.global_round - 1)
     chain = chain_of(loop.config, plan.tier)
     top = chain[-1]
-    left_alone = [
-        c for c in ALL_COMPONENTS if c not in corrected_components(loop.config.supervisor(top))
-    ]
+    left_alone = [c for c in ALL_COMPONENTS if c not in corrected_by(top)]
     by_index = {r.plan_index: r for r in round_rollouts(session, run_id, plan.global_round)}
     out: dict[str, Any] = {k: [] for k in ("rollouts", "labels", "kept", "tiers", "bought")}
     out["steps"], audits = [], []

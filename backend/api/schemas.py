@@ -155,6 +155,10 @@ class FrameOut(BaseModel):
     policy_control: list[float] = Field(min_length=4, max_length=4)
 
 
+class ContextFrameOut(FrameOut):
+    to_label: bool = Field(description="whether this frame is one of the assignment's `frames`")
+
+
 class AssignmentOut(BaseModel):
     assignment_id: str
     run_id: int
@@ -168,6 +172,12 @@ class AssignmentOut(BaseModel):
         description="POST /assignments and GET /assignments/current: true when this is the "
         "caller's own open assignment given back (handed to them earlier, e.g. on another "
         "device), false when it was handed out just now; null elsewhere",
+    )
+    context_frames: list[ContextFrameOut] | None = Field(
+        None,
+        description="only where the run labels per state and this tier labels some of the "
+        "roll-out's frames: the whole roll-out in time order, to be seen around `frames` (the "
+        "others went to another tier, or need no label); absent otherwise",
     )
 
 

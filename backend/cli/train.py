@@ -51,11 +51,7 @@ def parse_tiers(spec: str) -> list[dict[str, Any]]:
         fields = item.split(":")
         if not item or not 2 <= len(fields) <= 3:
             raise ValueError(f"bad tier {item!r} in --tiers: expected tier:demos[:cost_per_demo]")
-        if fields[0] in HUMAN_TIERS:
-            raise ValueError(
-                f"tier {fields[0]!r} is labelled by people through the web app; ladder train "
-                f"runs the programmatic tiers {', '.join(PROGRAMMATIC_TIERS)}"
-            )
+        _programmatic(fields[0])
         tiers.append(dict(zip(("tier", "demos", "cost_per_demo"), fields, strict=False)))
     return tiers
 
@@ -77,7 +73,16 @@ def _json(text: str) -> Any:
 
 def parse_routes(spec: str) -> list[str]:
     """'analytical,sim_crowd' -> ['analytical', 'sim_crowd'] (checked by RunSpec)."""
-    return [part.strip() for part in spec.split(",") if part.strip()]
+    return [_programmatic(part.strip()) for part in spec.split(",") if part.strip()]
+
+
+def _programmatic(tier: str) -> str:
+    if tier in HUMAN_TIERS:
+        raise ValueError(
+            f"tier {tier!r} is labelled by people through the web app; ladder train "
+            f"runs the programmatic tiers {', '.join(PROGRAMMATIC_TIERS)}"
+        )
+    return tier
 
 
 PARSERS: dict[str, Any] = {

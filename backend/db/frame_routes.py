@@ -13,10 +13,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import Connection, func, select
 from sqlalchemy.orm import Session
 
-from backend.db.models import Frame, FrameRoute, Label
+from backend.db.models import Frame, FrameRoute
+from backend.db.session import connection_of, statement
 
 
 def add_frame_routes(
@@ -57,20 +58,39 @@ def steps_for(session: Session, rollout_id: int, tier: str) -> set[int]:
     }
 
 
-def tiers_to_ask(session: Session, rollout_id: int, chain: Sequence[str]) -> list[str]:
+def chain_of(routes: Sequence[str], top: str, tier: str) -> tuple[str, ...]:
+    """The tiers a state of a round of `tier` may go to, cheapest first: the run's routes and
+    its (one) tier `top`; that tier alone where the run gates without routing."""
+    return (*routes, top) if routes else (tier,)
+
+
+_ASKED = statement(
+    "SELECT DISTINCT chosen, audited FROM frame_routes WHERE rollout_id = :rollout_id",
+    columns="chosen audited",
+)
+_ANSWERED = statement(
+    "SELECT DISTINCT tier FROM labels WHERE rollout_id = :rollout_id UNION"
+    " SELECT tier FROM label_tasks WHERE rollout_id = :rollout_id AND status = 'done'",
+    columns="tier",
+)
+
+
+def tiers_to_ask(session: Session | Connection, rollout_id: int, chain: Sequence[str]) -> list[str]:
     """The chain's tiers that have at least one frame of the roll-out to label, cheapest first."""
-    routes = [route for _, route in routes_of(session, rollout_id)]
-    audited = any(r.audited for r in routes)
-    chosen = {r.chosen for r in routes}
+    rows = connection_of(session).execute(_ASKED, {"rollout_id": rollout_id}).all()
+    audited = any(bool(a) for _, a in rows)
+    chosen = {c for c, _ in rows}
     return [t for t in chain if audited or t in chosen]
 
 
-def labelling_complete(session: Session, rollout_id: int, chain: Sequence[str]) -> bool:
-    """Whether every tier sent frames of the roll-out has labelled them."""
-    given = set(
-        session.scalars(select(Label.tier).where(Label.rollout_id == rollout_id).distinct())
-    )
-    return all(t in given for t in tiers_to_ask(session, rollout_id, chain))
+def labelling_complete(
+    session: Session | Connection, rollout_id: int, chain: Sequence[str]
+) -> bool:
+    """Whether every tier sent frames of the roll-out has answered: a programmatic tier's labels
+    are stored, a person's assignment is submitted (even if every frame was "I can't tell")."""
+    connection = connection_of(session)
+    answered = set(connection.execute(_ANSWERED, {"rollout_id": rollout_id}).scalars())
+    return all(t in answered for t in tiers_to_ask(connection, rollout_id, chain))
 
 
 def route_counts(session: Session, run_id: int) -> dict[str, Any] | None:

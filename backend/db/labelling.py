@@ -36,6 +36,7 @@ from sqlalchemy import JSON, Connection, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from backend.db import frame_routes
 from backend.db.base import UTCDateTime, utcnow
 from backend.db.errors import Conflict, InvalidInput, NotFound
 from backend.db.ledger import append_charge, charge
@@ -49,7 +50,7 @@ from backend.db.models import (
     Run,
     RunStatus,
 )
-from backend.db.rollouts import get_rollout
+from backend.db.rollouts import SENT_TO_TIER, get_rollout
 from backend.db.runs import get_run
 from backend.db.schemas import check_control
 from backend.db.session import connection_of, statement
@@ -99,10 +100,14 @@ def _claim_statement(postgres: bool, by_run: bool, skipping: bool):
 
 
 _RUN_TIERS = statement(
-    "SELECT tiers FROM runs WHERE id = :id", columns="tiers", types={"tiers": JSON}
+    "SELECT tiers, options FROM runs WHERE id = :id",
+    columns="tiers options",
+    types={"tiers": JSON, "options": JSON},
 )
 _FRAME_COUNT = statement(
-    "SELECT count(*) FROM frames WHERE rollout_id = :rollout_id", columns="count"
+    "SELECT count(*) FROM frames f LEFT JOIN frame_routes r ON r.frame_id = f.id"
+    f" WHERE f.rollout_id = :rollout_id AND {SENT_TO_TIER}",
+    columns="count",
 )
 _COMMITTED = statement(
     "SELECT " + _COMMITTED_SQL.format(run=":run_id"), columns="committed", now=UTCDateTime()
@@ -127,10 +132,11 @@ _BUDGET_LOCK_CLASS = 0x1ADD
 
 
 def _assignment_cost(connection: Connection, run_id: int, rollout_id: int, tier: str) -> float:
-    """What submitting this roll-out will be charged: one label per frame at the run's rate."""
-    tiers = connection.execute(_RUN_TIERS, {"id": run_id}).scalar_one()
-    frames = connection.execute(_FRAME_COUNT, {"rollout_id": rollout_id}).scalar_one()
-    return tier_cost_per_label(tiers, tier) * int(frames)
+    """What submitting this roll-out will be charged: one label per frame sent to the tier, at
+    the run's rate."""
+    tiers, options = connection.execute(_RUN_TIERS, {"id": run_id}).one()
+    frames = connection.execute(_FRAME_COUNT, {"rollout_id": rollout_id, "tier": tier})
+    return tier_cost_per_label(tiers, tier, options) * int(frames.scalar_one())
 
 
 def _advisory_lock(connection: Connection, kind: int, key: int) -> None:
@@ -420,16 +426,16 @@ def submission_digest(
 def run_cost_per_label(run: Run, tier: str) -> float:
     """One label's cost for this run: the run's cost_per_demo for the tier, else the default
     (a tier the run routes states to, beneath its own, is priced at its default)."""
-    if tier in (run.options or {}).get("routes", ()):
-        return cost_per_label(tier)
-    return cost_per_label(tier, run.tier_settings(tier).get("cost_per_demo"))
+    return tier_cost_per_label(run.tiers, tier, run.options)
 
 
-def tier_cost_per_label(tiers: list[dict], tier: str) -> float:
-    """The same from a run's `tiers` settings (the hot path reads only that column)."""
+def tier_cost_per_label(tiers: list[dict], tier: str, options: dict | None = None) -> float:
+    """The same from a run's `tiers` and `options` columns (the hot path reads only those)."""
     for entry in tiers:
         if entry["tier"] == tier:
             return cost_per_label(tier, entry.get("cost_per_demo"))
+    if tier in (options or {}).get("routes", ()):
+        return cost_per_label(tier)
     raise ValueError(f"tier {str(tier)!r} is not in this run's hierarchy")
 
 
@@ -492,19 +498,24 @@ def insert_labels(
 _SUBMISSION_SQL = (
     "SELECT a.person_id, a.status, a.submission_hash, a.labels_count, a.cost,"
     " a.expires_at <= :now AS lapsed, a.expires_at, a.task_id, a.run_id, a.rollout_id, a.tier,"
-    " r.tiers FROM assignments a JOIN runs r ON r.id = a.run_id WHERE a.id = :id"
+    " r.tiers, r.options FROM assignments a JOIN runs r ON r.id = a.run_id WHERE a.id = :id"
 )
 _SUBMISSION_ROW = {
     lock: statement(
         _SUBMISSION_SQL + (" FOR UPDATE OF a" if lock else ""),
         columns="person_id status submission_hash labels_count cost lapsed expires_at task_id"
-        " run_id rollout_id tier tiers",
-        types={"expires_at": UTCDateTime(), "tiers": JSON},
+        " run_id rollout_id tier tiers options",
+        types={"expires_at": UTCDateTime(), "tiers": JSON, "options": JSON},
         now=UTCDateTime(),
     )
     for lock in (False, True)
 }
-_ROLLOUT_FRAME_IDS = statement("SELECT id FROM frames WHERE rollout_id = :rollout_id", columns="id")
+# The frames the assignment's tier labels: the roll-out's, less those routed elsewhere.
+_ROLLOUT_FRAME_IDS = statement(
+    "SELECT f.id FROM frames f LEFT JOIN frame_routes r ON r.frame_id = f.id"
+    f" WHERE f.rollout_id = :rollout_id AND {SENT_TO_TIER}",
+    columns="id",
+)
 _MARK_SUBMITTED = statement(
     "UPDATE assignments SET status = 'submitted', submitted_at = :now, submission_hash = :digest,"
     " labels_count = :labels, cost = :cost WHERE id = :id",
@@ -516,6 +527,11 @@ _MARK_TASK_DONE = statement(
     now=UTCDateTime(),
 )
 _MARK_ROLLOUT_LABELLED = statement("UPDATE rollouts SET status = 'labelled' WHERE id = :id")
+# A roll-out routed per state is labelled once every tier sent frames of it has answered.
+_MARK_WHOLE_ROLLOUT_LABELLED = statement(
+    "UPDATE rollouts SET status = 'labelled' WHERE id = :id"
+    " AND NOT EXISTS (SELECT 1 FROM frame_routes WHERE rollout_id = :id)"
+)
 
 
 def submit_labels(
@@ -547,7 +563,7 @@ def submit_labels(
     if row is None:
         raise NotFound(f"no assignment {assignment_id}")
     owner, status, digest_before, count_before, cost_before, lapsed, expires_at = row[:7]
-    task_id, run_id, rollout_id, tier, tiers = row[7:]
+    task_id, run_id, rollout_id, tier, tiers, options = row[7:]
     if owner != person_id:
         raise Conflict(f"assignment {assignment_id} belongs to someone else")
     checked = _checked_labels(labels)
@@ -560,13 +576,15 @@ def submit_labels(
     if status == AssignmentStatus.expired or lapsed:
         raise Conflict(f"assignment {assignment_id} expired at {expires_at.isoformat()}")
 
-    frame_ids = set(connection.execute(_ROLLOUT_FRAME_IDS, {"rollout_id": rollout_id}).scalars())
+    frame_ids = set(
+        connection.execute(_ROLLOUT_FRAME_IDS, {"rollout_id": rollout_id, "tier": tier}).scalars()
+    )
     _check_frames_match(frame_ids, [f for f, _ in checked])
     unsure &= frame_ids
     if unsure:
         checked = [(f, c) for f, c in checked if f not in unsure]
 
-    per_label = tier_cost_per_label(tiers, tier)
+    per_label = tier_cost_per_label(tiers, tier, options)
     amount = per_label * len(checked)
     # The assignment is active and locked: no charge for it can exist yet (and the unique
     # idempotency key would refuse a second one).
@@ -603,7 +621,12 @@ def submit_labels(
         {"now": now, "digest": digest, "labels": len(checked), "cost": amount, "id": assignment_id},
     )
     connection.execute(_MARK_TASK_DONE, {"now": now, "id": task_id})
-    connection.execute(_MARK_ROLLOUT_LABELLED, {"id": rollout_id})
+    marked = connection.execute(_MARK_WHOLE_ROLLOUT_LABELLED, {"id": rollout_id}).rowcount
+    if not marked:
+        routes = (options or {}).get("routes", ())
+        chain = frame_routes.chain_of(routes, tiers[0]["tier"], tier)
+        if frame_routes.labelling_complete(connection, rollout_id, chain):
+            connection.execute(_MARK_ROLLOUT_LABELLED, {"id": rollout_id})
     if isinstance(session, Session):  # an Assignment it loaded before is stale now
         loaded = session.identity_map.get(session.identity_key(Assignment, assignment_id))
         if loaded is not None:

@@ -168,6 +168,36 @@ def _decoded(rows: Sequence[Any]) -> list[FrameRow]:
     return [(r[0], r[1], vectors[2 * i], vectors[2 * i + 1]) for i, r in enumerate(rows)]
 
 
+# A frame is a tier's to label unless its roll-out was routed per state (frame_routes) and the
+# frame went elsewhere: to another tier, or to none (the gate).
+SENT_TO_TIER = "(r.frame_id IS NULL OR r.audited OR r.chosen = :tier)"
+_FRAMES_FOR_TIER = statement(
+    "SELECT f.id, f.t, CAST(f.state AS TEXT), CAST(f.policy_control AS TEXT),"
+    f" {SENT_TO_TIER} AS mine FROM frames f LEFT JOIN frame_routes r ON r.frame_id = f.id"
+    " WHERE f.rollout_id = :rollout_id ORDER BY f.t",
+    columns="id t state policy_control mine",
+)
+
+
+def assignment_frames(
+    session: Session | Connection, rollout_id: int, tier: str
+) -> tuple[list[FrameRow], list[tuple[FrameRow, bool]] | None]:
+    """(the frames a tier's assignment of this roll-out labels, in time order; the whole
+    roll-out with whether each frame is to be labelled, where that is not every frame, else
+    None). In one query: the frames of a roll-out routed per state (frame_routes) are those
+    sent to the tier; the rest are there to be seen around them."""
+    rows = connection_of(session).execute(
+        _FRAMES_FOR_TIER, {"rollout_id": rollout_id, "tier": tier}
+    )
+    rows = rows.all()
+    decoded = _decoded(rows)
+    mine = [bool(r[4]) for r in rows]
+    frames = [f for f, m in zip(decoded, mine, strict=True) if m]
+    if len(frames) == len(decoded):
+        return frames, None
+    return frames, list(zip(decoded, mine, strict=True))
+
+
 def frame_rows(session: Session | Connection, rollout_id: int) -> list[FrameRow]:
     """A roll-out's frames in time order, as the labelling endpoints show them."""
     rows = connection_of(session).execute(_FRAMES_OF_ROLLOUT, {"rollout_id": rollout_id})

@@ -221,7 +221,7 @@ class HierarchicalDAgger:
         if config.routes:
             self.router = Router(
                 config.chain,
-                [_compared(upper) for upper in config.chain[1:]],
+                [corrected_by(upper) for upper in config.chain[1:]],
                 eps=config.eps_agree,
                 max_miss=config.max_miss,
                 seed=config.seed,
@@ -549,7 +549,7 @@ class HierarchicalDAgger:
         return loop
 
 
-def _compared(tier: str) -> tuple[int, ...]:
+def corrected_by(tier: str) -> tuple[int, ...]:
     """What a tier's label is compared on: the components the tier corrects (people and the
     simulated people leave the gripper as the policy's own)."""
     return HUMAN_COMPONENTS if tier in HUMAN_TIERS or tier in SIMULATED_TIERS else ALL_COMPONENTS

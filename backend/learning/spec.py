@@ -277,8 +277,8 @@ class RunSpec(BaseModel):
     routes: list[Tier] = Field(
         default_factory=list,
         description="cheaper tiers that label a state in place of the run's tier where a "
-        "difference model predicts they agree with it (per-state routing; a one-tier run, "
-        "programmatic tiers)",
+        "difference model predicts they agree with it (per-state routing; a one-tier run; "
+        "people label in a browser only the frames sent to their tier)",
     )
     overlap_rollouts: int = Field(
         default=2,
@@ -443,12 +443,6 @@ class RunSpec(BaseModel):
         if len(tiers) != 1:
             raise ValueError("routes need a one-tier run: its tier is the top of the routing")
         top = tiers[0]
-        for route in routes:
-            if route not in PROGRAMMATIC_TIERS or top.tier not in PROGRAMMATIC_TIERS:
-                raise ValueError(
-                    f"routing needs programmatic tiers (a person's assignment is a whole "
-                    f"roll-out); {route.value!r} -> {top.tier.value!r} is not both"
-                )
         chain = [*routes, top.tier]
         if len(set(chain)) != len(chain):
             raise ValueError("routes must be distinct tiers other than the run's own")
@@ -465,19 +459,6 @@ class RunSpec(BaseModel):
             raise ValueError(
                 "gate_rate measures novelty by the ensemble's spread: it needs the keypoint "
                 "network with members >= 2"
-            )
-        return rate
-
-    @field_validator("gate_rate", "risk_rate")
-    @classmethod
-    def _gate_needs_programmatic_tiers(
-        cls, rate: float | None, info: ValidationInfo
-    ) -> float | None:
-        people = [t.tier.value for t in info.data.get("tiers") or () if t.tier in HUMAN_TIERS]
-        if rate is not None and people:
-            raise ValueError(
-                f"gating needs programmatic tiers (a person's assignment is a whole roll-out); "
-                f"{people[0]!r} is people"
             )
         return rate
 

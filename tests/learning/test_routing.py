@@ -165,12 +165,9 @@ def frames_and_states():
         ),
         ({"routes": ["sim_expert"]}, "cheaper than the run's tier"),
         ({"routes": ["sim_crowd"]}, "distinct tiers"),
-        ({"routes": ["crowd"]}, "programmatic tiers"),
         ({"gate_rate": 0.3}, "members >= 2"),
         ({"gate_rate": 0.3, "members": 3, "network": "paper"}, "keypoint"),
         ({"audit_rate": 1.5}, "audit_rate"),
-        ({"tiers": [{"tier": "expert", "demos": 2}], "members": 3, "gate_rate": 0.2}, "is people"),
-        ({"tiers": [{"tier": "crowd", "demos": 2}], "risk_rate": 0.2}, "is people"),
     ],
 )
 def test_per_state_settings_that_cannot_run_are_refused_naming_the_field(overrides, message):

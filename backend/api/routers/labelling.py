@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import threading
 from collections.abc import Sequence
-from typing import Annotated
+from typing import Annotated, Any
 
 import orjson
 from cachetools import LRUCache
@@ -43,7 +43,7 @@ from backend.db.labelling import (
     take_assignment,
 )
 from backend.db.models import Assignment, Role
-from backend.db.rollouts import FrameRow, frame_rows, frame_rows_by_id
+from backend.db.rollouts import FrameRow, assignment_frames, frame_rows_by_id
 from backend.db.session import connection_of, statement
 from backend.sim.limits import CONTROL_NAMES
 
@@ -60,54 +60,61 @@ def frame_url(frame_id: int) -> str:
     return f"{API_PREFIX}/frames/{frame_id}.png"
 
 
+def _frame_json(frame: FrameRow) -> dict[str, Any]:
+    frame_id, t, state, control = frame
+    return {
+        "frame_id": frame_id,
+        "t": t,
+        "image_url": frame_url(frame_id),
+        "state": dict(zip(CONTROL_NAMES, state, strict=True)),
+        "policy_control": control,
+    }
+
+
 def assignment_json(
     assignment: Assignment,
     frames: Sequence[FrameRow],
     mixed: Sequence[tuple[int, FrameRow]] = (),
+    context: Sequence[tuple[FrameRow, bool]] | None = None,
     resumed: bool | None = None,
 ) -> bytes:
     """The assignment as AssignmentOut's JSON (what every endpoint that shows one answers):
-    its roll-out's frames (rollouts.frame_rows) with `mixed`, (position, frame) pairs of
-    known-answer frames from elsewhere (assignment_view), inserted among them. Built as a dict
-    and written by orjson, not validated by AssignmentOut (which documents it): validating 100
-    frames costs more than the rest of handing out work."""
+    the frames its tier labels (rollouts.assignment_frames) with `mixed`, (position, frame)
+    pairs of known-answer frames from elsewhere (assignment_view), inserted among them; and,
+    where those are some of a roll-out routed per state, the whole roll-out to be seen around
+    them (`context_frames`, each with `to_label`). Built as a dict and written by orjson, not
+    validated by AssignmentOut (which documents it): validating 100 frames costs more than the
+    rest of handing out work."""
     if mixed:
         frames = known_answers.insert_mixed(list(frames), mixed)
-    return orjson.dumps(
-        {
-            "resumed": resumed,
-            "assignment_id": assignment.id,
-            "run_id": assignment.run_id,
-            "rollout_id": assignment.rollout_id,
-            "tier": assignment.tier,
-            "status": assignment.status,
-            "expires_at": assignment.expires_at.isoformat().replace("+00:00", "Z"),
-            "frames": [
-                {
-                    "frame_id": frame_id,
-                    "t": t,
-                    "image_url": frame_url(frame_id),
-                    "state": dict(zip(CONTROL_NAMES, state, strict=True)),
-                    "policy_control": control,
-                }
-                for frame_id, t, state, control in frames
-            ],
-        }
-    )
+    body = {
+        "resumed": resumed,
+        "assignment_id": assignment.id,
+        "run_id": assignment.run_id,
+        "rollout_id": assignment.rollout_id,
+        "tier": assignment.tier,
+        "status": assignment.status,
+        "expires_at": assignment.expires_at.isoformat().replace("+00:00", "Z"),
+        "frames": [_frame_json(f) for f in frames],
+    }
+    if context is not None:
+        body["context_frames"] = [{**_frame_json(f), "to_label": mine} for f, mine in context]
+    return orjson.dumps(body)
 
 
 def assignment_view(
     connection: Connection, assignment: Assignment
-) -> tuple[list[FrameRow], list[tuple[int, FrameRow]]]:
-    """(frames, mixed) of an assignment for assignment_json: its roll-out's frames and the
-    known-answer frames from elsewhere that it was handed out with."""
-    frames = frame_rows(connection, assignment.rollout_id)
+) -> tuple[list[FrameRow], list[tuple[int, FrameRow]], list[tuple[FrameRow, bool]] | None]:
+    """(frames, mixed, context) of an assignment for assignment_json: the frames of its roll-out
+    its tier labels, the known-answer frames from elsewhere that it was handed out with, and the
+    roll-out around them where that is more (assignment_frames)."""
+    frames, context = assignment_frames(connection, assignment.rollout_id, assignment.tier)
     planned = known_answers.mixed_frame_positions(connection, assignment.id)
     mixed = []
     if planned:
         by_id = frame_rows_by_id(connection, [frame_id for _, frame_id in planned])
         mixed = [(pos, by_id[frame_id]) for pos, frame_id in planned]
-    return frames, mixed
+    return frames, mixed, context
 
 
 def lease_work(
@@ -117,8 +124,9 @@ def lease_work(
     lease_seconds: float,
     run_id: int | None = None,
 ) -> tuple | None:
-    """(assignment, frames, mixed, resumed) for assignment_json: a new lease, or the person's
-    own open assignment (take_assignment), with its known-answer frames; None: no work.
+    """(assignment, frames, mixed, context, resumed) for assignment_json: a new lease, or the
+    person's own open assignment (take_assignment), with its known-answer frames; None: no
+    work.
 
     One short write transaction: the lease, the known-answer frames, and the frames read back
     (a second, read transaction would cost more than the read)."""
@@ -127,11 +135,12 @@ def lease_work(
         return None
     assignment, resumed = taken
     if resumed:  # shown as first handed out (frames mixed in before ka02 included)
-        frames, mixed = assignment_view(connection, assignment)
+        frames, mixed, context = assignment_view(connection, assignment)
     else:  # a new assignment's known answers are its own frames: nothing mixed in
-        frames, mixed = frame_rows(connection, assignment.rollout_id), []
+        frames, context = assignment_frames(connection, assignment.rollout_id, tier)
+        mixed = []
         known_answers.mix_into_new_assignment(connection, assignment)
-    return assignment, frames, mixed, resumed
+    return assignment, frames, mixed, context, resumed
 
 
 def _labelling_tier(user: Principal, tier: str | None) -> str:

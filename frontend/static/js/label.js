@@ -308,12 +308,45 @@ function start(state, resumed, { save = true } = {}) {
     ui.status,
     resumed
       ? `Resumed your draft of roll-out ${work.assignment.rollout_id}: ${work.done.filter(Boolean).length} of ${frames.length} frames labelled.`
-      : `Roll-out ${work.assignment.rollout_id} of run ${work.assignment.run_id}: ${frames.length} frames.`,
+      : `Roll-out ${work.assignment.rollout_id} of run ${work.assignment.run_id}: ${frames.length} frames` +
+          (work.assignment.context_frames
+            ? ` to label, of its ${work.assignment.context_frames.length}.`
+            : "."),
     resumed ? "ok" : "",
   );
+  startContext(work.assignment);
   showFrame(Math.min(work.index || 0, frames.length - 1), { save });
   startLeaseTimers();
   ui.canvas.focus();
+}
+
+// --- the roll-out around the frames to label (a run labelled per state) -------------------------
+// An assignment may hold some of its roll-out's frames (the others went to another tier, or need
+// no label); `context_frames` is the whole roll-out, shown beside them to see, not to label.
+
+function startContext(assignment) {
+  const box = $("rollout-context");
+  const context = assignment.context_frames;
+  box.hidden = !context;
+  if (!context) return;
+  const yours = context.filter((f) => f.to_label).length;
+  $("context-summary").textContent = `The whole roll-out: you label ${yours} of its ${context.length} frames`;
+  const scrub = $("context-scrub");
+  scrub.max = String(context.length - 1);
+  scrub.oninput = () => showContextFrame(Number(scrub.value));
+}
+
+function showContextFrame(j) {
+  const context = work.assignment.context_frames;
+  const f = context[j];
+  const scrub = $("context-scrub");
+  scrub.value = String(j);
+  scrub.setAttribute("aria-valuetext", `frame t = ${f.t}`);
+  const img = $("context-image");
+  img.src = f.image_url;
+  img.alt = `Frame t = ${f.t} of the roll-out`;
+  $("context-frame").textContent = `Frame t = ${f.t} of ${context.length}: ${f.to_label ? "one of yours to label" : "not yours to label"}.`;
+  $("context-frame").dataset.toLabel = String(f.to_label);
 }
 
 // --- frames -----------------------------------------------------------------------------------
@@ -351,6 +384,11 @@ function showFrame(i, { save = true } = {}) {
   showFrameStatus();
   ui.scrub.value = String(i);
   ui.scrub.setAttribute("aria-valuetext", `frame ${i + 1} of ${frames.length}`);
+  if (work.assignment.context_frames) {
+    // The whole roll-out's viewer follows: at this frame, among the ones around it.
+    const j = work.assignment.context_frames.findIndex((f) => f.frame_id === frame.frame_id);
+    if (j >= 0) showContextFrame(j);
+  }
   $("prev").disabled = i === 0;
   updateProgress();
   if (save) saveDraft();
