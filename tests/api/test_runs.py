@@ -101,16 +101,16 @@ def test_a_run_labelled_per_state_is_created_with_its_routing_settings(world):
     assert run["tiers"][0]["tier"] == "sim_expert"
 
 
-def test_a_route_to_people_is_refused_and_nothing_is_stored(world):
+def test_routes_beneath_a_hierarchy_of_two_tiers_are_refused_and_nothing_is_stored(world):
     body = {
-        "name": "routed to people",
-        "tiers": [{"tier": "expert", "demos": 4}],
-        "routes": ["crowd"],
+        "name": "routed two tiers",
+        "tiers": [{"tier": "crowd", "demos": 4}, {"tier": "expert", "demos": 4}],
+        "routes": ["analytical"],
     }
     before = world.client.get("/api/v1/runs", headers=world.user("admin")).json()
     r = world.client.post("/api/v1/runs", json=body, headers=world.user("admin"))
     assert r.status_code == 422, r.text
-    assert "programmatic tiers" in r.text
+    assert "one-tier run" in r.text
     assert world.client.get("/api/v1/runs", headers=world.user("admin")).json() == before
 
 
