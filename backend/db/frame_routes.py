@@ -4,8 +4,9 @@ The worker routes a roll-out once it is stored (worker/per_state.py): one frame_
 frame says which tier labels it (`chosen`; NULL where the gate left it unlabelled), where the
 router sent it (`routed`), whether every tier of the chain labels it (`audited`: an overlap
 roll-out or an audit draw), and the signals behind it. A tier is sent the frames it was chosen
-for and the audited ones; its labels are bought for those frames only. Written once, in the
-roll-out job's transaction; read by the label and train jobs and the run page.
+for and the audited ones (SENT_TO_TIER): a programmatic tier's label job and a person's
+assignment label those alone, and only their labels are bought. Written once, in the roll-out
+job's transaction; read by the label and train jobs, the labelling endpoints and the run page.
 """
 
 from __future__ import annotations
@@ -18,6 +19,15 @@ from sqlalchemy.orm import Session
 
 from backend.db.models import Frame, FrameRoute
 from backend.db.session import connection_of, statement
+
+# Whether a frame (f, joined LEFT to its route r) is sent to :tier — every frame of a roll-out
+# not routed per state is; of one routed, those chosen for the tier and the audited ones.
+SENT_TO_TIER = "(r.frame_id IS NULL OR r.audited OR r.chosen = :tier)"
+_STEPS_SENT = statement(
+    "SELECT f.t FROM frames f LEFT JOIN frame_routes r ON r.frame_id = f.id"
+    f" WHERE f.rollout_id = :rollout_id AND {SENT_TO_TIER}",
+    columns="t",
+)
 
 
 def add_frame_routes(
@@ -51,11 +61,10 @@ def routes_of(session: Session, rollout_id: int) -> list[tuple[int, FrameRoute]]
     return [(t, route) for t, route in rows]
 
 
-def steps_for(session: Session, rollout_id: int, tier: str) -> set[int]:
-    """The steps t of the roll-out whose labels this tier is to give (chosen or audited)."""
-    return {
-        t for t, route in routes_of(session, rollout_id) if route.audited or route.chosen == tier
-    }
+def steps_for(session: Session | Connection, rollout_id: int, tier: str) -> set[int]:
+    """The steps t of the roll-out whose labels this tier is to give (SENT_TO_TIER)."""
+    rows = connection_of(session).execute(_STEPS_SENT, {"rollout_id": rollout_id, "tier": tier})
+    return set(rows.scalars())
 
 
 def chain_of(routes: Sequence[str], top: str, tier: str) -> tuple[str, ...]:

@@ -39,6 +39,7 @@ from sqlalchemy.orm import Session
 from backend.db import frame_routes
 from backend.db.base import UTCDateTime, utcnow
 from backend.db.errors import Conflict, InvalidInput, NotFound
+from backend.db.frame_routes import SENT_TO_TIER
 from backend.db.ledger import append_charge, charge
 from backend.db.models import (
     Assignment,
@@ -50,7 +51,7 @@ from backend.db.models import (
     Run,
     RunStatus,
 )
-from backend.db.rollouts import SENT_TO_TIER, get_rollout
+from backend.db.rollouts import get_rollout
 from backend.db.runs import get_run
 from backend.db.schemas import check_control
 from backend.db.session import connection_of, statement
@@ -687,7 +688,7 @@ def _check_frames_match(expected: set[int], given: list[int]) -> None:
             errors.append(
                 {
                     "loc": ["labels", i, "frame_id"],
-                    "msg": f"frame {frame_id} is not in this roll-out",
+                    "msg": f"frame {frame_id} is not one of this assignment's frames",
                 }
             )
         seen.add(frame_id)

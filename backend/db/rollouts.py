@@ -10,6 +10,7 @@ from sqlalchemy import Connection, func, insert, select
 from sqlalchemy.orm import Session
 
 from backend.db.errors import Conflict, NotFound
+from backend.db.frame_routes import SENT_TO_TIER
 from backend.db.frames import FrameStore
 from backend.db.models import Frame, LabelTask, Rollout, RolloutStatus, TaskStatus
 from backend.db.runs import get_run
@@ -168,9 +169,6 @@ def _decoded(rows: Sequence[Any]) -> list[FrameRow]:
     return [(r[0], r[1], vectors[2 * i], vectors[2 * i + 1]) for i, r in enumerate(rows)]
 
 
-# A frame is a tier's to label unless its roll-out was routed per state (frame_routes) and the
-# frame went elsewhere: to another tier, or to none (the gate).
-SENT_TO_TIER = "(r.frame_id IS NULL OR r.audited OR r.chosen = :tier)"
 _FRAMES_FOR_TIER = statement(
     "SELECT f.id, f.t, CAST(f.state AS TEXT), CAST(f.policy_control AS TEXT),"
     f" {SENT_TO_TIER} AS mine FROM frames f LEFT JOIN frame_routes r ON r.frame_id = f.id"

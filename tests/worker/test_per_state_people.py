@@ -66,7 +66,7 @@ def test_people_label_only_the_frames_routed_to_their_tier(db, settings, make_wo
                         f"/api/v1/assignments/{a['assignment_id']}/labels", json=body, headers=crowd
                     )
                     assert refused.status_code == 422, refused.text
-                    assert "not in this roll-out" in refused.text
+                    assert "not one of this assignment" in refused.text
                 body = {
                     "labels": [
                         {"frame_id": f["frame_id"], "control": f["policy_control"]} for f in frames
