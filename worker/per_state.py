@@ -6,10 +6,12 @@ the tier that gave it.
              decide_recorded(): the ensemble's spread, the risk model's P(outcome 0) and the
              difference models' routing for every frame at once; the gate's thresholds come
              from the round's stored roll-outs and this one; one frame_routes row per frame;
-             a label job per tier with frames to label (none: the roll-out is done)
+             a label job per programmatic tier and a labelling task per human tier with frames
+             to label (none: the roll-out is done)
     label    the tier labels the whole roll-out from its snapshots (its look-ahead and noise
              evolve as in a demonstration) and only the frames sent to it are stored and
-             charged; the roll-out is labelled once every tier sent frames has answered
+             charged; people's assignments hold only those frames (backend.db.frame_routes);
+             the roll-out is labelled once every tier sent frames has answered
     train    each frame's label from its chosen tier, the audits added to the overlap sample,
              complete_round(); then the difference models and the risk model refitted for the
              next round and saved
