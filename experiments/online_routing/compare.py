@@ -1,8 +1,9 @@
 """One per-state run, the same settings twice: the offline loop (`run_offline`, as `ladder train`
 runs it) and the worker as a process (`ladder worker` on a fresh SQLite database, as `POST /runs`
 starts it). Prints, for each, what each tier labelled and was paid, what the gate left, the
-routing's measured misses and false alarms, and the final test-set score. SIMULATION: every tier
-here is a simulated supervisor.
+routing's measured misses and false alarms, and the final test-set score with its 95% bootstrap
+interval over the test configurations (one run seed). SIMULATION: every tier here is a
+simulated supervisor.
 
     .venv/bin/python experiments/online_routing/compare.py [--out experiments/online_routing]
 """
@@ -18,8 +19,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from backend.learning.dagger import run_offline
-from backend.learning.evaluation import evaluate
+from backend.learning.evaluation import evaluate, score_confidence_interval
 from backend.learning.policy import PolicyController
 from backend.learning.spec import RunSpec
 from backend.sim.scenes import TEST_SET
@@ -41,7 +44,7 @@ SETTINGS = {
 }
 
 
-def summary(history: list[dict], score: float, seconds: float) -> dict:
+def summary(history: list[dict], outcomes: list[int], seconds: float) -> dict:
     pairs: dict[str, dict[str, int]] = {}
     for r in history:
         for p in (r.get("routing") or {}).get("pairs") or []:
@@ -54,8 +57,11 @@ def summary(history: list[dict], score: float, seconds: float) -> dict:
     for r in history:
         for tier, n in r["bought"].items():
             bought[tier] = bought.get(tier, 0) + n
+    lo, hi = score_confidence_interval(outcomes)
     return {
-        "score": score,
+        "score": float(np.mean(outcomes)),
+        "score_ci95": [round(lo, 3), round(hi, 3)],  # bootstrap over the test configurations
+        "outcomes": [int(o) for o in outcomes],
         "cost": round(sum(r["cost"] for r in history), 4),
         "bought": bought,
         "visited": sum(r["routing"]["visited"] for r in history),
@@ -69,8 +75,8 @@ def summary(history: list[dict], score: float, seconds: float) -> dict:
 def offline() -> dict:
     start = time.perf_counter()
     policy, history = run_offline(RunSpec.model_validate(SETTINGS), progress=False)
-    score = evaluate(PolicyController(policy), TEST_SET[: SETTINGS["eval_configs"]]).score
-    return summary([r.to_dict() for r in history], score, time.perf_counter() - start)
+    result = evaluate(PolicyController(policy), TEST_SET[: SETTINGS["eval_configs"]])
+    return summary([r.to_dict() for r in history], result.outcomes, time.perf_counter() - start)
 
 
 def online() -> dict:
@@ -99,8 +105,8 @@ def online() -> dict:
         if run.status != "done":
             raise SystemExit(f"run {run_id} is {run.status}: {run.error}")
         history = get_run_loop(session, run_id).dagger_state["history"]
-        score = scores_for_run(session, run_id)[-1].score
-    return summary(history, score, seconds)
+        outcomes = scores_for_run(session, run_id)[-1].outcomes
+    return summary(history, outcomes, seconds)
 
 
 def main() -> None:

@@ -54,3 +54,33 @@ def test_a_worker_process_runs_sim_crowd_then_sim_expert_to_done(db, make_run, s
             assert (by_tier[tier].labels, by_tier[tier].demos) == (100, 1)
             assert by_tier[tier].cost == pytest.approx(COST_PER_DEMO[tier])
         assert [s.policy_version for s in scores_for_run(session, run_id)] == [0, 1, 2]
+
+
+def test_a_worker_process_routes_a_per_state_run_to_done(db, make_run, settings, tmp_path):
+    """`ladder worker` as a process on a run labelled per state: analytical beneath sim_crowd,
+    the overlap round labelled by both, the next round routed and gated."""
+    run_id = make_run(
+        tiers=[{"tier": "sim_crowd", "demos": 2}],
+        routes=["analytical"],
+        rollouts_per_round=1,
+        max_rounds_per_tier=2,
+        overlap_rollouts=1,
+        audit_rate=0.2,
+        members=2,
+        gate_rate=0.5,
+        seed=SEED,
+    )
+    worker = start_worker(settings, tmp_path, "--idle-exit", "3")
+    run_to_the_end(db, run_id, worker, timeout=240)
+    log = (tmp_path / "worker.log").read_text()
+    with db.session(write=False) as session:
+        run = get_run(session, run_id)
+        assert run.status == "done", f"{run.status}: {run.error}\n{log[-3000:]}"
+        history = get_run_loop(session, run_id).dagger_state["history"]
+        assert [r["bought"].get("analytical", 0) for r in history][0] == 100  # the overlap
+        gated = history[1]["routing"]
+        assert gated["labelled"] < gated["visited"] == 100
+        by_tier = costs_for_run(session, run_id).by_tier
+        assert sum(r["cost"] for r in history) == pytest.approx(
+            sum(c.cost for c in by_tier.values())
+        )
