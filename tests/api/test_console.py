@@ -170,6 +170,23 @@ def test_a_run_is_created_from_the_form_as_the_api_would_create_it(world):
     assert page.status_code == 200 and "from the form" in page.text and "Created." in page.text
 
 
+def test_a_gated_run_is_created_from_the_form_and_a_gate_without_an_ensemble_is_refused(world):
+    _, csrf = admin(world)
+    gated = run_form(members="3", gate_rate="0.2", audit_rate="0.05")
+    r = post(world, "/admin/runs", csrf, **gated)
+    assert r.status_code == 303, r.text
+    run_id = int(re.match(r"/admin/runs/(\d+)", r.headers["location"])[1])
+    with world.db.session(write=False) as s:
+        options = s.get(Run, run_id).options
+    assert (options["members"], options["gate_rate"], options["audit_rate"]) == (3, 0.2, 0.05)
+    before = count(world, Run)
+    r = post(world, "/admin/runs", csrf, **run_form(members="1", gate_rate="0.2"))
+    assert r.status_code == 422
+    error = re.search(r'id="e-gate_rate">([^<]*)<', r.text)
+    assert error and "members &gt;= 2" in error[1]  # escaped, as everything typed is
+    assert count(world, Run) == before
+
+
 def rendered_form(html: str) -> dict[str, str]:
     """The form's fields as a browser would send them untouched: inputs' values and each
     select's selected option."""

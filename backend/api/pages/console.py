@@ -267,18 +267,9 @@ def people_password(
 
 # The fields shown first; the rest of RunSpec's simple fields follow under "More settings".
 MAIN_FIELDS = ("name", "strategy", "budget", "epsilon", "rollouts_per_round", "max_rounds_per_tier")
-# Fields the form does not offer (a dict of per-tier supervisor settings: the API takes it).
-# Per-state labelling is set through the API (POST /runs: routes is a list of tiers).
-NOT_IN_FORM = (
-    "tiers",
-    "supervisors",
-    "routes",
-    "overlap_rollouts",
-    "audit_rate",
-    "max_miss",
-    "gate_rate",
-    "risk_rate",
-)
+# Fields the form does not offer (a dict of per-tier supervisor settings, the list of routes:
+# the API takes them); the gate's and the routing's numbers are under "More settings".
+NOT_IN_FORM = ("tiers", "supervisors", "routes")
 
 
 @dataclass(frozen=True)
