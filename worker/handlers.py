@@ -79,6 +79,7 @@ from worker.runstate import (
     frame_store,
     load_dataset,
     load_policy,
+    planned_rollouts,
     policy_bytes,
     stored_rollout,
 )
@@ -376,36 +377,26 @@ def handle_rollout(ctx: JobContext) -> None:
             OnlineRollout(run_id=run.id, global_round=g, plan_index=index, rollout_id=stored.id)
         )
         session.flush()
+        asked = [plan.tier]
         if routing is not None:
             add_frame_routes(session, run.id, stored.id, decisions)
             asked = tiers_to_ask(session, stored.id, per_state.chain_of(run_settings, plan.tier))
-            for tier in asked:
-                if tier in HUMAN_TIERS:  # an assignment of only the frames sent to the tier
-                    queue_for_labelling(session, stored.id, tier)
-                else:
-                    _enqueue(
-                        ctx,
-                        session,
-                        JobKind.label,
-                        run.id,
-                        label_key(run.id, index, tier),
-                        {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": tier},
-                    )
-            if not asked:  # the gate left every frame unlabelled: nothing to wait for
-                stored.status = RolloutStatus.labelled
-                session.flush()
-                maybe_enqueue_train(ctx, session, run)
-        elif plan.tier in HUMAN_TIERS:
-            queue_for_labelling(session, stored.id, plan.tier)
-        else:
-            _enqueue(
-                ctx,
-                session,
-                JobKind.label,
-                run.id,
-                label_key(run.id, index, plan.tier),
-                {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": plan.tier},
-            )
+        for tier in asked:
+            if tier in HUMAN_TIERS:  # routed: an assignment of only the frames sent to the tier
+                queue_for_labelling(session, stored.id, tier)
+            else:
+                _enqueue(
+                    ctx,
+                    session,
+                    JobKind.label,
+                    run.id,
+                    label_key(run.id, index, tier),
+                    {"round": g, "plan_index": index, "rollout_id": stored.id, "tier": tier},
+                )
+        if not asked:  # the gate left every frame unlabelled: nothing to wait for
+            stored.status = RolloutStatus.labelled
+            session.flush()
+            maybe_enqueue_train(ctx, session, run)
         if for_people:
             known_answers.add_rollout_known_answers(session, stored.id, quality, spec.seed)
             if len(round_rollouts(session, run.id, g)) >= plan.demos:
@@ -464,16 +455,8 @@ def _round_inputs(
     unused). Any other frame without a label is an error."""
     import numpy as np
 
-    by_index = {r.plan_index: r for r in round_rollouts(session, run_id, plan.global_round)}
     rollouts, labels, kept = [], [], []
-    for spec in plan.rollouts:
-        link = by_index.get(spec.rollout_id)
-        if link is None:
-            raise RuntimeError(
-                f"roll-out {spec.rollout_id} of round {plan.global_round} is missing"
-            )
-        row = session.get(Rollout, link.rollout_id)
-        frames = frames_of(session, row.id)
+    for row, frames in planned_rollouts(session, run_id, plan):
         given = session.execute(
             select(Label.frame_id, Label.control).where(
                 Label.rollout_id == row.id, Label.tier == plan.tier

@@ -39,10 +39,8 @@ from sqlalchemy.orm import Session
 
 from backend.db import frame_routes
 from backend.db.frame_routes import routes_of
-from backend.db.models import Frame, FrameRoute, Label, OnlineRollout, Rollout, UnsureFrame
-from backend.db.online import round_rollouts
+from backend.db.models import Frame, FrameRoute, Label, OnlineRollout, UnsureFrame
 from backend.db.reviews import not_rejected
-from backend.db.rollouts import frames_of
 from backend.learning.dagger import (
     HierarchicalDAgger,
     RolloutSpec,
@@ -62,7 +60,7 @@ from backend.learning.spec import RunSpec
 from backend.settings import Settings
 from backend.supervisors.agreement import ALL_COMPONENTS
 from backend.supervisors.tiers import HUMAN_TIERS
-from worker.runstate import stored_rollout
+from worker.runstate import planned_rollouts, stored_rollout
 
 
 def chain_of(spec: RunSpec, tier: str) -> tuple[str, ...]:
@@ -205,17 +203,11 @@ def round_inputs(
     chain = chain_of(loop.config, plan.tier)
     top = chain[-1]
     left_alone = [c for c in ALL_COMPONENTS if c not in corrected_by(top)]
-    by_index = {r.plan_index: r for r in round_rollouts(session, run_id, plan.global_round)}
     out: dict[str, Any] = {k: [] for k in ("rollouts", "labels", "kept", "tiers", "bought")}
     out["steps"], audits = [], []
-    for spec in plan.rollouts:
-        link = by_index.get(spec.rollout_id)
-        if link is None:
-            raise RuntimeError(
-                f"roll-out {spec.rollout_id} of round {plan.global_round} is missing"
-            )
-        row = session.get(Rollout, link.rollout_id)
-        frames = frames_of(session, row.id)
+    for spec, (row, frames) in zip(
+        plan.rollouts, planned_rollouts(session, run_id, plan), strict=True
+    ):
         done = stored_rollout(store, row.config, row.seed, row.outcome, frames)
         routes = [route for _, route in routes_of(session, row.id)]
         if len(routes) != len(frames):

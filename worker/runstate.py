@@ -16,7 +16,11 @@ import numpy as np
 
 from backend.db.frames import BlobStore, FrameStore
 from backend.db.models import Frame
+from backend.db.models import Rollout as StoredRollout
+from backend.db.online import round_rollouts
 from backend.db.policies import get_policy_version, policy_store
+from backend.db.rollouts import frames_of
+from backend.learning.dagger import RoundPlan
 from backend.learning.dataset import LabelledDataset
 from backend.learning.policy import Policy
 from backend.learning.rollouts import Rollout
@@ -61,6 +65,24 @@ def load_dataset(settings: Settings, key: str | None) -> LabelledDataset:
     if key is None:
         return LabelledDataset()
     return LabelledDataset.load(dataset_store(settings).path(key))
+
+
+def planned_rollouts(
+    session: Any, run_id: int, plan: RoundPlan
+) -> list[tuple[StoredRollout, list[Frame]]]:
+    """(stored roll-out row, its frames in time order) for each of the round's planned
+    roll-outs, in plan order; RuntimeError if one is not stored."""
+    by_index = {r.plan_index: r for r in round_rollouts(session, run_id, plan.global_round)}
+    out = []
+    for spec in plan.rollouts:
+        link = by_index.get(spec.rollout_id)
+        if link is None:
+            raise RuntimeError(
+                f"roll-out {spec.rollout_id} of round {plan.global_round} is missing"
+            )
+        row = session.get(StoredRollout, link.rollout_id)
+        out.append((row, frames_of(session, row.id)))
+    return out
 
 
 def stored_rollout(
