@@ -33,7 +33,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.db import known_answers
-from backend.db.frame_routes import add_frame_routes, labelling_complete, steps_for, tiers_to_ask
+from backend.db.frame_routes import add_frame_routes, tiers_to_ask
 from backend.db.frames import FrameStore
 from backend.db.jobs import JobKind, enqueue_job, failed_jobs, job_with_key
 from backend.db.labelling import expire_leases, record_programmatic_labels
@@ -421,27 +421,14 @@ def handle_label(ctx: JobContext) -> None:
         stored = stored_rollout(
             frame_store(ctx.settings), row.config, row.seed, row.outcome, frames
         )
-        run_settings = run_spec(run)
-        supervisor = run_settings.supervisor(tier)
-        # A per-state run buys only the frames routed to (or audited by) this tier.
-        only = steps_for(session, rollout_id, tier) if run_settings.per_state else None
+        supervisor = run_spec(run).supervisor(tier)
     labels = label_rollout(supervisor, stored)  # reseeds it with the roll-out's own seed
     with ctx.commit() as session:
         run = lock_run(session, ctx.run_id)
+        # Of a roll-out routed per state, only the frames sent to the tier are stored.
         entry = record_programmatic_labels(
-            session,
-            run.id,
-            rollout_id,
-            tier,
-            labels.tolist(),
-            idempotency_key=key,
-            only=only,
-            completes=only is None,
+            session, run.id, rollout_id, tier, labels.tolist(), idempotency_key=key
         )
-        chain = per_state.chain_of(run_settings, tier)
-        if only is not None and labelling_complete(session, rollout_id, chain):
-            session.get(Rollout, rollout_id).status = RolloutStatus.labelled
-            session.flush()
         maybe_enqueue_train(ctx, session, run)
         ctx.result = {"rollout_id": rollout_id, "labels": entry.labels, "cost": entry.amount}
 

@@ -262,9 +262,7 @@ def round_inputs(
         out["labels"].append(labels)
         out["kept"].append(kept)
         out["tiers"].append(np.array([r.chosen or top for r in routes], dtype=object))
-        out["bought"].append(
-            {tier: np.array([r.audited or r.chosen == tier for r in routes]) for tier in chain}
-        )
+        out["bought"].append({tier: np.array([r.sent_to(tier) for r in routes]) for tier in chain})
     if loop.router is not None and audits:
         frames_, states, every_, ids, ts = (np.stack(x) for x in zip(*audits, strict=True))
         loop.router.add(frames_, states, every_, ids, ts)

@@ -21,7 +21,8 @@ from backend.db.models import Frame, FrameRoute
 from backend.db.session import connection_of, statement
 
 # Whether a frame (f, joined LEFT to its route r) is sent to :tier — every frame of a roll-out
-# not routed per state is; of one routed, those chosen for the tier and the audited ones.
+# not routed per state is; of one routed, those chosen for the tier and the audited ones
+# (FrameRoute.sent_to says the same of a loaded row).
 SENT_TO_TIER = "(r.frame_id IS NULL OR r.audited OR r.chosen = :tier)"
 _STEPS_SENT = statement(
     "SELECT f.t FROM frames f LEFT JOIN frame_routes r ON r.frame_id = f.id"
@@ -73,10 +74,6 @@ def chain_of(routes: Sequence[str], top: str, tier: str) -> tuple[str, ...]:
     return (*routes, top) if routes else (tier,)
 
 
-_ASKED = statement(
-    "SELECT DISTINCT chosen, audited FROM frame_routes WHERE rollout_id = :rollout_id",
-    columns="chosen audited",
-)
 _ANSWERED = statement(
     "SELECT DISTINCT tier FROM labels WHERE rollout_id = :rollout_id UNION"
     " SELECT tier FROM label_tasks WHERE rollout_id = :rollout_id AND status = 'done'",
@@ -86,10 +83,7 @@ _ANSWERED = statement(
 
 def tiers_to_ask(session: Session | Connection, rollout_id: int, chain: Sequence[str]) -> list[str]:
     """The chain's tiers that have at least one frame of the roll-out to label, cheapest first."""
-    rows = connection_of(session).execute(_ASKED, {"rollout_id": rollout_id}).all()
-    audited = any(bool(a) for _, a in rows)
-    chosen = {c for c, _ in rows}
-    return [t for t in chain if audited or t in chosen]
+    return [t for t in chain if steps_for(session, rollout_id, t)]
 
 
 def labelling_complete(

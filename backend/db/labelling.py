@@ -46,8 +46,6 @@ from backend.db.models import (
     AssignmentStatus,
     CostEntry,
     Frame,
-    Rollout,
-    RolloutStatus,
     Run,
     RunStatus,
 )
@@ -535,6 +533,18 @@ _MARK_WHOLE_ROLLOUT_LABELLED = statement(
 )
 
 
+def _mark_labelled_if_answered(
+    connection: Connection, rollout_id: int, tier: str, tiers: list[dict], options: dict | None
+) -> None:
+    """Once `tier` has answered: the roll-out is labelled, or, routed per state, once every
+    tier sent frames of it has answered (a programmatic tier or a person, in either order)."""
+    if connection.execute(_MARK_WHOLE_ROLLOUT_LABELLED, {"id": rollout_id}).rowcount:
+        return
+    chain = frame_routes.chain_of((options or {}).get("routes", ()), tiers[0]["tier"], tier)
+    if frame_routes.labelling_complete(connection, rollout_id, chain):
+        connection.execute(_MARK_ROLLOUT_LABELLED, {"id": rollout_id})
+
+
 def submit_labels(
     session: Session | Connection,
     assignment_id: str,
@@ -622,12 +632,7 @@ def submit_labels(
         {"now": now, "digest": digest, "labels": len(checked), "cost": amount, "id": assignment_id},
     )
     connection.execute(_MARK_TASK_DONE, {"now": now, "id": task_id})
-    marked = connection.execute(_MARK_WHOLE_ROLLOUT_LABELLED, {"id": rollout_id}).rowcount
-    if not marked:
-        routes = (options or {}).get("routes", ())
-        chain = frame_routes.chain_of(routes, tiers[0]["tier"], tier)
-        if frame_routes.labelling_complete(connection, rollout_id, chain):
-            connection.execute(_MARK_ROLLOUT_LABELLED, {"id": rollout_id})
+    _mark_labelled_if_answered(connection, rollout_id, tier, tiers, options)
     if isinstance(session, Session):  # an Assignment it loaded before is stale now
         loaded = session.identity_map.get(session.identity_key(Assignment, assignment_id))
         if loaded is not None:
@@ -712,17 +717,13 @@ def record_programmatic_labels(
     tier: str,
     controls: Sequence[Sequence[float]],
     idempotency_key: str,
-    *,
-    only: Collection[int] | None = None,
-    completes: bool = True,
 ) -> CostEntry:
     """A programmatic tier's labels for a whole roll-out (one control per frame, in t order),
     charged once: calling again with the same idempotency_key stores and charges nothing and
     returns the first charge.
 
-    `only`: the steps t whose labels are stored and charged (a per-state run's frames routed to
-    this tier); the rest are not bought. `completes` False leaves the roll-out's status alone
-    (other tiers still have frames of it to label).
+    Only the frames sent to the tier are stored and charged (all of them, unless the roll-out
+    was routed per state: frame_routes), as a person's submission labels only those.
     """
     if tier not in PROGRAMMATIC_TIERS:
         raise ValueError(
@@ -751,10 +752,11 @@ def record_programmatic_labels(
             checked.append(check_control(control))
         except ValueError as exc:
             raise ValueError(f"control for frame t={t}: {exc}") from None
+    sent = frame_routes.steps_for(session, rollout_id, tier)
     bought = [
         (frame_id, control)
         for (frame_id, t), control in zip(frames, checked, strict=True)
-        if only is None or t in only
+        if t in sent
     ]
     routed_only = tier in (run.options or {}).get("routes", ())
     if not routed_only:  # a tier routed to has no demonstrations of its own to cap
@@ -792,9 +794,10 @@ def record_programmatic_labels(
                 cost=per_label,
                 created_at=now,
             )
-            if completes:
-                labelled = update(Rollout).where(Rollout.id == rollout_id)
-                session.execute(labelled.values(status=RolloutStatus.labelled))
+            _mark_labelled_if_answered(
+                connection_of(session), rollout_id, tier, run.tiers, run.options
+            )
+        session.expire(rollout, ["status"])  # written by a Core statement
     except IntegrityError:
         # Another process charged the same key between our lookup and insert: theirs stands.
         existing = session.scalars(

@@ -461,6 +461,10 @@ class FrameRoute(Base):
     p_differ: Mapped[list[float] | None] = mapped_column(JSON)  # per pair, where a model asked
     said_differ: Mapped[list[bool] | None] = mapped_column(JSON)  # per pair: p >= its threshold
 
+    def sent_to(self, tier: str) -> bool:
+        """Whether the tier labels this frame (frame_routes.SENT_TO_TIER, in SQL)."""
+        return self.audited or self.chosen == tier
+
 
 # --- label reviews (db/reviews.py) ----------------------------------------------------------------
 

@@ -153,10 +153,6 @@ FrameRow = tuple[int, int, list[float], list[float]]
 # The JSON columns read as text and decoded in one orjson call per request (SQLAlchemy's JSON
 # type decodes each value on its own, about 3 us each: 200 per roll-out).
 _FRAME_COLUMNS = "SELECT id, t, CAST(state AS TEXT), CAST(policy_control AS TEXT) FROM frames"
-_FRAMES_OF_ROLLOUT = statement(
-    f"{_FRAME_COLUMNS} WHERE rollout_id = :rollout_id ORDER BY t",
-    columns="id t state policy_control",
-)
 _FRAMES_BY_ID = statement(
     f"{_FRAME_COLUMNS} WHERE id IN :ids", columns="id t state policy_control", expanding="ids"
 )
@@ -194,12 +190,6 @@ def assignment_frames(
     if len(frames) == len(decoded):
         return frames, None
     return frames, list(zip(decoded, mine, strict=True))
-
-
-def frame_rows(session: Session | Connection, rollout_id: int) -> list[FrameRow]:
-    """A roll-out's frames in time order, as the labelling endpoints show them."""
-    rows = connection_of(session).execute(_FRAMES_OF_ROLLOUT, {"rollout_id": rollout_id})
-    return _decoded(rows.all())
 
 
 def frame_rows_by_id(
