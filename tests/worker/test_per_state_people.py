@@ -33,6 +33,13 @@ ROUTED_TO_PEOPLE = {
 }
 
 
+def submit(client, assignment: dict, frames: list[dict], headers: dict):
+    """Each frame labelled with the policy's own action."""
+    labels = [{"frame_id": f["frame_id"], "control": f["policy_control"]} for f in frames]
+    path = f"/api/v1/assignments/{assignment['assignment_id']}/labels"
+    return client.post(path, json={"labels": labels}, headers=headers)
+
+
 def test_people_label_only_the_frames_routed_to_their_tier(db, settings, make_worker, make_run):
     run_id = make_run(**ROUTED_TO_PEOPLE)
     with db.session() as session:
@@ -56,25 +63,10 @@ def test_people_label_only_the_frames_routed_to_their_tier(db, settings, make_wo
                         f["frame_id"] for f in frames
                     ]
                     other = next(f for f in context if not f["to_label"])
-                    bad = [*frames, other]
-                    body = {
-                        "labels": [
-                            {"frame_id": f["frame_id"], "control": f["policy_control"]} for f in bad
-                        ]
-                    }
-                    refused = client.post(
-                        f"/api/v1/assignments/{a['assignment_id']}/labels", json=body, headers=crowd
-                    )
+                    refused = submit(client, a, [*frames, other], crowd)
                     assert refused.status_code == 422, refused.text
                     assert "not one of this assignment" in refused.text
-                body = {
-                    "labels": [
-                        {"frame_id": f["frame_id"], "control": f["policy_control"]} for f in frames
-                    ]
-                }
-                done = client.post(
-                    f"/api/v1/assignments/{a['assignment_id']}/labels", json=body, headers=crowd
-                )
+                done = submit(client, a, frames, crowd)
                 assert done.status_code == 201, done.text
                 assert done.json()["cost"] == pytest.approx(len(frames) * cost_per_label("crowd"))
                 charged += done.json()["cost"]
