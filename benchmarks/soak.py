@@ -3,13 +3,15 @@
 
     nice -n 10 .venv/bin/python benchmarks/soak.py                  # 100 bots, 10 minutes
     nice -n 10 .venv/bin/python benchmarks/soak.py --bots 20 --minutes 2 --json soak.json
+    .venv/bin/python benchmarks/soak.py --pace human    # 100 bots paced like people
 
 The system, as real processes on a fresh PostgreSQL database (worker.local.LocalSystem): two
 `ladder serve` processes on two ports (`ladder serve` is one uvicorn process; two of them share the
 login throttle, revocations and the queue through the database as replicas behind a balancer
 would), the bots split between them, and two `ladder worker` processes.
 
-Work: the bots are backend.bots.Bot, the code `ladder bots` runs, at `--pace fast`, signed in as
+Work: the bots are backend.bots.Bot, the code `ladder bots` runs, at `--pace fast` (or, with
+`--pace human`, waiting like people between frames: a load these cores can hold), signed in as
 crowd accounts, in several client processes (threads in each). Most of them label a queue of
 crowd roll-outs seeded in the database and topped up while it runs (so they never wait for
 work: two workers on two shared cores make far fewer roll-outs than 100 bots label); their frames
@@ -57,6 +59,7 @@ import psycopg
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from backend.bots import PACES  # noqa: E402
 from backend.db.rollouts import random_frames  # noqa: E402
 from backend.health import wait_until_healthy  # noqa: E402
 from worker.local import BOT_PASSWORD, LocalSystem, free_port  # noqa: E402
@@ -210,6 +213,7 @@ def _bot_process(
     urls: list[str],
     names: list[str],
     run_ids: list[int],
+    pace: str,
     go: Any,
     stop: Any,
     ready: Any,
@@ -228,7 +232,7 @@ def _bot_process(
             tier="crowd",
             username=name,
             password=BOT_PASSWORD,
-            pace="fast",
+            pace=pace,
             seed=int(name.rsplit("-", 1)[1]),
             run_id=run_ids[i],
             poll_seconds=0.5,
@@ -496,6 +500,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
                     urls,
                     [names[i] for i in chunk],
                     [run_ids[i] for i in chunk],
+                    args.pace,
                     go,
                     stop,
                     ready,
@@ -570,6 +575,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
             "size": {
                 "bots": args.bots,
                 "live_bots": args.live_bots,
+                "pace": args.pace,
                 "minutes": args.minutes,
                 "servers": args.servers,
                 "workers": args.workers,
@@ -649,7 +655,8 @@ def say(message: str) -> None:
 def print_report(r: dict[str, Any]) -> None:
     size = r["size"]
     print(
-        f"\nsoak: {size['bots']} bots ({size['live_bots']} on the live run) for "
+        f"\nsoak: {size['bots']} bots at pace {size.get('pace', 'fast')} "
+        f"({size['live_bots']} on the live run) for "
         f"{r['seconds'] / 60:.1f} min, {size['servers']} servers, {size['workers']} workers, "
         f"{size['flood_clients']} flood clients, argon2 {size['argon2']}, "
         f"{size['cpus']} CPUs (shared), PostgreSQL"
@@ -708,6 +715,12 @@ def print_report(r: dict[str, Any]) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bots", type=int, default=100)
+    parser.add_argument(
+        "--pace",
+        choices=PACES,
+        default="fast",
+        help="the bots' pace: fast labels flat out; human waits like a person between frames",
+    )
     parser.add_argument("--live-bots", type=int, default=4, help="bots on the live run")
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--servers", type=int, default=2, help="`ladder serve` processes")

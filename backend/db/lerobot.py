@@ -6,7 +6,9 @@ tier and, for a human tier, one person), its frames in step order. Per frame: `o
 codec, so the frame the policy learns from is the frame that was labelled), `observation.state`
 (rotation, extension, gripper, turntable), `action` (the label, physical units), and `tier`,
 `labeller`, `cost`, `policy_action`, with `t`, `rollout_id`, `label_id` and `frame_id` to trace a
-row back to Ladder. A roll-out labelled by two tiers is two episodes over the same frames.
+row back to Ladder. A roll-out labelled by two tiers is two episodes over the same frames. In a run
+labelled per state (backend.learning.routing) a tier labels only the frames sent to it, so its
+episode holds those frames: `t` gives their steps, `frame_index` counts the episode's own.
 
 The layout is LeRobot's (its `LeRobotDataset` loads it; tests/api/test_dataset_lerobot.py proves
 it): `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`, `meta/episodes/chunk-CCC/
@@ -493,8 +495,9 @@ def _ladder_info(query: DatasetQuery, run_name: str, episodes: int, frames: int)
         "snapshot_max_label_id": query.max_label_id,
         "episodes": episodes,
         "frames": frames,
-        "episode": "one labelling of one roll-out: a whole roll-out labelled once by one tier "
-        "(one ledger entry); frames in step order; rejected labels left out",
+        "episode": "one labelling of one roll-out by one tier (one ledger entry): the whole "
+        "roll-out, or in a run labelled per state only the frames sent to that tier, `t` "
+        "giving their steps; frames in step order; rejected labels left out",
         "simulated_tiers": sorted(SIMULATED_TIERS),
         "units": {
             "observation.state": "rotation rad, extension m, gripper m, turntable rad",

@@ -5,6 +5,10 @@ a frame not sent is refused, what is bought is charged, and the run goes to done
 
 from __future__ import annotations
 
+import io
+import tarfile
+
+import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
@@ -14,6 +18,7 @@ from backend.db.ledger import costs_for_run
 from backend.db.models import FrameRoute, Label
 from backend.db.people import create_person
 from backend.db.runs import get_run
+from backend.sim.limits import T
 from backend.supervisors.tiers import cost_per_label
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], indirect=True)]
@@ -44,6 +49,7 @@ def test_people_label_only_the_frames_routed_to_their_tier(db, settings, make_wo
     run_id = make_run(**ROUTED_TO_PEOPLE)
     with db.session() as session:
         create_person(session, "cara", PASSWORD, "crowd", settings)
+        create_person(session, "ada", PASSWORD, "admin", settings)
     partial, charged = [], 0.0
     with TestClient(create_app(settings)) as client:
         r = client.post("/api/v1/auth/token", data={"username": "cara", "password": PASSWORD})
@@ -83,3 +89,36 @@ def test_people_label_only_the_frames_routed_to_their_tier(db, settings, make_wo
         )
         assert stored == sent
         assert costs_for_run(session, run_id).by_tier["crowd"].cost == pytest.approx(charged)
+        sent_to = {
+            tier: {(r.rollout_id, r.frame_id) for r in routes if r.sent_to(tier)}
+            for tier in ("analytical", "crowd")
+        }
+
+    # The LeRobot export: an episode per tier's labelling of a roll-out holds just the frames
+    # that tier was sent, `t` their steps, frame_index and timestamp counting the episode's own.
+    exported: dict[str, set] = {"analytical": set(), "crowd": set()}
+    with TestClient(create_app(settings)) as client:
+        r = client.post("/api/v1/auth/token", data={"username": "ada", "password": PASSWORD})
+        admin = {"Authorization": f"Bearer {r.json()['access_token']}"}
+        r = client.get(f"/api/v1/runs/{run_id}/dataset?format=lerobot", headers=admin)
+        assert r.status_code == 200, r.text
+    with tarfile.open(fileobj=io.BytesIO(r.content)) as tar:
+        data = [m for m in tar.getmembers() if m.name.endswith(".parquet") and "/data/" in m.name]
+        columns = ["episode_index", "frame_index", "timestamp", "t", "tier", "rollout_id"]
+        rows = [
+            row
+            for m in data
+            for row in pq.read_table(tar.extractfile(m), columns=[*columns, "frame_id"]).to_pylist()
+        ]
+    episodes: dict[int, list[dict]] = {}
+    for row in rows:
+        episodes.setdefault(row["episode_index"], []).append(row)
+    assert any(len(e) < T for e in episodes.values()), "some episodes are partial"
+    for episode in episodes.values():
+        assert [row["frame_index"] for row in episode] == list(range(len(episode)))
+        assert [row["timestamp"] for row in episode] == [i / 2 for i in range(len(episode))]
+        ts = [row["t"] for row in episode]
+        assert ts == sorted(set(ts))
+        (tier,) = {row["tier"] for row in episode}
+        exported[tier] |= {(row["rollout_id"], row["frame_id"]) for row in episode}
+    assert exported == sent_to
