@@ -567,6 +567,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
         invariants = check_invariants(database_url, acknowledged)
         windows = {
             "whole run": (t_start, t_stopped),
+            "the first 30 s (every bot asking at once)": (t_start, t_start + 30),
             "before the flood": (t_start, flood[0]),
             "during the flood": flood,
             "after the flood": (flood[1], t_stopped),
