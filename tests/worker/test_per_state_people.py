@@ -1,7 +1,8 @@
 """A per-state run with people in its chain, through the real handlers and the HTTP API: the
 analytical tier labels in the worker what the router sends it, and a crowd worker's assignment
 holds only the frames sent to the crowd (with the whole roll-out beside them to see); labelling
-a frame not sent is refused, what is bought is charged, and the run goes to done."""
+a frame not sent is refused, what is bought is charged, and the run goes to done; its LeRobot
+export holds, per tier, just the frames sent to that tier."""
 
 from __future__ import annotations
 
@@ -104,11 +105,19 @@ def test_people_label_only_the_frames_routed_to_their_tier(db, settings, make_wo
         assert r.status_code == 200, r.text
     with tarfile.open(fileobj=io.BytesIO(r.content)) as tar:
         data = [m for m in tar.getmembers() if m.name.endswith(".parquet") and "/data/" in m.name]
-        columns = ["episode_index", "frame_index", "timestamp", "t", "tier", "rollout_id"]
+        columns = [
+            "episode_index",
+            "frame_index",
+            "timestamp",
+            "t",
+            "tier",
+            "rollout_id",
+            "frame_id",
+        ]
         rows = [
             row
             for m in data
-            for row in pq.read_table(tar.extractfile(m), columns=[*columns, "frame_id"]).to_pylist()
+            for row in pq.read_table(tar.extractfile(m), columns=columns).to_pylist()
         ]
     episodes: dict[int, list[dict]] = {}
     for row in rows:
