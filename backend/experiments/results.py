@@ -23,7 +23,7 @@ import numpy as np
 from backend.experiments.conditions import CONDITION_NAMES, EXPERT_ONLY
 from backend.learning.evaluation import score_confidence_interval
 from backend.sim.scenes import TEST_SET
-from backend.supervisors.tiers import COST_PER_DEMO
+from backend.supervisors.tiers import COST_PER_DEMO, cost_per_label
 
 LABEL = (
     "SIMULATION results: every label comes from a simulated supervisor (analytical, sim_crowd, "
@@ -54,7 +54,7 @@ def summarise_condition(name: str, runs: list[dict[str, Any]]) -> dict[str, Any]
                 "score_ci95": _ci([o for a in at for o in a["outcomes"]]),
             }
         )
-    return {
+    entry = {
         "name": name,
         "tiers": [
             {
@@ -79,6 +79,46 @@ def summarise_condition(name: str, runs: list[dict[str, Any]]) -> dict[str, Any]
         "_per_seed": [
             [(a["record"]["cumulative_cost"], a["score"]) for a in r["rounds"]] for r in runs
         ],
+    }
+    per_state = per_state_summary(runs)
+    if per_state is not None:
+        entry["per_state"] = per_state
+    return entry
+
+
+def per_state_summary(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Where a per-state condition's labels went, pooled over its seeds and rounds: states
+    visited and labelled, labels bought and their cost per tier (means over seeds), and each
+    pair's misses and false alarms on the audited states (scored before they were learnt
+    from). None for a condition that labels whole roll-outs."""
+    records = [a["record"] for r in runs for a in r["rounds"] if a["record"].get("routing")]
+    if not records:
+        return None
+    bought: dict[str, float] = {}
+    for rec in records:
+        for tier, n in (rec.get("bought") or {}).items():
+            bought[tier] = bought.get(tier, 0) + n / len(runs)
+    pairs: dict[str, dict[str, int]] = {}
+    for rec in records:
+        for pair in rec["routing"].get("pairs", []):
+            pooled = pairs.setdefault(
+                pair["pair"], {"positives": 0, "misses": 0, "negatives": 0, "false_alarms": 0}
+            )
+            for key in pooled:
+                pooled[key] += pair[key]
+    for pooled in pairs.values():
+        pooled["miss_rate"] = (
+            pooled["misses"] / pooled["positives"] if pooled["positives"] else None
+        )
+        pooled["false_alarm_rate"] = (
+            pooled["false_alarms"] / pooled["negatives"] if pooled["negatives"] else None
+        )
+    return {
+        "visited": sum(rec["routing"]["visited"] for rec in records) / len(runs),
+        "labelled": sum(rec["routing"]["labelled"] for rec in records) / len(runs),
+        "bought": bought,
+        "cost_by_tier": {t: n * cost_per_label(t) for t, n in bought.items()},
+        "pairs": pairs,
     }
 
 
@@ -188,6 +228,10 @@ def summarise(
     }
 
 
+def _share(part: int, whole: int) -> str:
+    return f"{part}/{whole} ({part / whole:.0%})" if whole else f"{part}/0"
+
+
 def _interval(ci: list[float | None]) -> str:
     lo, hi = ("not reached" if x is None else f"{x:.2f}" for x in ci)
     return f"[{lo}, {hi}]"
@@ -241,6 +285,37 @@ def markdown(results: dict[str, Any]) -> str:
             lines.append(
                 f"| {r['name']} | {cost} | {ratio} | {_interval(r['ratio_ci95'])} | "
                 f"{r['reached_in_resamples']:.0%} |"
+            )
+    per_state = [c for c in results["conditions"] if c.get("per_state")]
+    if per_state:
+        lines += [
+            "",
+            "## Labels per state: where the labels and the money went",
+            "",
+            "Means over seeds of the states visited and labelled, the labels bought per tier and "
+            "their cost (audits and the overlap sample included); misses (a disagreement sent to "
+            "the cheaper tier) and false alarms of each pair, pooled over seeds and rounds, on "
+            "the audited states, each scored before the models learnt from it.",
+            "",
+            "| condition | visited | labelled | bought (cost) per tier "
+            "| pair: misses, false alarms |",
+            "|---|---|---|---|---|",
+        ]
+        for c in per_state:
+            ps = c["per_state"]
+            bought = ", ".join(
+                f"{t} {n:.0f} ({ps['cost_by_tier'][t]:.3g})" for t, n in ps["bought"].items()
+            )
+            pairs = (
+                "; ".join(
+                    f"{name}: {_share(p['misses'], p['positives'])}, "
+                    f"{_share(p['false_alarms'], p['negatives'])}"
+                    for name, p in ps["pairs"].items()
+                )
+                or "—"
+            )
+            lines.append(
+                f"| {c['name']} | {ps['visited']:.0f} | {ps['labelled']:.0f} | {bought} | {pairs} |"
             )
     lines += [
         "",

@@ -106,6 +106,17 @@ def test_the_smoke_preset_runs_every_condition_and_writes_results_tables_and_plo
         assert record["routing"]["visited"] == 2 * 100
         assert record["bought"]["sim_expert"] > 0
         assert 0 < by_name[name]["cost_mean"] == pytest.approx(record["cumulative_cost"])
+        # results.json says where the labels and the money went (one seed: that round's own)
+        per_state = by_name[name]["per_state"]
+        assert per_state["visited"] == 200
+        assert per_state["labelled"] == record["routing"]["labelled"]
+        assert per_state["bought"] == record["bought"]
+        assert sum(per_state["cost_by_tier"].values()) == pytest.approx(record["cumulative_cost"])
+    assert "per_state" not in by_name["expert_only"]
+    assert set(by_name["routed"]["per_state"]["pairs"]) == {
+        "analytical->sim_crowd",
+        "sim_crowd->sim_expert",
+    }
     routed = json.loads((out / "runs" / "routed" / "seed-0" / "round-1.json").read_text())
     assert set(routed["record"]["bought"]) == {"analytical", "sim_crowd", "sim_expert"}
     assert routed["record"]["bought"]["analytical"] >= 100  # the overlap roll-out
@@ -117,6 +128,7 @@ def test_the_smoke_preset_runs_every_condition_and_writes_results_tables_and_plo
     table = (out / "results.md").read_text()
     assert "SIMULATION" in table and "hierarchy_analytical_expert" in table
     assert "Cost to reach expert-only's score" in table
+    assert "## Labels per state" in table and "| routed_gated |" in table
     for stem in PLOTS:
         assert (out / f"{stem}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert "<svg" in (out / f"{stem}.svg").read_text()
