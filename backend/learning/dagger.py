@@ -226,6 +226,7 @@ class HierarchicalDAgger:
                 max_miss=config.max_miss,
                 seed=config.seed,
                 training=training,  # the difference models train by the policy's rule
+                confidence=config.miss_confidence,
             )
         self.risk = RiskModel(config.seed, training) if config.risk_rate is not None else None
 

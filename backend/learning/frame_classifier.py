@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.stats import binom
 
 from backend.learning import preprocess
 from backend.learning.architecture import KeypointArchitecture
@@ -92,16 +93,31 @@ class FrameClassifier:
         return (1.0 + out) / 2.0
 
 
-def threshold_for_misses(p_yes: np.ndarray, yes: np.ndarray, max_miss: float) -> float:
+def threshold_for_misses(
+    p_yes: np.ndarray, yes: np.ndarray, max_miss: float, confidence: float | None = None
+) -> float:
     """The decision threshold (say yes when p >= it) that misses at most `max_miss` of the
     positives among these held-out examples: their max_miss quantile, taken low. With fewer
     positives than 1 / max_miss to go by (too few to show a miss rate that low), 0: every frame
-    is a yes (the safe answer, not a guess)."""
+    is a yes (the safe answer, not a guess).
+
+    With `confidence` (say 0.95), the threshold is one whose miss rate on new examples like these
+    is at most max_miss with that probability: of n held-out positives, the m lowest may fall
+    below it for the largest m with P(Binomial(n, max_miss) <= m) <= 1 - confidence (the share
+    of positives below the (m+1)-th lowest is Beta(m+1, n-m) distributed). A small sample's
+    point quantile misses far more than max_miss about half the time; this one rarely does, at
+    the price of sending fewer states down. Too few positives for even m = 0: 0, as above."""
     positives = np.sort(np.asarray(p_yes, dtype=np.float64)[np.asarray(yes, dtype=bool)])
-    if positives.size == 0 or (max_miss > 0 and positives.size * max_miss < 1.0 - 1e-9):
+    n = positives.size
+    if confidence is None:
+        if n == 0 or (max_miss > 0 and n * max_miss < 1.0 - 1e-9):
+            return 0.0
+        missed = int(np.floor(max_miss * n))  # this many may fall below
+        return float(positives[missed])
+    allowed = np.flatnonzero(binom.cdf(np.arange(n), n, max_miss) <= 1.0 - confidence)
+    if n == 0 or allowed.size == 0:
         return 0.0
-    missed = int(np.floor(max_miss * positives.size))  # this many may fall below
-    return float(positives[missed])
+    return float(positives[allowed.max()])
 
 
 def error_rates(p_yes: np.ndarray, yes: np.ndarray, threshold: float) -> dict[str, float | int]:

@@ -25,6 +25,9 @@ states need no label at all. Two settings of a run (RunSpec) act per state inste
   disagreements on held-out roll-outs of the sample and, after each roll-out, on the round's
   audits so far too (the states the policy visits now, which the sample's older ones may not
   resemble). Fewer than 1 / `max_miss` disagreements to tune on send every state to the top.
+  With `miss_confidence` the threshold is one whose miss rate on new states stays within
+  `max_miss` with that probability (frame_classifier.threshold_for_misses): a point quantile
+  of the few held-out disagreements misses far more than `max_miss` about half the time.
 
 `PerStateSupervisor` rides along in a roll-out in place of the round's tier: it measures the
 gate's signals and routes step by step, so that β-mixing executes the label of the tier the state
@@ -212,13 +215,16 @@ class Router:
         max_miss: float,
         seed: int,
         training: dict[str, Any] | None = None,
+        confidence: float | None = None,
     ) -> None:
-        """training: FrameClassifier.fit's epochs and iteration bounds (default its own)."""
+        """training: FrameClassifier.fit's epochs and iteration bounds (default its own);
+        confidence: threshold_for_misses's (None: the held-out states' point quantile)."""
         if len(chain) < 2 or len(compared) != len(chain) - 1:
             raise ValueError("a router needs two tiers or more and one comparison per pair")
         self.chain = tuple(chain)
         self.compared = tuple(tuple(c) for c in compared)
         self.eps, self.max_miss, self.seed = eps, max_miss, seed
+        self.confidence = confidence
         self.training = dict(training or {})
         self.sample = LabelledDataset()  # the frames; its labels are the top tier's
         self.labels = np.zeros((0, len(chain), 4))  # every chain tier's label, physical
@@ -301,7 +307,7 @@ class Router:
         p, yes = self._held[j]
         if p_more is not None and yes_more is not None:
             p, yes = np.concatenate([p, p_more]), np.concatenate([yes, yes_more])
-        self.thresholds[j] = threshold_for_misses(p, yes, self.max_miss)
+        self.thresholds[j] = threshold_for_misses(p, yes, self.max_miss, self.confidence)
         self.tuned[j] = {
             "pair": f"{self.chain[j]}->{self.chain[j + 1]}",
             "sample": int(len(self.sample)),

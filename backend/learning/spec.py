@@ -303,6 +303,15 @@ class RunSpec(BaseModel):
         description="routing: each difference model's threshold misses at most this share of "
         "the disagreements held out of its training",
     )
+    miss_confidence: float | None = Field(
+        default=None,
+        gt=0,
+        lt=1,
+        allow_inf_nan=False,
+        description="routing: set each threshold so that its miss rate on new states is at most "
+        "max_miss with this probability (a binomial bound over the held-out disagreements), "
+        "not only on the held-out ones; unset: their point quantile",
+    )
     gate_rate: float | None = Field(
         default=None,
         gt=0,

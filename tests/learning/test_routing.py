@@ -73,6 +73,28 @@ def test_the_threshold_misses_at_most_the_allowed_share_of_held_out_disagreement
     assert threshold_for_misses(p[1:], yes[1:], 0.1) == 0.0
 
 
+def test_a_confident_threshold_misses_too_much_only_rarely_on_new_states():
+    # Ten positives cannot bound a 10% miss rate with 95% confidence (0.9**10 = 0.35): all up.
+    p = np.linspace(0.05, 0.95, 10)
+    assert threshold_for_misses(p, np.ones(10, dtype=bool), 0.1, confidence=0.95) == 0.0
+    # 100 positives: P(Binomial(100, 0.1) <= 4) = 0.024 <= 0.05 < P(<= 5) = 0.058, so the 5th
+    # lowest (4 below it), where the point quantile lets 10 fall below.
+    p = np.arange(1, 101) / 100
+    yes = np.ones(100, dtype=bool)
+    assert threshold_for_misses(p, yes, 0.1, confidence=0.95) == pytest.approx(0.05)
+    assert threshold_for_misses(p, yes, 0.1) == pytest.approx(0.11)
+    # Drawn from one distribution, new positives below the confident threshold: at most 10% in
+    # all but about 5% of the samples (the point quantile: in about half).
+    rng = np.random.default_rng(0)
+    over = {None: 0, 0.95: 0}
+    for _ in range(400):
+        held, new = rng.random(60), rng.random(4000)
+        for confidence in over:
+            t = threshold_for_misses(held, np.ones(60, dtype=bool), 0.1, confidence)
+            over[confidence] += np.mean(new < t) > 0.1
+    assert over[0.95] / 400 < 0.08 and over[None] / 400 > 0.3
+
+
 def test_the_round_s_audits_retune_the_thresholds_toward_few_misses_on_its_states():
     router = Router(["analytical", "sim_crowd"], [HUMAN_COMPONENTS], eps=0.01, max_miss=0.1, seed=0)
     # Disagreements the models rate low (the policy's states moved away from the sample's):
