@@ -46,9 +46,10 @@ from backend.experiments.runner import machine  # noqa: E402
 from backend.learning import preprocess  # noqa: E402
 from backend.learning.dataset import LabelledDataset  # noqa: E402
 from backend.learning.demos import collect_demos, demo_configs  # noqa: E402
-from backend.learning.frame_classifier import FrameClassifier  # noqa: E402
+from backend.learning.frame_classifier import FrameClassifier, threshold_for_misses  # noqa: E402
 from backend.learning.policy import PolicyController, build_policy  # noqa: E402
 from backend.learning.rollouts import label_rollout, rollout  # noqa: E402
+from backend.learning.routing import HELD_OUT_EVERY  # noqa: E402
 from backend.learning.training import TrainingConfig, train  # noqa: E402
 from backend.supervisors.agreement import (  # noqa: E402
     EPSILON_TILDE,
@@ -59,6 +60,7 @@ from backend.supervisors.registry import make_supervisor  # noqa: E402
 
 DEMO_SEED, SCENE_SEED, LABEL_SEED = 8100, 8200, 8300
 MISS_TARGET = 0.10
+CONFIDENCE = 0.95  # RunSpec.miss_confidence for the confident rule
 SHARES = (0.05, 0.1, 0.2, 0.3, 0.5)
 OVERLAP_SIZES = (2, 5, 10, 15)  # roll-outs the difference model learns from
 CACHE = HERE / "data"  # the roll-outs and their labels (git-ignored: experiments/*/data/)
@@ -164,25 +166,83 @@ def states_of(data: dict[str, np.ndarray], rows: np.ndarray) -> LabelledDataset:
     return sample
 
 
-def learnt(data: dict[str, np.ndarray], yes: np.ndarray, held_out: int) -> dict:
+def disagreements(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per pair, (draws, states) bool: does each draw of the cheaper label differ by > ε̃? The
+    top tier's label is its first draw (an audit's)."""
+    top, eps = data["expert"][0], EPSILON_TILDE
+    return {
+        "sim_crowd->sim_expert": np.stack([differ(c, top, eps) for c in data["crowd"]]),
+        "analytical->sim_crowd": np.stack([differ(data["auto"], c, eps) for c in data["crowd"]]),
+    }
+
+
+def sent_down(q: np.ndarray, down: np.ndarray) -> dict:
+    """Misses and false alarms (expected, from q) of sending the `down` states to the cheaper
+    tier."""
+    return {
+        "share_sent_down": float(down.mean()),
+        "miss": float(q[down].sum() / max(q.sum(), 1e-12)),
+        "false_alarm": float((1 - q)[~down].sum() / max((1 - q).sum(), 1e-12)),
+    }
+
+
+def learnt(
+    train_on: dict[str, np.ndarray],
+    train_yes: np.ndarray,
+    test_on: dict[str, np.ndarray],
+    test_yes: np.ndarray,
+    held_out: int,
+) -> dict:
     """The difference model (frame_classifier, as the Router trains it) learnt from the first n
-    roll-outs' states with one draw of labels each (an overlap sample), ranking the last
-    `held_out` roll-outs' states; scored as the oracle is, by the second half of the draws."""
-    rollouts = int(data["rollout"].max()) + 1
-    test = data["rollout"] >= rollouts - held_out
-    k = yes.shape[0] // 2
+    roll-outs of `train_on` with one draw of labels each (an overlap sample), on the last
+    `held_out` roll-outs of `test_on`, which it never saw; scored as the oracle is, by the
+    second half of the draws. Two ways: the ranking (what a threshold chosen in hindsight could
+    do), and the Router's own rule (a model trained without every HELD_OUT_EVERY-th roll-out,
+    its threshold set to miss at most MISS_TARGET there, then applied to the test states), with
+    the point quantile of the tuning states and with the 95%-confident bound (RunSpec's
+    miss_confidence)."""
+    rollouts = int(test_on["rollout"].max()) + 1
+    test = test_on["rollout"] >= rollouts - held_out
+    k = test_yes.shape[0] // 2
+    q = test_yes[k:, test].mean(axis=0)
     out = {"held_out_rollouts": held_out, "states": int(test.sum())}
-    out["oracle"] = oracle_curve(yes[:k, test].mean(axis=0), yes[k:, test].mean(axis=0))
+    out["oracle"] = oracle_curve(test_yes[:k, test].mean(axis=0), q)
+    available = int(train_on["rollout"].max()) + 1
+    if train_on is test_on:
+        available -= held_out
     for n in OVERLAP_SIZES:
-        if n > rollouts - held_out:
+        if n > available:
             continue
-        rows = data["rollout"] < n
+        rows = train_on["rollout"] < n
         model = FrameClassifier(seed=n)
-        model.fit(states_of(data, rows), yes[0, rows])
-        p = model.probabilities(states_of(data, test))
-        out[f"learnt from {n} roll-outs"] = oracle_curve(p, yes[k:, test].mean(axis=0))
-        print(f"difference model from {n} roll-outs done", flush=True)
+        model.fit(states_of(train_on, rows), train_yes[0, rows])
+        ranked = oracle_curve(model.probabilities(states_of(test_on, test)), q)
+        tuning = rows & (train_on["rollout"] % HELD_OUT_EVERY == HELD_OUT_EVERY - 1)
+        if not tuning.any():
+            tuning = train_on["rollout"] == n - 1
+        router = FrameClassifier(seed=n)
+        router.fit(states_of(train_on, rows & ~tuning), train_yes[0, rows & ~tuning])
+        p_tuning = router.probabilities(states_of(train_on, tuning))
+        p = router.probabilities(states_of(test_on, test))
+        for rule, confidence in (("router_rule", None), ("router_rule_confident", CONFIDENCE)):
+            t = threshold_for_misses(p_tuning, train_yes[0, tuning], MISS_TARGET, confidence)
+            ranked[rule] = {"threshold": t, **sent_down(q, p < t)}
+        out[f"learnt from {n} roll-outs"] = ranked
+        print(f"difference models from {n} roll-outs done", flush=True)
     return out
+
+
+def load(args: argparse.Namespace, beta: float) -> tuple[dict[str, np.ndarray], dict]:
+    """The roll-outs at this β and their labels: from the cache, else collected and cached."""
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "held_out", "train_beta")}
+    settings["beta"] = beta
+    cache = CACHE / ("noise_floor-" + "-".join(f"{k}{v}" for k, v in settings.items()) + ".npz")
+    if cache.is_file():
+        return dict(np.load(cache)), settings
+    data = collect(argparse.Namespace(**{**vars(args), "beta": beta}))
+    cache.parent.mkdir(exist_ok=True)
+    np.savez_compressed(cache, **data)
+    return data, settings
 
 
 def main() -> None:
@@ -195,37 +255,43 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=8, help="sim_crowd label draws per frame")
     parser.add_argument("--expert-draws", type=int, default=4, help="sim_expert draws")
     parser.add_argument("--held-out", type=int, default=5, help="roll-outs the models never see")
+    parser.add_argument(
+        "--train-beta",
+        type=float,
+        help="the difference models learn from roll-outs at this β instead (1: the expert's "
+        "own demonstrations, as a run's first round is its overlap sample)",
+    )
     parser.add_argument("--out", type=Path, default=HERE / "noise_floor.json")
     args = parser.parse_args()
     t0 = time.time()
-    settings = {k: v for k, v in vars(args).items() if k not in ("out", "held_out")}
-    cache = CACHE / ("noise_floor-" + "-".join(f"{k}{v}" for k, v in settings.items()) + ".npz")
-    if cache.is_file():
-        data = dict(np.load(cache))
-    else:
-        data = collect(args)
-        cache.parent.mkdir(exist_ok=True)
-        np.savez_compressed(cache, **data)
-    expert, crowd, top = data["expert"], data["crowd"], data["expert"][0]  # top: an audit's
-    eps = EPSILON_TILDE
-    yes = {
-        "sim_crowd->sim_expert": np.stack([differ(c, top, eps) for c in crowd]),
-        "analytical->sim_crowd": np.stack([differ(data["auto"], c, eps) for c in crowd]),
-    }
+    data, settings = load(args, args.beta)
+    yes = disagreements(data)
+    train_on, train_yes = data, yes
+    if args.train_beta is not None and args.train_beta != args.beta:
+        train_on, _ = load(args, args.train_beta)
+        train_yes = disagreements(train_on)
+    top, eps = data["expert"][0], EPSILON_TILDE
     result = {
         "what": "SIMULATION: the floor per-label noise puts under a difference model's miss rate",
         "command": "experiments/online_routing/noise_floor.py " + " ".join(sys.argv[1:]),
         "machine": {k: v for k, v in machine().items() if k != "cpu_flags"},
-        "settings": {**settings, "held_out": args.held_out, "eps": eps},
+        "settings": {
+            **settings,
+            "held_out": args.held_out,
+            "train_beta": args.train_beta,
+            "eps": eps,
+        },  # fmt: skip
         "policy_outcomes": data["outcomes"].tolist(),
         "pairs": {name: pair_summary(d) for name, d in yes.items()},
         "noise_free_sim_crowd_differs_from_sim_expert": float(
             differ(data["clean"], top, eps).mean()
         ),
         "sim_expert_differs_from_itself": float(
-            np.mean([differ(e, top, eps).mean() for e in expert[1:]])
+            np.mean([differ(e, top, eps).mean() for e in data["expert"][1:]])
         ),
-        "learnt": {name: learnt(data, d, args.held_out) for name, d in yes.items()},
+        "learnt": {
+            name: learnt(train_on, train_yes[name], data, yes[name], args.held_out) for name in yes
+        },
         "seconds": round(time.time() - t0),
     }
     args.out.write_text(json.dumps(result, indent=1) + "\n")
