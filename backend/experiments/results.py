@@ -95,11 +95,10 @@ def per_state_summary(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
     if not records:
         return None
     bought: dict[str, float] = {}
+    pairs: dict[str, dict[str, int]] = {}
     for rec in records:
         for tier, n in (rec.get("bought") or {}).items():
             bought[tier] = bought.get(tier, 0) + n / len(runs)
-    pairs: dict[str, dict[str, int]] = {}
-    for rec in records:
         for pair in rec["routing"].get("pairs", []):
             pooled = pairs.setdefault(
                 pair["pair"], {"positives": 0, "misses": 0, "negatives": 0, "false_alarms": 0}

@@ -115,9 +115,7 @@ def threshold_for_misses(
         missed = int(np.floor(max_miss * n))  # this many may fall below
         return float(positives[missed])
     allowed = np.flatnonzero(binom.cdf(np.arange(n), n, max_miss) <= 1.0 - confidence)
-    if n == 0 or allowed.size == 0:
-        return 0.0
-    return float(positives[allowed.max()])
+    return float(positives[allowed.max()]) if allowed.size else 0.0
 
 
 def error_rates(p_yes: np.ndarray, yes: np.ndarray, threshold: float) -> dict[str, float | int]:
