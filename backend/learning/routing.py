@@ -206,6 +206,8 @@ class Router:
     """Difference models for a chain of tiers (cheapest first, the top tier last) and the overlap
     sample they learn from: frames labelled by every tier of the chain."""
 
+    confidence: float | None = None  # also what a router pickled before it had one reads
+
     def __init__(
         self,
         chain: Sequence[str],
