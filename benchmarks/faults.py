@@ -445,9 +445,19 @@ def drill_server_kills(kills: int, clients: int = 6, folder: Path | None = None)
             labeller.start()
         rng = random.Random(kills)
         killed = 0
+
+        def working() -> bool:
+            return any(t.is_alive() for t in labellers)
+
         try:
-            while killed < kills and any(t.is_alive() for t in labellers):
-                time.sleep(rng.uniform(0.3, 2.0))  # a random moment in the stream of submits
+            while killed < kills and working():
+                # A random moment in the stream of submits, by its progress (not by the clock,
+                # which a fast machine outruns): kill k after 20-70% of the k-th share is in.
+                target = rollouts * (killed + rng.uniform(0.2, 0.7)) / kills
+                while working() and sum(len(t.acknowledged) for t in labellers) < target:
+                    time.sleep(0.005)
+                if not working():
+                    break
                 system.stop("server", signal.SIGKILL)
                 killed += 1
                 say(f"server killed ({killed}/{kills}); restarting it")

@@ -160,6 +160,25 @@ def test_the_dashboard_at_375_px_opens_a_run_with_tab_and_enter(page, server, da
     page.wait_for_url(f"**/admin/runs/{run_id}")
 
 
+def test_the_dashboards_refresh_keeps_the_keyboards_place(page, server, data):
+    # The runs table is rebuilt every few seconds: the focused link must stay focused.
+    admin = data.person("admin")
+    run_id, _ = labelled_run(server, data)
+    sign_in(page, server, admin)
+    page.goto(server.url("/admin"))
+    page.wait_for_load_state("networkidle")
+    href = f"/admin/runs/{run_id}"
+    tab_to(page, f"e.getAttribute('href') === '{href}'")
+    page.evaluate("window.ladder.refresh()")
+    after = page.evaluate(
+        "() => ({href: document.activeElement.getAttribute('href'), "
+        "fresh: document.activeElement.isConnected})"
+    )
+    assert after == {"href": href, "fresh": True}, after
+    page.keyboard.press("Enter")
+    page.wait_for_url(f"**{href}")
+
+
 def test_the_new_run_form_at_375_px_creates_a_run_with_tab_and_enter(page, server, data):
     admin = data.person("admin")
     open_on_a_phone(page, server, admin, "/admin/runs/new", "console-run-form-phone")

@@ -18,6 +18,10 @@ function cell(row, text, cls) {
 }
 
 function fillRows(body, rows, emptyText, columns) {
+  // A refresh must not take the keyboard's place: the link that had the focus is found again
+  // (by its href) among the new rows and focused there, else focus would fall to the page.
+  const active = document.activeElement;
+  const focusedHref = body.contains(active) ? active.getAttribute("href") : null;
   body.replaceChildren();
   if (!rows.length) {
     const tr = document.createElement("tr");
@@ -27,6 +31,10 @@ function fillRows(body, rows, emptyText, columns) {
     return;
   }
   for (const r of rows) body.appendChild(r);
+  if (focusedHref) {
+    const again = [...body.querySelectorAll("a[href]")].find((a) => a.getAttribute("href") === focusedHref);
+    if (again) again.focus({ preventScroll: true });
+  }
 }
 
 function runRow(run) {
