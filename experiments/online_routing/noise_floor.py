@@ -207,6 +207,7 @@ def learnt(
     q = test_yes[k:, test].mean(axis=0)
     out = {"held_out_rollouts": held_out, "states": int(test.sum())}
     out["oracle"] = oracle_curve(test_yes[:k, test].mean(axis=0), q)
+    held_out_states = states_of(test_on, test)
     available = int(train_on["rollout"].max()) + 1
     if train_on is test_on:
         available -= held_out
@@ -216,14 +217,14 @@ def learnt(
         rows = train_on["rollout"] < n
         model = FrameClassifier(seed=n)
         model.fit(states_of(train_on, rows), train_yes[0, rows])
-        ranked = oracle_curve(model.probabilities(states_of(test_on, test)), q)
+        ranked = oracle_curve(model.probabilities(held_out_states), q)
         tuning = rows & (train_on["rollout"] % HELD_OUT_EVERY == HELD_OUT_EVERY - 1)
         if not tuning.any():
             tuning = train_on["rollout"] == n - 1
         router = FrameClassifier(seed=n)
         router.fit(states_of(train_on, rows & ~tuning), train_yes[0, rows & ~tuning])
         p_tuning = router.probabilities(states_of(train_on, tuning))
-        p = router.probabilities(states_of(test_on, test))
+        p = router.probabilities(held_out_states)
         for rule, confidence in (("router_rule", None), ("router_rule_confident", CONFIDENCE)):
             t = threshold_for_misses(p_tuning, train_yes[0, tuning], MISS_TARGET, confidence)
             ranked[rule] = {"threshold": t, **sent_down(q, p < t)}
