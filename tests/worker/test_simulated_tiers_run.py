@@ -21,6 +21,16 @@ pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"], i
 SEED = 0  # both rounds' roll-out seeds are >= 2**31: a signed 32-bit column would fold them
 
 
+def run_a_worker_process_to_done(db, settings, tmp_path, run_id: int) -> None:
+    """`ladder worker` as a process until the run is over, which must be done."""
+    worker = start_worker(settings, tmp_path, "--idle-exit", "3")
+    run_to_the_end(db, run_id, worker, timeout=240)
+    log = (tmp_path / "worker.log").read_text()
+    with db.session(write=False) as session:
+        run = get_run(session, run_id)
+        assert run.status == "done", f"{run.status}: {run.error}\n{log[-3000:]}"
+
+
 def test_a_worker_process_runs_sim_crowd_then_sim_expert_to_done(db, make_run, settings, tmp_path):
     assert all(derive_seed(SEED, g, 0) >= 2**31 for g in (1, 2))
     run_id = make_run(
@@ -31,12 +41,8 @@ def test_a_worker_process_runs_sim_crowd_then_sim_expert_to_done(db, make_run, s
         # A small look-ahead keeps the simulated expert's labelling quick; the loop is the same.
         supervisors={"sim_expert": {"samples": 2, "elites": 1, "iterations": 1, "horizon": 5}},
     )
-    worker = start_worker(settings, tmp_path, "--idle-exit", "3")
-    run_to_the_end(db, run_id, worker, timeout=240)
-    log = (tmp_path / "worker.log").read_text()
+    run_a_worker_process_to_done(db, settings, tmp_path, run_id)
     with db.session(write=False) as session:
-        run = get_run(session, run_id)
-        assert run.status == "done", f"{run.status}: {run.error}\n{log[-3000:]}"
         jobs = list(session.scalars(select(Job).where(Job.run_id == run_id)))
         assert {j.status for j in jobs} == {"done"}
         assert all(j.attempts == 1 for j in jobs), [(j.kind, j.last_error) for j in jobs]
@@ -70,12 +76,8 @@ def test_a_worker_process_routes_a_per_state_run_to_done(db, make_run, settings,
         gate_rate=0.5,
         seed=SEED,
     )
-    worker = start_worker(settings, tmp_path, "--idle-exit", "3")
-    run_to_the_end(db, run_id, worker, timeout=240)
-    log = (tmp_path / "worker.log").read_text()
+    run_a_worker_process_to_done(db, settings, tmp_path, run_id)
     with db.session(write=False) as session:
-        run = get_run(session, run_id)
-        assert run.status == "done", f"{run.status}: {run.error}\n{log[-3000:]}"
         history = get_run_loop(session, run_id).dagger_state["history"]
         assert [r["bought"].get("analytical", 0) for r in history][0] == 100  # the overlap
         gated = history[1]["routing"]
